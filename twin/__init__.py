@@ -1,0 +1,34 @@
+"""bordertwin's digital twin: the world, the scenarios and the PettingZoo environment.
+
+``twin`` imports nothing from ``agents``, ``recorders`` or ``replay``.
+"""
+
+from twin.config import (
+    Curriculum,
+    Scenario,
+    ScenarioError,
+    apply_overrides,
+    builtin_scenarios,
+    load_curriculum,
+    load_scenario,
+)
+from twin.env import ACTION_DIM, REWARD_TERMS, BorderEnv, OracleView, make_env
+from twin.records import EpisodeHeader, Event, StepRecord
+
+__all__ = [
+    "ACTION_DIM",
+    "REWARD_TERMS",
+    "BorderEnv",
+    "Curriculum",
+    "EpisodeHeader",
+    "Event",
+    "OracleView",
+    "Scenario",
+    "ScenarioError",
+    "StepRecord",
+    "apply_overrides",
+    "builtin_scenarios",
+    "load_curriculum",
+    "load_scenario",
+    "make_env",
+]

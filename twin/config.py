@@ -1,0 +1,597 @@
+"""Scenario files: TOML parsed into frozen dataclasses, validated strictly.
+
+A scenario file is data. Every table maps onto one dataclass below; every key
+onto one field. Anything the file says that the dataclasses do not know, or a
+value of the wrong type or outside its range, raises :class:`ScenarioError`
+naming the file, the dotted key path and what was expected. Nothing is guessed.
+
+A file may start from another scenario with ``extends = "normal"`` (a built-in
+name or a path relative to the file) and override only what differs; tables
+are merged key by key, arrays of tables are replaced whole.
+
+Units are SI and carried in the key names (``_m``, ``_s``, ``_mps``, ``_w``,
+``_wh``, ``_deg``, ``_per_h``). Each default below names its source.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "ScenarioError",
+    "Scenario",
+    "Curriculum",
+    "CurriculumStage",
+    "load_scenario",
+    "load_curriculum",
+    "builtin_scenarios",
+    "apply_overrides",
+]
+
+
+class ScenarioError(ValueError):
+    """A scenario file (or override) is missing, malformed or out of range."""
+
+
+def _f(default, *, lo=None, hi=None, choices=None, doc=""):
+    """A dataclass field with validation metadata (range is inclusive)."""
+    meta = {"lo": lo, "hi": hi, "choices": choices, "doc": doc}
+    if isinstance(default, list | dict | tuple) and not isinstance(default, str):
+        return field(default_factory=lambda d=default: copy.deepcopy(d), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+@dataclass(frozen=True)
+class EpisodeConfig:
+    max_steps: int = _f(1200, lo=1, hi=10_000_000, doc="control steps per episode")
+    control_dt_s: float = _f(1.0, lo=0.01, hi=60.0, doc="seconds between agent actions")
+    physics_substeps: int = _f(4, lo=1, hi=100, doc="pymunk steps per control step")
+
+
+@dataclass(frozen=True)
+class NoFlyZone:
+    polygon: tuple[tuple[float, float], ...] = _f((), doc="vertices (x_m, y_m), >= 3")
+
+
+@dataclass(frozen=True)
+class JammingZone:
+    center: tuple[float, float] = _f((0.0, 0.0))
+    radius_m: float = _f(300.0, lo=1.0)
+    strength: float = _f(0.8, lo=0.0, hi=1.0, doc="link-drop probability at the centre")
+
+
+@dataclass(frozen=True)
+class Base:
+    position: tuple[float, float] = _f((0.0, 0.0))
+    radius_m: float = _f(40.0, lo=1.0, doc="drones inside it and low enough dock and recharge")
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    kind: str = _f("mast", choices=("mast", "ridge"))
+    points: tuple[tuple[float, float], ...] = _f((), doc="mast: one point; ridge: a polyline")
+    radius_m: float = _f(5.0, lo=0.1)
+    height_m: float = _f(60.0, lo=1.0, doc="above ground; drones higher than this pass over")
+
+
+@dataclass(frozen=True)
+class EntryPoint:
+    x_m: float = _f(0.0, doc="position along the border (metres from its west end)")
+    weight: float = _f(1.0, lo=0.0)
+
+
+@dataclass(frozen=True)
+class MapConfig:
+    length_m: float = _f(5000.0, lo=200.0, hi=100_000.0, doc="corridor length along the border")
+    depth_m: float = _f(1000.0, lo=100.0, hi=20_000.0, doc="corridor depth on the protected side")
+    border_shape: str = _f("curved", choices=("straight", "curved", "river"))
+    border_amplitude_m: float = _f(150.0, lo=0.0, doc="lateral swing of a curved/river border")
+    cell_m: float = _f(20.0, lo=1.0, hi=500.0, doc="coverage grid cell")
+    terrain_relief_m: float = _f(60.0, lo=0.0, hi=2000.0, doc="peak-to-trough elevation")
+    forest_fraction: float = _f(0.25, lo=0.0, hi=0.9)
+    settlement_count: int = _f(2, lo=0, hi=50)
+    road_count: int = _f(2, lo=0, hi=20)
+    terrain_seed: int = _f(7, lo=0, doc="terrain is fixed by this, not by the episode seed")
+    n_random_entry_points: int = _f(6, lo=0, hi=200, doc="hot-spots drawn from terrain_seed")
+    entry_points: tuple[EntryPoint, ...] = _f(())
+    no_fly: tuple[NoFlyZone, ...] = _f(())
+    jamming: tuple[JammingZone, ...] = _f(())
+    bases: tuple[Base, ...] = _f((), doc="empty: one base at the corridor's centre rear")
+    obstacles: tuple[Obstacle, ...] = _f(())
+
+
+@dataclass(frozen=True)
+class DroneConfig:
+    """Airframe defaults: DJI Mavic 3 Enterprise spec sheet (enterprise.dji.com/mavic-3-enterprise/specs):
+    915 g take-off mass, 77 Wh battery, 42 min max hover time, 21 m/s max speed (sport),
+    6 m/s max ascent, 6 m/s max descent. Rotor figures: 9.4 in propellers, four rotors."""
+
+    mass_kg: float = _f(0.915, lo=0.05, hi=50.0)
+    radius_m: float = _f(0.4, lo=0.05, hi=5.0, doc="collision radius")
+    max_speed_mps: float = _f(21.0, lo=0.5, hi=60.0, doc="commanded horizontal speed at |a| = 1")
+    max_tilt_deg: float = _f(25.0, lo=5.0, hi=60.0, doc="limits horizontal thrust to m g tan(tilt)")
+    velocity_time_constant_s: float = _f(0.8, lo=0.05, hi=10.0, doc="speed-loop response")
+    max_climb_mps: float = _f(6.0, lo=0.1, hi=20.0)
+    min_agl_m: float = _f(30.0, lo=0.0, doc="autopilot floor away from bases")
+    max_agl_m: float = _f(150.0, lo=1.0, doc="autopilot ceiling (regulatory 120-150 m)")
+    start_agl_m: float = _f(80.0, lo=0.0)
+    rotor_radius_m: float = _f(0.12, lo=0.01)
+    rotor_count: int = _f(4, lo=1, hi=16)
+    rotor_solidity: float = _f(0.1, lo=0.01, hi=0.5)
+    rotor_angular_velocity_radps: float = _f(690.0, lo=10.0)
+    profile_drag_coeff: float = _f(0.012, lo=0.0, doc="Zeng 2019 delta")
+    induced_power_correction: float = _f(0.1, lo=0.0, hi=1.0, doc="Zeng 2019 k")
+    flat_plate_area_m2: float = _f(0.012, lo=0.0, doc="fuselage equivalent flat-plate area")
+    powertrain_efficiency: float = _f(0.58, lo=0.05, hi=1.0, doc="shaft power / battery power")
+    camera_power_w: float = _f(5.0, lo=0.0, doc="while scanning")
+    radio_power_w: float = _f(2.0, lo=0.0, doc="while broadcasting")
+    avionics_power_w: float = _f(4.0, lo=0.0, doc="always, while airborne")
+
+
+@dataclass(frozen=True)
+class BatteryConfig:
+    capacity_wh: float = _f(77.0, lo=0.1, doc="Mavic 3E: 15.4 V x 5000 mAh")
+    initial_fraction: float = _f(1.0, lo=0.0, hi=1.0)
+    initial_spread: float = _f(0.0, lo=0.0, hi=1.0, doc="uniform spread below initial_fraction")
+    charge_w: float = _f(250.0, lo=0.0, doc="recharge rate at a base (100 W charger x 2.5, hub)")
+
+
+@dataclass(frozen=True)
+class SwarmConfig:
+    n_drones: int = _f(20, lo=1, hi=5000)
+    launch_spread_m: float = _f(150.0, lo=0.0, doc="drones start this close to their base")
+
+
+@dataclass(frozen=True)
+class WindConfig:
+    mean_speed_mps: float = _f(3.0, lo=0.0, hi=40.0)
+    direction_deg: float = _f(270.0, lo=0.0, hi=360.0, doc="where the wind blows from, compass")
+    spatial_variation: float = _f(0.3, lo=0.0, hi=1.0, doc="relative speed change across the map")
+    gust_std_mps: float = _f(1.0, lo=0.0, hi=20.0, doc="Ornstein-Uhlenbeck stationary std")
+    gust_time_constant_s: float = _f(8.0, lo=0.1, hi=600.0)
+
+
+@dataclass(frozen=True)
+class WeatherConfig:
+    visibility_m: float = _f(10_000.0, lo=10.0, doc="meteorological visibility")
+    rain_mm_per_h: float = _f(0.0, lo=0.0, hi=200.0)
+
+
+@dataclass(frozen=True)
+class IntruderConfig:
+    rate_per_h: float = _f(20.0, lo=0.0, hi=10_000.0, doc="Poisson arrival rate")
+    vehicle_fraction: float = _f(0.2, lo=0.0, hi=1.0)
+    foot_speed_mps: tuple[float, float] = _f((1.0, 2.0))
+    vehicle_speed_mps: tuple[float, float] = _f((5.0, 15.0))
+    evasive_fraction: float = _f(0.3, lo=0.0, hi=1.0, doc="prefer forest, freeze near drones")
+    evasive_freeze_m: float = _f(120.0, lo=0.0, doc="horizontal distance that makes them freeze")
+    waypoints: int = _f(2, lo=0, hi=10, doc="intermediate waypoints per route")
+    initial_count: int = _f(0, lo=0, hi=1000, doc="intruders already crossing at t = 0")
+
+
+@dataclass(frozen=True)
+class DecoyConfig:
+    count: int = _f(0, lo=0, hi=10_000, doc="ground objects that look like intruders")
+    emitters: int = _f(0, lo=0, hi=1000, doc="false radio emitters that inject fake alerts")
+    emitter_rate_per_h: float = _f(30.0, lo=0.0, doc="fake alerts per emitter per hour")
+    emitter_range_m: float = _f(400.0, lo=1.0)
+
+
+@dataclass(frozen=True)
+class FailureEvent:
+    time_s: float = _f(0.0, lo=0.0)
+    fraction: float = _f(0.2, lo=0.0, hi=1.0, doc="of the drones alive at that time")
+
+
+@dataclass(frozen=True)
+class FailureConfig:
+    scheduled: tuple[FailureEvent, ...] = _f(())
+    random_rate_per_h: float = _f(0.0, lo=0.0, doc="per-drone hazard of sudden failure")
+
+
+@dataclass(frozen=True)
+class CommsConfig:
+    radio_range_m: float = _f(800.0, lo=1.0)
+    base_drop_prob: float = _f(0.02, lo=0.0, hi=1.0)
+    max_messages_per_step: int = _f(6, lo=1, hi=64, doc="a drone hears at most this many peers")
+    relay_hops: int = _f(1, lo=1, hi=8, doc="merge rounds per step (multi-hop relay)")
+    knowledge_cell_m: float = _f(100.0, lo=1.0, doc="resolution of shared coverage maps")
+    alert_ttl_s: float = _f(300.0, lo=1.0, doc="alerts older than this are forgotten")
+    command_range_m: float = _f(6000.0, lo=1.0, doc="base station to drone (central control)")
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    """Analytic detection model (the default until the camera detector lands).
+
+    P(detect per frame) = p_max * a(agl) * cover[land cover] * exp(-agl / visibility)
+    * 1/(1 + rain/10), with a(agl) = exp(-((agl - best_agl)/agl_scale)^2) above best_agl,
+    1 below. A decoy in view is reported with P(detect) * decoy_confusion * (1.5 - a(agl)):
+    the higher the drone, the more a decoy looks like an intruder."""
+
+    kind: str = _f("analytic", choices=("analytic",))
+    fov_deg: float = _f(70.0, lo=1.0, hi=170.0, doc="square nadir field of view")
+    p_max: float = _f(0.3, lo=0.0, hi=1.0, doc="per-frame detection probability at best_agl")
+    best_agl_m: float = _f(40.0, lo=1.0)
+    agl_scale_m: float = _f(60.0, lo=1.0)
+    forest_factor: float = _f(0.35, lo=0.0, hi=1.0)
+    settlement_factor: float = _f(0.6, lo=0.0, hi=1.0)
+    decoy_confusion: float = _f(0.5, lo=0.0, hi=1.0, doc="decoy alert prob. / intruder det. prob. at low AGL")
+    clutter_per_frame: float = _f(2e-4, lo=0.0, hi=1.0, doc="spurious alerts per scanned frame")
+    position_noise_m: float = _f(8.0, lo=0.0, doc="std of alert ground position error")
+    match_radius_m: float = _f(50.0, lo=1.0, doc="an alert this close to an intruder is a TP")
+
+
+@dataclass(frozen=True)
+class CoverageConfig:
+    revisit_window_s: float = _f(300.0, lo=1.0, doc="tau: a cell seen within it is covered")
+    redundant_window_s: float = _f(150.0, lo=0.0, doc="re-seeing a cell this fresh is redundant")
+
+
+@dataclass(frozen=True)
+class RewardConfig:
+    """Paper terms (+1 new cell, +5 detection, -1 redundant cell, -2 excessive energy) plus safety."""
+
+    w_coverage: float = _f(1.0, doc="per newly covered cell")
+    w_detection: float = _f(5.0, doc="per intrusion detected (first alert on it)")
+    w_redundant: float = _f(1.0, doc="per redundant cell (subtracted)")
+    w_energy: float = _f(2.0, doc="per step at double the hover power (subtracted, linear)")
+    w_false_alarm: float = _f(1.0, doc="per false alert (subtracted)")
+    w_crash: float = _f(50.0, doc="once, when a drone crashes or runs flat (subtracted)")
+    w_no_fly: float = _f(2.0, doc="per step inside a no-fly zone (subtracted)")
+    team_share: float = _f(0.5, lo=0.0, hi=1.0, doc="0: individual, 1: team mean")
+    coverage_scale: float = _f(0.1, lo=0.0, doc="multiplies the cell-count terms")
+
+
+@dataclass(frozen=True)
+class ObservationConfig:
+    n_neighbors: int = _f(6, lo=0, hi=64)
+    n_threats: int = _f(3, lo=0, hi=32)
+    patch_cells: int = _f(7, lo=1, hi=31, doc="odd; egocentric knowledge patch side")
+    summary_cols: int = _f(10, lo=1, hi=100, doc="coarse own-knowledge summary along the border")
+    summary_rows: int = _f(2, lo=1, hi=20)
+    state_cols: int = _f(25, lo=1, hi=200, doc="coarse truth coverage map in env.state()")
+    state_rows: int = _f(5, lo=1, hi=50)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str = _f("custom")
+    description: str = _f("")
+    episode: EpisodeConfig = _f(EpisodeConfig())
+    map: MapConfig = _f(MapConfig())
+    swarm: SwarmConfig = _f(SwarmConfig())
+    drone: DroneConfig = _f(DroneConfig())
+    battery: BatteryConfig = _f(BatteryConfig())
+    wind: WindConfig = _f(WindConfig())
+    weather: WeatherConfig = _f(WeatherConfig())
+    intruders: IntruderConfig = _f(IntruderConfig())
+    decoys: DecoyConfig = _f(DecoyConfig())
+    failures: FailureConfig = _f(FailureConfig())
+    comms: CommsConfig = _f(CommsConfig())
+    sensor: SensorConfig = _f(SensorConfig())
+    coverage: CoverageConfig = _f(CoverageConfig())
+    reward: RewardConfig = _f(RewardConfig())
+    observation: ObservationConfig = _f(ObservationConfig())
+    source_text: str = field(default="", compare=False, repr=False, metadata={"internal": True})
+    source_path: str = field(default="", compare=False, repr=False, metadata={"internal": True})
+
+    @property
+    def physics_dt_s(self) -> float:
+        return self.episode.control_dt_s / self.episode.physics_substeps
+
+
+@dataclass(frozen=True)
+class CurriculumStage:
+    name: str
+    scenario: Scenario
+    promote_metric: str
+    threshold: float
+    min_episodes: int
+
+
+@dataclass(frozen=True)
+class Curriculum:
+    name: str
+    description: str
+    stages: tuple[CurriculumStage, ...]
+
+
+ALIASES = {
+    "n_drones": "swarm.n_drones",
+    "max_steps": "episode.max_steps",
+    "physics_substeps": "episode.physics_substeps",
+    "control_dt_s": "episode.control_dt_s",
+}
+
+
+def builtin_scenarios() -> dict[str, str]:
+    """Built-in scenario names mapped to their one-line descriptions."""
+    out = {}
+    for entry in sorted(resources.files("twin.scenarios").iterdir(), key=lambda p: p.name):
+        if entry.name.endswith(".toml"):
+            data = tomllib.loads(entry.read_text())
+            out[entry.name[:-5]] = str(data.get("description", ""))
+    return out
+
+
+def _read(name_or_path: str | Path) -> tuple[dict, str, str, Path | None]:
+    """Return (data, text, label, path) for a built-in name or a file path."""
+    text: str
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or p.exists() or "/" in str(name_or_path):
+        if not p.is_file():
+            raise ScenarioError(f"{p}: no such scenario file")
+        text, label, path = p.read_text(), str(p), p
+    else:
+        res = resources.files("twin.scenarios").joinpath(f"{name_or_path}.toml")
+        if not res.is_file():
+            names = ", ".join(builtin_scenarios())
+            raise ScenarioError(
+                f"{name_or_path}: unknown scenario (built-ins: {names}; or give a .toml path)"
+            )
+        text, label, path = res.read_text(), f"{name_or_path}.toml", None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ScenarioError(f"{label}: not valid TOML: {e}") from None
+    return data, text, label, path
+
+
+def _merge(base: dict, over: dict) -> dict:
+    out = copy.deepcopy(base)
+    for k, v in over.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = _merge(out[k], v)
+        else:
+            out[k] = copy.deepcopy(v)
+    return out
+
+
+def _resolve_extends(data: dict, label: str, path: Path | None, depth: int = 0) -> dict:
+    parent = data.pop("extends", None)
+    if parent is None:
+        return data
+    if not isinstance(parent, str):
+        raise ScenarioError(f"{label}: key 'extends': expected a scenario name or path")
+    if depth > 8:
+        raise ScenarioError(f"{label}: key 'extends': chain deeper than 8 (a cycle?)")
+    target = parent
+    if path is not None and (parent.endswith(".toml") or "/" in parent):
+        target = str((path.parent / parent).resolve())
+    pdata, _, plabel, ppath = _read(target)
+    pdata = _resolve_extends(pdata, plabel, ppath, depth + 1)
+    pdata.pop("name", None)
+    pdata.pop("description", None)
+    return _merge(pdata, data)
+
+
+def _type_name(tp) -> str:
+    return getattr(tp, "__name__", str(tp)).replace("typing.", "")
+
+
+def _convert(value: Any, tp: Any, key: str, label: str, meta: dict) -> Any:
+    def bad(expected: str):
+        raise ScenarioError(f"{label}: key '{key}': expected {expected}, got {value!r}")
+
+    origin = typing.get_origin(tp)
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(value, dict):
+            bad(f"a table [{key}]")
+        return _build(tp, value, key, label)
+    if origin is tuple:
+        args = typing.get_args(tp)
+        if not isinstance(value, list | tuple):
+            bad("an array")
+        if len(args) == 2 and args[1] is Ellipsis:
+            items = [_convert(v, args[0], f"{key}[{i}]", label, {}) for i, v in enumerate(value)]
+        else:
+            if len(value) != len(args):
+                bad(f"an array of {len(args)} values")
+            items = [_convert(v, a, f"{key}[{i}]", label, {}) for i, (v, a) in enumerate(zip(value, args, strict=True))]
+        return tuple(items)
+    if tp is bool:
+        if not isinstance(value, bool):
+            bad("true or false")
+        return value
+    if tp is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            bad("an integer")
+    elif tp is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            bad("a number")
+        value = float(value)
+        if value != value or value in (float("inf"), float("-inf")):
+            bad("a finite number")
+    elif tp is str:
+        if not isinstance(value, str):
+            bad("a string")
+        if meta.get("choices") and value not in meta["choices"]:
+            bad("one of " + ", ".join(repr(c) for c in meta["choices"]))
+        return value
+    else:  # pragma: no cover - programming error in the dataclasses
+        raise TypeError(f"unsupported field type {_type_name(tp)} for {key}")
+    lo, hi = meta.get("lo"), meta.get("hi")
+    if lo is not None and value < lo:
+        bad(f"a value >= {lo}")
+    if hi is not None and value > hi:
+        bad(f"a value <= {hi}")
+    return value
+
+
+def _build(cls, data: dict, prefix: str, label: str):
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get("internal")}
+    kwargs = {}
+    for k, v in data.items():
+        key = f"{prefix}.{k}" if prefix else k
+        if k not in fields:
+            known = ", ".join(sorted(fields))
+            raise ScenarioError(f"{label}: unknown key '{key}' (expected one of: {known})")
+        kwargs[k] = _convert(v, hints[k], key, label, dict(fields[k].metadata))
+    try:
+        obj = cls(**kwargs)
+    except TypeError as e:  # pragma: no cover
+        raise ScenarioError(f"{label}: table '{prefix}': {e}") from None
+    _check(obj, prefix, label)
+    return obj
+
+
+def _check(obj, prefix: str, label: str) -> None:
+    """Cross-field rules that a single field's range cannot express."""
+    def fail(key, msg):
+        raise ScenarioError(f"{label}: key '{prefix + '.' if prefix else ''}{key}': {msg}")
+
+    if isinstance(obj, NoFlyZone) and len(obj.polygon) < 3:
+        fail("polygon", "expected at least 3 vertices")
+    if isinstance(obj, Obstacle):
+        if obj.kind == "mast" and len(obj.points) != 1:
+            fail("points", "expected exactly one point for a mast")
+        if obj.kind == "ridge" and len(obj.points) < 2:
+            fail("points", "expected at least 2 points for a ridge")
+    if isinstance(obj, DroneConfig):
+        if obj.min_agl_m >= obj.max_agl_m:
+            fail("min_agl_m", f"expected less than max_agl_m ({obj.max_agl_m})")
+        if not obj.min_agl_m <= obj.start_agl_m <= obj.max_agl_m:
+            fail("start_agl_m", "expected within [min_agl_m, max_agl_m]")
+    if isinstance(obj, IntruderConfig):
+        for k in ("foot_speed_mps", "vehicle_speed_mps"):
+            lo, hi = getattr(obj, k)
+            if not 0 < lo <= hi:
+                fail(k, "expected [min, max] with 0 < min <= max")
+    if isinstance(obj, ObservationConfig) and obj.patch_cells % 2 == 0:
+        fail("patch_cells", "expected an odd number")
+    if isinstance(obj, CoverageConfig) and obj.redundant_window_s > obj.revisit_window_s:
+        fail("redundant_window_s", "expected <= revisit_window_s")
+
+
+def _finish(data: dict, text: str, label: str, path: Path | None) -> Scenario:
+    sc = _build(Scenario, data, "", label)
+    return dataclasses.replace(sc, source_text=text, source_path=str(path or label))
+
+
+def load_scenario(name_or_path: str | Path, **overrides) -> Scenario:
+    """Load a built-in scenario by name, or a TOML file by path, into a frozen Scenario.
+
+    ``overrides`` take dotted keys (``**{"wind.mean_speed_mps": 8}``) or the
+    aliases ``n_drones``, ``max_steps``, ``physics_substeps``, ``control_dt_s``.
+    """
+    data, text, label, path = _read(name_or_path)
+    if "stages" in data:
+        raise ScenarioError(
+            f"{label}: is a curriculum (has [[stages]]); use twin.load_curriculum or a stage"
+        )
+    data = _resolve_extends(data, label, path)
+    data = _apply_dict_overrides(data, overrides, label)
+    return _finish(data, text, label, path)
+
+
+def _apply_dict_overrides(data: dict, overrides: dict, label: str) -> dict:
+    data = copy.deepcopy(data)
+    for key, value in overrides.items():
+        dotted = ALIASES.get(key, key)
+        parts = dotted.split(".")
+        node = data
+        for p in parts[:-1]:
+            node = node.setdefault(p, {})
+            if not isinstance(node, dict):
+                raise ScenarioError(f"{label}: override '{key}': '{p}' is not a table")
+        node[parts[-1]] = list(value) if isinstance(value, tuple) else value
+    return data
+
+
+def apply_overrides(scenario: Scenario, **overrides) -> Scenario:
+    """Return a copy of ``scenario`` with dotted-key overrides applied and re-validated."""
+    if not overrides:
+        return scenario
+    data = _to_dict(scenario)
+    label = scenario.source_path or scenario.name
+    data = _apply_dict_overrides(data, overrides, f"{label} (override)")
+    sc = _build(Scenario, data, "", f"{label} (override)")
+    return dataclasses.replace(sc, source_text=scenario.source_text, source_path=scenario.source_path)
+
+
+def _to_dict(obj) -> Any:
+    if dataclasses.is_dataclass(obj):
+        return {
+            f.name: _to_dict(getattr(obj, f.name))
+            for f in dataclasses.fields(obj)
+            if not f.metadata.get("internal")
+        }
+    if isinstance(obj, tuple):
+        return [_to_dict(v) for v in obj]
+    return obj
+
+
+def scenario_to_dict(scenario: Scenario) -> dict:
+    """The fully resolved scenario as plain data (what a recorder stores next to the file text)."""
+    return _to_dict(scenario)
+
+
+def load_curriculum(name_or_path: str | Path = "curriculum") -> Curriculum:
+    """Load a curriculum file: ``[[stages]]`` each naming a ``scenario`` plus ``overrides``."""
+    data, _text, label, path = _read(name_or_path)
+    allowed = {"name", "description", "stages"}
+    for k in data:
+        if k not in allowed:
+            raise ScenarioError(f"{label}: unknown key '{k}' (expected one of: {', '.join(sorted(allowed))})")
+    stages_raw = data.get("stages")
+    if not isinstance(stages_raw, list) or not stages_raw:
+        raise ScenarioError(f"{label}: key 'stages': expected a non-empty array of tables")
+    stages = []
+    stage_keys = {"name", "scenario", "overrides", "promote_metric", "threshold", "min_episodes"}
+    for i, st in enumerate(stages_raw):
+        key = f"stages[{i}]"
+        if not isinstance(st, dict):
+            raise ScenarioError(f"{label}: key '{key}': expected a table")
+        for k in st:
+            if k not in stage_keys:
+                raise ScenarioError(f"{label}: unknown key '{key}.{k}' (expected one of: {', '.join(sorted(stage_keys))})")
+        base = st.get("scenario", "normal")
+        ov = st.get("overrides", {})
+        if not isinstance(ov, dict):
+            raise ScenarioError(f"{label}: key '{key}.overrides': expected a table of dotted keys")
+        flat = _flatten(ov)
+        try:
+            target = base
+            if path is not None and (base.endswith(".toml") or "/" in base):
+                target = str((path.parent / base).resolve())
+            sc = load_scenario(target, **flat)
+        except ScenarioError as e:
+            raise ScenarioError(f"{label}: key '{key}': {e}") from None
+        name = st.get("name", f"stage{i}")
+        sc = dataclasses.replace(sc, name=str(name))
+        thr = st.get("threshold", 0.0)
+        if isinstance(thr, bool) or not isinstance(thr, int | float):
+            raise ScenarioError(f"{label}: key '{key}.threshold': expected a number, got {thr!r}")
+        me = st.get("min_episodes", 1)
+        if isinstance(me, bool) or not isinstance(me, int) or me < 1:
+            raise ScenarioError(f"{label}: key '{key}.min_episodes': expected an integer >= 1, got {me!r}")
+        stages.append(
+            CurriculumStage(
+                name=str(name),
+                scenario=sc,
+                promote_metric=str(st.get("promote_metric", "coverage_pct")),
+                threshold=float(thr),
+                min_episodes=me,
+            )
+        )
+    return Curriculum(str(data.get("name", label)), str(data.get("description", "")), tuple(stages))
+
+
+def _flatten(d: dict, prefix: str = "") -> dict:
+    out = {}
+    for k, v in d.items():
+        key = f"{prefix}.{k}" if prefix else k
+        if isinstance(v, dict):
+            out.update(_flatten(v, key))
+        else:
+            out[key] = v
+    return out

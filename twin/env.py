@@ -1,0 +1,455 @@
+"""``BorderEnv``: a drone swarm guarding a border corridor, as a PettingZoo ParallelEnv.
+
+    env = twin.make_env("normal", seed=0, n_drones=20)
+    obs, infos = env.reset(seed=0)
+    while env.agents:
+        actions = {a: env.action_space(a).sample() for a in env.agents}
+        obs, rewards, terminations, truncations, infos = env.step(actions)
+
+Agents are ``drone_0`` .. ``drone_{N-1}``. A drone that crashes, runs flat or
+fails is terminated in that step and leaves ``env.agents``; at ``max_steps`` all
+remaining drones are truncated. A live agent missing from the action dict hovers
+(zero action).
+
+Action (Box [-1, 1]^5): ``vx, vy`` horizontal velocity command as a fraction of
+``max_speed_mps`` (norm clipped to 1), ``climb`` as a fraction of
+``max_climb_mps``, ``scan`` (> 0: camera on, costs power), ``comm`` (> 0:
+broadcast and relay this step, costs power).
+
+Observation (Box [-1, 1], float32), in this order:
+
+* own state (12): x, y (map-normalised), vx, vy (/ max speed), AGL (between
+  min and max AGL), battery fraction, dx, dy and distance to the nearest base
+  (/ corridor length), jamming level, in no-fly zone, docked;
+* coverage patch (P x P): the drone's own knowledge of staleness
+  (time since seen / tau, clipped) on the knowledge grid, centred on it, row-major
+  from south-west; outside the corridor reads -1 (nothing to gain);
+* coverage summary (R x C): mean staleness of its knowledge over blocks of the
+  corridor (C along the border, R across it);
+* neighbours (K x 5): for each peer heard this step, nearest first: dx, dy
+  (/ radio range), d_alt (/ 100 m), battery, present flag (absent rows are 0);
+* threats (M x 4): nearest alerts the drone knows of: dx, dy (/ 1 km), age
+  (/ alert TTL), present flag;
+* meta (3): agent index (-1 .. 1), fraction of the swarm alive, episode time.
+
+``env.state()`` (for centralized critics): a coarse map of true coverage
+staleness (state_rows x state_cols), then per drone (x, y, vx, vy, AGL,
+battery, alive), then time and alive fraction.
+
+Reward per drone, weights from ``[reward]``: +w_coverage * scale per newly
+covered cell, +w_detection per intrusion detected, -w_redundant * scale per
+redundant cell, -w_energy * max(0, E / E_hover - 1) for energy above hover,
+-w_false_alarm per false alert, -w_crash once on loss by crash or empty battery,
+-w_no_fly per step in a no-fly zone. The final reward mixes the individual sum
+with the team mean: (1 - team_share) * own + team_share * mean. Each term is
+reported per agent in ``infos[agent]["reward_terms"]``.
+
+``env.oracle()`` is the documented global view for baselines that are allowed
+global knowledge (see :class:`OracleView`); policies that claim to be
+decentralized may read only their own row of it.
+"""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import dataclass
+
+import numpy as np
+from gymnasium import spaces
+from pettingzoo import ParallelEnv
+
+from twin.config import Scenario, apply_overrides, load_scenario
+from twin.records import EpisodeHeader, StepRecord
+from twin.terrain import BorderMap, Grid
+from twin.world import ACTIVE, BATTERY_EMPTY, CRASHED, World
+
+ACTION_DIM = 5
+REWARD_TERMS = ("coverage", "redundant", "energy", "detection", "false_alarm", "crash", "no_fly")
+
+
+@dataclass(frozen=True)
+class OracleView:
+    """Global facts at the current step, for baselines that may use them.
+
+    Central control may use all of it; a decentralized baseline uses row ``i`` of
+    ``knowledge_last_seen`` and ``neighbors`` only (what drone i itself knows).
+    Ground-truth intruder positions are deliberately absent."""
+
+    t_s: float
+    alive: np.ndarray
+    pos_m: np.ndarray
+    vel_mps: np.ndarray
+    agl_m: np.ndarray
+    battery_wh: np.ndarray
+    battery_capacity_wh: float
+    docked: np.ndarray
+    command_ok: np.ndarray  # orders from a base reach this drone this step
+    neighbors: np.ndarray  # (N, K) peers heard this step, -1 padded
+    knowledge_last_seen: np.ndarray  # (N, kr * kc) each drone's own coverage knowledge
+    knowledge_grid: Grid
+    knowledge_corridor: np.ndarray  # (kr * kc,) bool
+    coverage_last_seen: np.ndarray  # (rows, cols) truth grid
+    revisit_window_s: float
+    map: BorderMap
+    hover_power_w: float
+    cruise_speed_mps: float  # minimum-power airspeed of the rotor model
+    max_speed_mps: float
+    footprint_half_width_m: np.ndarray  # at the current AGL
+
+
+def make_env(scenario: str | Scenario = "normal", *, seed: int | None = None, **overrides) -> BorderEnv:
+    """Build a BorderEnv from a built-in name, a TOML path or a Scenario, with overrides."""
+    sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+    sc = apply_overrides(sc, **overrides)
+    env = BorderEnv(sc)
+    if seed is not None:
+        env.reset(seed=seed)
+    return env
+
+
+class BorderEnv(ParallelEnv):
+    metadata = {"name": "bordertwin_v0", "render_modes": [], "is_parallelizable": True}
+
+    def __init__(self, scenario: Scenario):
+        self.scenario = sc = scenario
+        self.world = World(sc)
+        self.map = self.world.map
+        n = sc.swarm.n_drones
+        self.possible_agents = [f"drone_{i}" for i in range(n)]
+        self.agent_index = {a: i for i, a in enumerate(self.possible_agents)}
+        self.agents: list[str] = []
+        o = sc.observation
+        self._p = o.patch_cells
+        self.obs_dim = 12 + o.patch_cells**2 + o.summary_rows * o.summary_cols + 5 * o.n_neighbors + 4 * o.n_threats + 3
+        self.state_dim = o.state_rows * o.state_cols + 7 * n + 2
+        self._obs_space = spaces.Box(-1.0, 1.0, (self.obs_dim,), np.float32)
+        self._act_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
+        self.state_space = spaces.Box(-1.0, 1.0, (self.state_dim,), np.float32)
+        self._listeners: list = []
+        self._build_summaries()
+        self._speeds = np.linspace(0, sc.drone.max_speed_mps, 200)
+        self.cruise_speed_mps = float(self._speeds[np.argmin(self.world.power.battery_power_w(self._speeds))])
+        self.seed_used: int | None = None
+        self._seed_rng: np.random.Generator | None = None
+        self.rng: np.random.Generator | None = None
+
+    # spaces ---------------------------------------------------------------
+    @functools.lru_cache(maxsize=None)  # noqa: B019 - one space object per agent, as PettingZoo asks
+    def observation_space(self, agent):
+        return self._obs_space
+
+    @functools.lru_cache(maxsize=None)  # noqa: B019
+    def action_space(self, agent):
+        return self._act_space
+
+    def _build_summaries(self) -> None:
+        o, cov = self.scenario.observation, self.world.coverage
+        kg = cov.kgrid
+        kx, ky = kg.centers()
+        self._summary = self._block_matrix(kx.ravel(), ky.ravel(), cov.k_corridor, o.summary_rows, o.summary_cols)
+        gx, gy = self.map.grid.centers()
+        self._state_map = self._block_matrix(gx.ravel(), gy.ravel(), self.map.corridor.ravel(), o.state_rows, o.state_cols)
+
+    def _block_matrix(self, x, y, mask, rows, cols) -> np.ndarray:
+        """(cells, rows*cols) averaging matrix over corridor blocks (along x, across from the border)."""
+        m = self.map
+        bc = np.clip((x / m.length_m * cols).astype(int), 0, cols - 1)
+        br = np.clip(((y - m.border_y(x)) / m.depth_m * rows).astype(int), 0, rows - 1)
+        block = br * cols + bc
+        mat = np.zeros((len(x), rows * cols), dtype=np.float32)
+        idx = np.nonzero(mask)[0]
+        mat[idx, block[idx]] = 1.0
+        counts = mat.sum(0)
+        return mat / np.maximum(counts, 1.0)
+
+    # listeners (recorders, metrics) -----------------------------------------
+    def add_listener(self, listener) -> None:
+        """Attach an object with ``on_reset(header)``, ``on_step(record)`` and optionally
+        ``on_close()``; attribute ``wants_coverage_grid = True`` adds the truth grid to records."""
+        self._listeners.append(listener)
+
+    def remove_listener(self, listener) -> None:
+        self._listeners.remove(listener)
+
+    # reset / step ------------------------------------------------------------
+    def reset(self, seed: int | None = None, options: dict | None = None):
+        if seed is None:
+            if self._seed_rng is None:
+                self._seed_rng = np.random.default_rng()
+            seed = int(self._seed_rng.integers(0, 2**31 - 1))
+        else:
+            self._seed_rng = np.random.default_rng(seed + 1_000_003)
+        self.seed_used = int(seed)
+        self.rng = np.random.default_rng(self.seed_used)
+        events = self.world.reset(self.rng)
+        self.agents = list(self.possible_agents)
+        self._last_actions = np.zeros((self.world.n, ACTION_DIM), dtype=np.float32)
+        header = self.episode_header()
+        for lis in self._listeners:
+            lis.on_reset(header)
+        self._pending_events = events
+        obs = self._observations()
+        infos = {a: {} for a in self.agents}
+        return obs, infos
+
+    def step(self, actions: dict):
+        w, sc = self.world, self.scenario
+        n = w.n
+        act = np.zeros((n, ACTION_DIM), dtype=np.float64)
+        for a, v in actions.items():
+            i = self.agent_index.get(a)
+            if i is not None and w.status[i] == ACTIVE:
+                act[i] = v
+        out = w.step(act)
+        terms, rewards = self._rewards(out)
+        alive0 = out["alive_before"]
+        lost = out["lost"]
+        trunc = w.step_count >= sc.episode.max_steps
+        obs = self._observations(include=alive0)
+        rew, term, truncd, infos = {}, {}, {}, {}
+        status_names = ("active", "failed", "battery_empty", "crashed")
+        for i in np.nonzero(alive0)[0]:
+            a = self.possible_agents[i]
+            rew[a] = float(rewards[i])
+            term[a] = bool(lost[i])
+            truncd[a] = bool(trunc and not lost[i])
+            infos[a] = {
+                "reward_terms": {k: float(v[i]) for k, v in terms.items()},
+                "battery_wh": float(w.battery_wh[i]),
+                "status": status_names[w.status[i]],
+            }
+        self.agents = [] if trunc else [a for a in self.agents if not lost[self.agent_index[a]]]
+        self._last_actions = out["actions"]
+        if self._listeners:
+            rec = self._record(out, rewards, terms)
+            for lis in self._listeners:
+                lis.on_step(rec)
+        return obs, rew, term, truncd, infos
+
+    def _rewards(self, out):
+        r, w = self.scenario.reward, self.world
+        alive0 = out["alive_before"]
+        e_hover = w.power.hover_power_w * w.dt_s / 3600.0
+        lost_bad = out["lost"] & np.isin(w.status, (CRASHED, BATTERY_EMPTY))
+        terms = {
+            "coverage": r.w_coverage * r.coverage_scale * out["new_cells"],
+            "redundant": -r.w_redundant * r.coverage_scale * out["redundant_cells"],
+            "energy": -r.w_energy * np.maximum(0.0, w.energy_used_wh / e_hover - 1.0) * alive0,
+            "detection": r.w_detection * out["detections"],
+            "false_alarm": -r.w_false_alarm * out["false_alarms"],
+            "crash": -r.w_crash * lost_bad,
+            "no_fly": -r.w_no_fly * w.in_no_fly,
+        }
+        own = sum(terms.values())
+        team = own[alive0].mean() if alive0.any() else 0.0
+        rewards = np.where(alive0, (1 - r.team_share) * own + r.team_share * team, 0.0)
+        return terms, rewards
+
+    # observations -------------------------------------------------------------
+    def _observations(self, include=None) -> dict:
+        w = self.world
+        include = w.alive if include is None else include
+        idx = np.nonzero(include)[0]
+        if len(idx) == 0:
+            return {}
+        full = self._obs_matrix(idx)
+        return {self.possible_agents[i]: full[k] for k, i in enumerate(idx)}
+
+    def _obs_matrix(self, idx: np.ndarray) -> np.ndarray:
+        w, sc, m = self.world, self.scenario, self.map
+        d, o = sc.drone, sc.observation
+        t = w.t_s
+        x0, y0, x1, y1 = m.bounds
+        pos = w.pos[idx]
+        # own state
+        own = np.empty((len(idx), 12))
+        own[:, 0] = (pos[:, 0] - x0) / (x1 - x0) * 2 - 1
+        own[:, 1] = (pos[:, 1] - y0) / (y1 - y0) * 2 - 1
+        own[:, 2:4] = w.vel[idx] / d.max_speed_mps
+        own[:, 4] = (w.agl[idx] - d.min_agl_m) / (d.max_agl_m - d.min_agl_m) * 2 - 1
+        own[:, 5] = w.battery_wh[idx] / sc.battery.capacity_wh * 2 - 1
+        rel = m.base_xy[None] - pos[:, None, :]
+        bd = np.linalg.norm(rel, axis=2)
+        nb = bd.argmin(1)
+        own[:, 6:8] = rel[np.arange(len(idx)), nb] / m.length_m
+        own[:, 8] = bd[np.arange(len(idx)), nb] / m.length_m * 2 - 1
+        own[:, 9] = w.jam[idx] * 2 - 1
+        own[:, 10] = np.where(w.in_no_fly[idx], 1.0, -1.0)
+        own[:, 11] = np.where(w.docked[idx], 1.0, -1.0)
+        # coverage knowledge patch and summary
+        cov = w.coverage
+        kg = cov.kgrid
+        tau = cov.tau_s
+        know = cov.knowledge[idx]
+        stale = np.clip((t - know) / tau, 0.0, 1.0) * 2 - 1
+        stale = np.where(cov.k_corridor[None], stale, -1.0)
+        kr, kc = kg.index(pos)
+        half = self._p // 2
+        off = np.arange(-half, half + 1)
+        rr = kr[:, None, None] + off[None, :, None]
+        cc = kc[:, None, None] + off[None, None, :]
+        valid = (rr >= 0) & (rr < kg.n_rows) & (cc >= 0) & (cc < kg.n_cols)
+        flat = (np.clip(rr, 0, kg.n_rows - 1) * kg.n_cols + np.clip(cc, 0, kg.n_cols - 1)).reshape(len(idx), -1)
+        patch = np.take_along_axis(stale, flat, axis=1)
+        patch = np.where(valid.reshape(len(idx), -1), patch, -1.0)
+        summary = ((stale + 1) / 2) @ self._summary * 2 - 1
+        # neighbours heard this step
+        k = o.n_neighbors
+        nbr_feat = np.zeros((len(idx), k, 5))
+        if k:
+            nbr = w.nbr[idx][:, : min(k, w.nbr.shape[1])]
+            has = nbr >= 0
+            j = np.maximum(nbr, 0)
+            r = sc.comms.radio_range_m
+            kk = nbr.shape[1]
+            nbr_feat[:, :kk, 0:2] = (w.pos[j] - pos[:, None, :]) / r
+            nbr_feat[:, :kk, 2] = (w.alt_msl[j] - w.alt_msl[idx][:, None]) / 100.0
+            nbr_feat[:, :kk, 3] = w.battery_wh[j] / sc.battery.capacity_wh * 2 - 1
+            nbr_feat[:, :kk, 4] = 1.0
+            nbr_feat[:, :kk] *= has[..., None]
+        # known threats
+        mth = o.n_threats
+        thr = np.zeros((len(idx), mth, 4))
+        if mth and w.alerts_known.shape[1]:
+            fresh = w.alerts_t >= t - sc.comms.alert_ttl_s
+            known = w.alerts_known[idx] & fresh[None]
+            rel = w.alerts_xy[None] - pos[:, None, :]
+            dist = np.where(known, np.linalg.norm(rel, axis=2), np.inf)
+            take = min(mth, dist.shape[1])
+            order = np.argsort(dist, axis=1, kind="stable")[:, :take]
+            dsel = np.take_along_axis(dist, order, axis=1)
+            ok = np.isfinite(dsel)
+            relsel = np.take_along_axis(rel, order[..., None], axis=1)
+            thr[:, :take, 0:2] = relsel / 1000.0
+            thr[:, :take, 2] = (t - w.alerts_t[order]) / sc.comms.alert_ttl_s * 2 - 1
+            thr[:, :take, 3] = 1.0
+            thr[:, :take] *= ok[..., None]
+        meta = np.empty((len(idx), 3))
+        meta[:, 0] = idx / max(w.n - 1, 1) * 2 - 1
+        meta[:, 1] = np.count_nonzero(w.alive) / w.n * 2 - 1
+        meta[:, 2] = w.step_count / sc.episode.max_steps * 2 - 1
+        full = np.concatenate(
+            [own, patch, summary, nbr_feat.reshape(len(idx), -1), thr.reshape(len(idx), -1), meta], axis=1
+        )
+        return np.clip(full, -1.0, 1.0).astype(np.float32)
+
+    def state(self) -> np.ndarray:
+        w, sc, m = self.world, self.scenario, self.map
+        d = sc.drone
+        cov = w.coverage
+        stale = np.clip((w.t_s - cov.last_seen.ravel()) / cov.tau_s, 0.0, 1.0)
+        cmap = stale @ self._state_map * 2 - 1
+        x0, y0, x1, y1 = m.bounds
+        per = np.zeros((w.n, 7))
+        per[:, 0] = (w.pos[:, 0] - x0) / (x1 - x0) * 2 - 1
+        per[:, 1] = (w.pos[:, 1] - y0) / (y1 - y0) * 2 - 1
+        per[:, 2:4] = w.vel / d.max_speed_mps
+        per[:, 4] = (w.agl - d.min_agl_m) / (d.max_agl_m - d.min_agl_m) * 2 - 1
+        per[:, 5] = w.battery_wh / sc.battery.capacity_wh * 2 - 1
+        per[:, 6] = np.where(w.alive, 1.0, -1.0)
+        per[~w.alive, :6] = 0.0
+        tail = [w.step_count / sc.episode.max_steps * 2 - 1, np.count_nonzero(w.alive) / w.n * 2 - 1]
+        return np.clip(np.concatenate([cmap, per.ravel(), tail]), -1, 1).astype(np.float32)
+
+    def oracle(self) -> OracleView:
+        w, sc = self.world, self.scenario
+        cov = w.coverage
+        return OracleView(
+            t_s=w.t_s,
+            alive=w.alive.copy(),
+            pos_m=w.pos.copy(),
+            vel_mps=w.vel.copy(),
+            agl_m=w.agl.copy(),
+            battery_wh=w.battery_wh.copy(),
+            battery_capacity_wh=sc.battery.capacity_wh,
+            docked=w.docked.copy(),
+            command_ok=w.command_ok.copy(),
+            neighbors=w.nbr.copy(),
+            knowledge_last_seen=cov.knowledge.copy(),
+            knowledge_grid=cov.kgrid,
+            knowledge_corridor=cov.k_corridor,
+            coverage_last_seen=cov.last_seen.copy(),
+            revisit_window_s=cov.tau_s,
+            map=self.map,
+            hover_power_w=w.power.hover_power_w,
+            cruise_speed_mps=self.cruise_speed_mps,
+            max_speed_mps=sc.drone.max_speed_mps,
+            footprint_half_width_m=cov.half_width_m(w.agl),
+        )
+
+    # records ---------------------------------------------------------------------
+    def episode_header(self) -> EpisodeHeader:
+        sc, m, w = self.scenario, self.map, self.world
+        return EpisodeHeader(
+            scenario_name=sc.name,
+            scenario_text=sc.source_text,
+            scenario_path=sc.source_path,
+            seed=int(self.seed_used if self.seed_used is not None else -1),
+            n_drones=w.n,
+            control_dt_s=sc.episode.control_dt_s,
+            physics_substeps=sc.episode.physics_substeps,
+            max_steps=sc.episode.max_steps,
+            bounds_m=tuple(float(v) for v in m.bounds),
+            border_xy=m.border_xy.copy(),
+            corridor_cells=w.coverage.n_cells,
+            cell_m=m.grid.cell_m,
+            corridor_area_km2=m.corridor_area_km2,
+            base_xy=m.base_xy.copy(),
+            no_fly_polygons=m.no_fly_polygons,
+            jam_center=m.jam_center.copy(),
+            jam_radius_m=m.jam_radius_m.copy(),
+            decoy_xy=w.decoys.xy.copy(),
+            emitter_xy=w.decoys.emitter_xy.copy(),
+            revisit_window_s=sc.coverage.revisit_window_s,
+            hover_power_w=w.power.hover_power_w,
+            battery_capacity_wh=sc.battery.capacity_wh,
+        )
+
+    def _record(self, out, rewards, terms) -> StepRecord:
+        w = self.world
+        act = np.nonzero(w.intruders.active)[0]
+        a_xy, a_drone, a_match, a_first = out["alerts"]
+        idle_mean, idle_max = w.coverage.idleness_s(w.t_s)
+        want_grid = any(getattr(lis, "wants_coverage_grid", False) for lis in self._listeners)
+        events = tuple(self._pending_events) + tuple(out["events"])
+        self._pending_events = []
+        return StepRecord(
+            step=w.step_count,
+            t_s=w.t_s,
+            pos_m=w.pos.copy(),
+            vel_mps=w.vel.copy(),
+            alt_msl_m=w.alt_msl.copy(),
+            agl_m=w.agl.copy(),
+            battery_wh=w.battery_wh.copy(),
+            energy_used_wh=w.energy_used_wh.copy(),
+            status=w.status.copy(),
+            scanning=w.scanning.copy(),
+            broadcasting=w.broadcasting.copy(),
+            docked=w.docked.copy(),
+            jammed=w.jam.copy(),
+            actions=out["actions"].copy(),
+            rewards=np.asarray(rewards, dtype=np.float64).copy(),
+            reward_terms={k: np.asarray(v, dtype=np.float64).copy() for k, v in terms.items()},
+            intruder_id=act.copy(),
+            intruder_xy=w.intruders.xy[act].copy(),
+            intruder_kind=w.intruders.kind[act].copy(),
+            intruder_detected=w.intruders.detected[act].copy(),
+            alert_xy=a_xy.copy(),
+            alert_drone=a_drone.copy(),
+            alert_intruder=a_match.copy(),
+            alert_first=a_first.copy(),
+            coverage_frac=w.coverage.covered_fraction(w.t_s),
+            new_cells=int(out["new_cells"].sum()),
+            idleness_mean_s=idle_mean,
+            idleness_max_s=idle_max,
+            events=events,
+            coverage_last_seen=w.coverage.last_seen.astype(np.float32) if want_grid else None,
+        )
+
+    def close(self) -> None:
+        for lis in self._listeners:
+            if hasattr(lis, "on_close"):
+                lis.on_close()
+
+    def render(self):
+        return None

@@ -1,0 +1,183 @@
+"""Coverage bookkeeping and the analytic detection sensor.
+
+Coverage truth is a grid of last-seen times over the corridor. A scanning drone's
+nadir footprint is the square of half-width agl * tan(fov / 2) around it; every
+corridor cell whose centre is inside is seen now. Per drone and step:
+
+* new cells: not covered before (last seen longer ago than the revisit window tau);
+* redundant cells: seen again although still fresher than ``redundant_window_s``,
+  except cells seen in the previous step (a sweep's own overlap is not redundancy);
+  a cell another drone already saw in this same step is redundant.
+
+Each drone also keeps its own coverage *knowledge* on a coarser grid
+(``comms.knowledge_cell_m``): what it saw itself plus what peers told it.
+
+Detection (``sensor.kind = "analytic"``) draws a Bernoulli per (frame, object in
+footprint) with the probability in :class:`twin.config.SensorConfig`; decoys,
+emitters and clutter make false alerts. An alert within ``match_radius_m`` of an
+intruder in the corridor is a true positive; the first one on an intruder is its
+detection. All draws come from the episode generator.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from twin.config import Scenario
+from twin.terrain import FOREST, SETTLEMENT, BorderMap, Grid
+
+NEVER_S = -1e9
+
+
+class Coverage:
+    def __init__(self, scenario: Scenario, border_map: BorderMap):
+        self.map = border_map
+        self.tau_s = scenario.coverage.revisit_window_s
+        self.redundant_s = scenario.coverage.redundant_window_s
+        self.dt_s = scenario.episode.control_dt_s
+        self.tan_half_fov = float(np.tan(np.deg2rad(scenario.sensor.fov_deg) / 2))
+        g = border_map.grid
+        self.corridor = border_map.corridor
+        self.n_cells = int(self.corridor.sum())
+        kc = scenario.comms.knowledge_cell_m
+        y1 = g.y0_m + g.n_rows * g.cell_m
+        self.kgrid = Grid(g.x0_m, g.y0_m, kc, int(np.ceil((y1 - g.y0_m) / kc)), int(np.ceil(g.n_cols * g.cell_m / kc)))
+        kx, ky = self.kgrid.centers()
+        self.k_corridor = border_map.in_corridor(np.stack([kx, ky], -1)).ravel()
+        self.last_seen = np.full((g.n_rows, g.n_cols), NEVER_S)
+        self.knowledge = np.zeros((0, self.kgrid.n_rows * self.kgrid.n_cols))
+
+    def reset(self, n_drones: int) -> None:
+        self.last_seen.fill(NEVER_S)
+        self.knowledge = np.full((n_drones, self.kgrid.n_rows * self.kgrid.n_cols), NEVER_S)
+
+    def half_width_m(self, agl_m: np.ndarray) -> np.ndarray:
+        return np.maximum(agl_m, 0.0) * self.tan_half_fov
+
+    def scan(self, t_s: float, xy: np.ndarray, agl_m: np.ndarray, scanning: np.ndarray):
+        """Mark footprints; return per-drone (new, redundant) cell counts."""
+        n = len(xy)
+        new = np.zeros(n, dtype=np.int64)
+        red = np.zeros(n, dtype=np.int64)
+        g, kg = self.map.grid, self.kgrid
+        half = self.half_width_m(agl_m)
+        stale_before = t_s - self.tau_s
+        fresh_after = t_s - self.redundant_s
+        prev_step = t_s - self.dt_s
+        for i in np.nonzero(scanning)[0]:
+            x, y, h = xy[i, 0], xy[i, 1], half[i]
+            c0 = max(0, int(np.ceil((x - h - g.x0_m) / g.cell_m - 0.5)))
+            c1 = min(g.n_cols, int(np.floor((x + h - g.x0_m) / g.cell_m - 0.5)) + 1)
+            r0 = max(0, int(np.ceil((y - h - g.y0_m) / g.cell_m - 0.5)))
+            r1 = min(g.n_rows, int(np.floor((y + h - g.y0_m) / g.cell_m - 0.5)) + 1)
+            if c1 > c0 and r1 > r0:
+                ls = self.last_seen[r0:r1, c0:c1]
+                inside = self.corridor[r0:r1, c0:c1]
+                new[i] = np.count_nonzero(inside & (ls < stale_before))
+                red[i] = np.count_nonzero(
+                    inside & (ls >= fresh_after) & ((ls < prev_step - 1e-9) | (ls >= t_s))
+                )
+                ls[inside] = t_s
+            kc0 = max(0, int(np.ceil((x - h - kg.x0_m) / kg.cell_m - 0.5)))
+            kc1 = min(kg.n_cols, int(np.floor((x + h - kg.x0_m) / kg.cell_m - 0.5)) + 1)
+            kr0 = max(0, int(np.ceil((y - h - kg.y0_m) / kg.cell_m - 0.5)))
+            kr1 = min(kg.n_rows, int(np.floor((y + h - kg.y0_m) / kg.cell_m - 0.5)) + 1)
+            know = self.knowledge[i].reshape(kg.n_rows, kg.n_cols)
+            if kc1 > kc0 and kr1 > kr0:
+                know[kr0:kr1, kc0:kc1] = t_s
+            else:
+                r, c = kg.index(xy[i])
+                know[r, c] = t_s
+        return new, red
+
+    def covered_fraction(self, t_s: float) -> float:
+        return float(np.count_nonzero(self.corridor & (self.last_seen >= t_s - self.tau_s))) / max(self.n_cells, 1)
+
+    def idleness_s(self, t_s: float) -> tuple[float, float]:
+        """Mean and max time since last seen over corridor cells (never seen: since t = 0)."""
+        idle = t_s - np.maximum(self.last_seen[self.corridor], 0.0)
+        return float(idle.mean()), float(idle.max())
+
+
+class AnalyticSensor:
+    def __init__(self, scenario: Scenario, border_map: BorderMap):
+        self.cfg = scenario.sensor
+        self.weather = scenario.weather
+        self.decoys = scenario.decoys
+        self.map = border_map
+        self.dt_s = scenario.episode.control_dt_s
+        cover = np.ones(5)
+        cover[FOREST] = self.cfg.forest_factor
+        cover[SETTLEMENT] = self.cfg.settlement_factor
+        self._cover_factor = cover
+
+    def altitude_factor(self, agl_m: np.ndarray) -> np.ndarray:
+        c = self.cfg
+        over = np.maximum(agl_m - c.best_agl_m, 0.0) / c.agl_scale_m
+        return np.exp(-(over**2))
+
+    def p_detect(self, agl_m: np.ndarray, obj_xy: np.ndarray) -> np.ndarray:
+        """Per-frame detection probability for each (drone, object) pair."""
+        c, w = self.cfg, self.weather
+        cover = self._cover_factor[self.map.land_cover_at(obj_xy)]  # (M,)
+        a = self.altitude_factor(agl_m)[:, None]
+        vis = np.exp(-np.maximum(agl_m, 0.0) / w.visibility_m)[:, None]
+        return c.p_max * a * cover[None, :] * vis / (1.0 + w.rain_mm_per_h / 10.0)
+
+    def _in_view(self, xy, half, obj_xy):
+        d = np.abs(obj_xy[None, :, :] - xy[:, None, :])
+        return (d[..., 0] <= half[:, None]) & (d[..., 1] <= half[:, None])
+
+    def detect(self, xy, agl_m, half_m, scanning, intruder_xy, decoy_xy, emitter_xy, rng):
+        """Alerts raised by scanning drones this frame: (drone index, ground position)."""
+        c = self.cfg
+        idx = np.nonzero(scanning)[0]
+        drones, points = [], []
+        if len(idx) == 0:
+            return np.zeros(0, dtype=np.int64), np.zeros((0, 2))
+        sxy, sagl, shalf = xy[idx], agl_m[idx], half_m[idx]
+        noise_std = c.position_noise_m * np.maximum(sagl, 10.0) / 100.0
+        for objs, conf in ((intruder_xy, None), (decoy_xy, c.decoy_confusion)):
+            if len(objs) == 0:
+                continue
+            view = self._in_view(sxy, shalf, objs)
+            if not view.any():
+                continue
+            p = self.p_detect(sagl, objs)
+            if conf is not None:
+                p = p * conf * (1.5 - self.altitude_factor(sagl))[:, None]
+            hit = view & (rng.random(view.shape) < p)
+            di, oi = np.nonzero(hit)
+            drones.append(idx[di])
+            points.append(objs[oi] + rng.normal(0.0, 1.0, (len(di), 2)) * noise_std[di, None])
+        n_clutter = rng.poisson(c.clutter_per_frame, len(idx))
+        if n_clutter.any():
+            di = np.repeat(np.arange(len(idx)), n_clutter)
+            off = rng.uniform(-1.0, 1.0, (len(di), 2)) * shalf[di, None]
+            drones.append(idx[di])
+            points.append(sxy[di] + off)
+        if len(emitter_xy):
+            d2 = ((sxy[:, None, :] - emitter_xy[None]) ** 2).sum(-1)
+            near = d2 <= self.decoys.emitter_range_m**2
+            lam = self.decoys.emitter_rate_per_h * self.dt_s / 3600.0
+            k = rng.poisson(lam, near.shape) * near
+            di, ei = np.nonzero(k)
+            if len(di):
+                drones.append(idx[di])
+                points.append(emitter_xy[ei] + rng.normal(0.0, 30.0, (len(di), 2)))
+        if not drones:
+            return np.zeros(0, dtype=np.int64), np.zeros((0, 2))
+        return np.concatenate(drones), np.concatenate(points)
+
+
+def match_alerts(alert_xy: np.ndarray, intruder_xy: np.ndarray, intruder_ids: np.ndarray,
+                 radius_m: float) -> np.ndarray:
+    """Intruder id matched by each alert (nearest within radius), or -1 for a false alarm."""
+    out = np.full(len(alert_xy), -1, dtype=np.int64)
+    if len(alert_xy) == 0 or len(intruder_xy) == 0:
+        return out
+    d2 = ((alert_xy[:, None, :] - intruder_xy[None]) ** 2).sum(-1)
+    j = d2.argmin(1)
+    ok = d2[np.arange(len(alert_xy)), j] <= radius_m**2
+    out[ok] = intruder_ids[j[ok]]
+    return out

@@ -1,0 +1,257 @@
+"""The border map: corridor geometry, grids, procedural terrain and zones.
+
+Frame: x runs east along the border (0 .. length_m), y runs north into the
+protected side. The border is a polyline y = b(x); the surveillance corridor is
+b(x) <= y <= b(x) + depth_m. Every grid (coverage cells, elevation, land cover)
+shares one bounding box anchored at (0, y0) with square cells; row i covers
+y in [y0 + i*cell, y0 + (i+1)*cell), column j covers x in [j*cell, (j+1)*cell).
+
+Terrain (elevation, land cover, random hot-spots) comes from ``map.terrain_seed``
+only, so every episode of a scenario flies over the same ground; what varies per
+episode (intruders, wind gusts, failures) comes from the episode generator.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import gaussian_filter
+
+from twin.config import MapConfig, ScenarioError
+
+OPEN, FOREST, WATER, ROAD, SETTLEMENT = 0, 1, 2, 3, 4
+LAND_COVER_NAMES = ("open", "forest", "water", "road", "settlement")
+
+
+@dataclass(frozen=True)
+class Grid:
+    """A square-cell raster over the map's bounding box."""
+
+    x0_m: float
+    y0_m: float
+    cell_m: float
+    n_rows: int
+    n_cols: int
+
+    def index(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Row and column of the cell holding each point, clipped to the grid."""
+        r = np.floor((xy[..., 1] - self.y0_m) / self.cell_m).astype(np.int64)
+        c = np.floor((xy[..., 0] - self.x0_m) / self.cell_m).astype(np.int64)
+        return np.clip(r, 0, self.n_rows - 1), np.clip(c, 0, self.n_cols - 1)
+
+    def centers(self) -> tuple[np.ndarray, np.ndarray]:
+        """Cell-centre coordinates as two (n_rows, n_cols) arrays (x, y)."""
+        xs = self.x0_m + (np.arange(self.n_cols) + 0.5) * self.cell_m
+        ys = self.y0_m + (np.arange(self.n_rows) + 0.5) * self.cell_m
+        return np.meshgrid(xs, ys)
+
+
+@dataclass(frozen=True)
+class BorderMap:
+    """Everything static about one scenario's ground, as arrays."""
+
+    length_m: float
+    depth_m: float
+    border_xy: np.ndarray  # (P, 2) border polyline, x increasing
+    grid: Grid
+    corridor: np.ndarray  # (rows, cols) bool, cell centre inside the corridor
+    elevation_m: np.ndarray  # (rows, cols) float32, metres above the lowest point
+    land_cover: np.ndarray  # (rows, cols) uint8, codes OPEN..SETTLEMENT
+    no_fly: np.ndarray  # (rows, cols) bool
+    no_fly_polygons: tuple[np.ndarray, ...]
+    entry_x_m: np.ndarray  # (E,) crossing hot-spots along the border
+    entry_weight: np.ndarray  # (E,) normalised to sum 1
+    jam_center: np.ndarray  # (J, 2)
+    jam_radius_m: np.ndarray  # (J,)
+    jam_strength: np.ndarray  # (J,)
+    base_xy: np.ndarray  # (B, 2)
+    base_radius_m: np.ndarray  # (B,)
+    mast_xy: np.ndarray  # (M, 2)
+    mast_radius_m: np.ndarray
+    mast_height_m: np.ndarray
+    ridges: tuple[tuple[np.ndarray, float, float], ...]  # (polyline, radius_m, height_m)
+
+    @property
+    def bounds(self) -> tuple[float, float, float, float]:
+        g = self.grid
+        return (g.x0_m, g.y0_m, g.x0_m + g.n_cols * g.cell_m, g.y0_m + g.n_rows * g.cell_m)
+
+    @property
+    def corridor_area_km2(self) -> float:
+        return float(self.corridor.sum()) * self.grid.cell_m**2 / 1e6
+
+    def border_y(self, x: np.ndarray | float) -> np.ndarray:
+        return np.interp(x, self.border_xy[:, 0], self.border_xy[:, 1])
+
+    def elevation_at(self, xy: np.ndarray) -> np.ndarray:
+        r, c = self.grid.index(xy)
+        return self.elevation_m[r, c]
+
+    def land_cover_at(self, xy: np.ndarray) -> np.ndarray:
+        r, c = self.grid.index(xy)
+        return self.land_cover[r, c]
+
+    def in_no_fly(self, xy: np.ndarray) -> np.ndarray:
+        r, c = self.grid.index(xy)
+        return self.no_fly[r, c]
+
+    def jamming_at(self, xy: np.ndarray) -> np.ndarray:
+        """Link-drop probability from jamming at each point: strength*(1-(d/r)^2) inside a zone."""
+        if len(self.jam_center) == 0:
+            return np.zeros(xy.shape[:-1])
+        d2 = ((xy[..., None, :] - self.jam_center) ** 2).sum(-1)
+        frac = 1.0 - d2 / self.jam_radius_m**2
+        return (np.clip(frac, 0.0, 1.0) * self.jam_strength).max(-1)
+
+    def in_corridor(self, xy: np.ndarray) -> np.ndarray:
+        b = self.border_y(xy[..., 0])
+        return (xy[..., 0] >= 0) & (xy[..., 0] <= self.length_m) & (xy[..., 1] >= b) & (
+            xy[..., 1] <= b + self.depth_m
+        )
+
+
+def points_in_polygon(x: np.ndarray, y: np.ndarray, poly: np.ndarray) -> np.ndarray:
+    """Even-odd rule, vectorised over the points."""
+    inside = np.zeros(np.shape(x), dtype=bool)
+    n = len(poly)
+    for k in range(n):
+        x1, y1 = poly[k]
+        x2, y2 = poly[(k + 1) % n]
+        crosses = (y1 > y) != (y2 > y)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xint = (x2 - x1) * (y - y1) / (y2 - y1) + x1
+        inside ^= crosses & (x < xint)
+    return inside
+
+
+def _smooth_noise(rng: np.random.Generator, shape, sigma_cells: float) -> np.ndarray:
+    f = gaussian_filter(rng.standard_normal(shape), sigma_cells, mode="reflect")
+    f -= f.min()
+    return f / max(f.max(), 1e-12)
+
+
+def _border_polyline(cfg: MapConfig, rng: np.random.Generator) -> np.ndarray:
+    xs = np.linspace(0.0, cfg.length_m, max(32, int(cfg.length_m / 25.0)) + 1)
+    a = cfg.border_amplitude_m
+    if cfg.border_shape == "straight":
+        ys = np.zeros_like(xs)
+    elif cfg.border_shape == "curved":
+        phase = rng.uniform(0, 2 * np.pi)
+        ys = a * np.sin(2 * np.pi * xs / cfg.length_m * 1.5 + phase)
+    else:  # river: two superposed meanders
+        p1, p2 = rng.uniform(0, 2 * np.pi, 2)
+        ys = a * (0.7 * np.sin(2 * np.pi * xs / 900.0 + p1) + 0.3 * np.sin(2 * np.pi * xs / 370.0 + p2))
+    return np.stack([xs, ys], axis=1)
+
+
+def _rasterize_line(mask: np.ndarray, grid: Grid, pts: np.ndarray, width_m: float) -> None:
+    for a, b in zip(pts[:-1], pts[1:], strict=True):
+        n = int(np.hypot(*(b - a)) / (grid.cell_m * 0.5)) + 2
+        seg = a + (b - a) * np.linspace(0, 1, n)[:, None]
+        half = max(0, int(width_m / grid.cell_m / 2))
+        r, c = grid.index(seg)
+        for dr in range(-half, half + 1):
+            for dc in range(-half, half + 1):
+                mask[np.clip(r + dr, 0, grid.n_rows - 1), np.clip(c + dc, 0, grid.n_cols - 1)] = True
+
+
+def build_map(cfg: MapConfig, label: str = "scenario") -> BorderMap:
+    """Generate the static map for a scenario's [map] table."""
+    rng = np.random.default_rng(cfg.terrain_seed)
+    border = _border_polyline(cfg, rng)
+    y0 = float(border[:, 1].min()) - 2 * cfg.cell_m
+    y1 = float(border[:, 1].max()) + cfg.depth_m + 2 * cfg.cell_m
+    grid = Grid(0.0, y0, cfg.cell_m, int(np.ceil((y1 - y0) / cfg.cell_m)), int(np.ceil(cfg.length_m / cfg.cell_m)))
+    cx, cy = grid.centers()
+    by = np.interp(cx, border[:, 0], border[:, 1])
+    corridor = (cy >= by) & (cy <= by + cfg.depth_m)
+
+    sigma = max(1.0, 250.0 / cfg.cell_m)
+    elevation = (_smooth_noise(rng, corridor.shape, sigma) * cfg.terrain_relief_m).astype(np.float32)
+    cover = np.zeros(corridor.shape, dtype=np.uint8)
+    forest_noise = _smooth_noise(rng, corridor.shape, max(1.0, 120.0 / cfg.cell_m))
+    if cfg.forest_fraction > 0:
+        cover[forest_noise > np.quantile(forest_noise, 1.0 - cfg.forest_fraction)] = FOREST
+    if cfg.border_shape == "river":
+        water = np.abs(cy - by) <= max(cfg.cell_m, 30.0)
+        cover[water] = WATER
+        elevation[water] = 0.0
+    for _ in range(cfg.settlement_count):
+        sx, sy = rng.uniform(0.1, 0.9) * cfg.length_m, rng.uniform(0.3, 0.9)
+        sy = float(np.interp(sx, border[:, 0], border[:, 1])) + sy * cfg.depth_m
+        rad = rng.uniform(80.0, 160.0)
+        cover[(cx - sx) ** 2 + (cy - sy) ** 2 <= rad**2] = SETTLEMENT
+    road = np.zeros(corridor.shape, dtype=bool)
+    for _ in range(cfg.road_count):
+        xa, xb = rng.uniform(0, cfg.length_m, 2)
+        ya = float(np.interp(xa, border[:, 0], border[:, 1])) - 50.0
+        yb = float(np.interp(xb, border[:, 0], border[:, 1])) + cfg.depth_m + 50.0
+        mid = np.array([(xa + xb) / 2 + rng.normal(0, 200.0), (ya + yb) / 2])
+        _rasterize_line(road, grid, np.array([[xa, ya], mid, [xb, yb]]), 8.0)
+    cover[road & (cover != WATER)] = ROAD
+
+    polys = tuple(np.asarray(z.polygon, dtype=float) for z in cfg.no_fly)
+    no_fly = np.zeros(corridor.shape, dtype=bool)
+    for p in polys:
+        no_fly |= points_in_polygon(cx, cy, p)
+
+    entry_x = [e.x_m for e in cfg.entry_points]
+    entry_w = [e.weight for e in cfg.entry_points]
+    for i, e in enumerate(cfg.entry_points):
+        if not 0.0 <= e.x_m <= cfg.length_m:
+            raise ScenarioError(f"{label}: key 'map.entry_points[{i}].x_m': expected within [0, {cfg.length_m}], got {e.x_m}")
+    entry_x += list(rng.uniform(0.05, 0.95, cfg.n_random_entry_points) * cfg.length_m)
+    entry_w += list(rng.uniform(0.5, 1.5, cfg.n_random_entry_points))
+    if not entry_x:
+        entry_x, entry_w = [cfg.length_m / 2], [1.0]
+    ew = np.asarray(entry_w, dtype=float)
+    if ew.sum() <= 0:
+        raise ScenarioError(f"{label}: key 'map.entry_points': expected a positive total weight")
+
+    if cfg.bases:
+        base_xy = np.array([b.position for b in cfg.bases], dtype=float)
+        base_r = np.array([b.radius_m for b in cfg.bases], dtype=float)
+    else:
+        n_b = max(1, round(cfg.length_m / 2500.0))
+        bx = (np.arange(n_b) + 0.5) * cfg.length_m / n_b
+        base_xy = np.stack([bx, np.interp(bx, border[:, 0], border[:, 1]) + 0.8 * cfg.depth_m], 1)
+        base_r = np.full(n_b, 40.0)
+    x_lo, y_lo, x_hi, y_hi = 0.0, y0, cfg.length_m, y1
+
+    def inside(pt, key):
+        if not (x_lo <= pt[0] <= x_hi and y_lo <= pt[1] <= y_hi):
+            raise ScenarioError(f"{label}: key '{key}': point {tuple(pt)} is outside the map "
+                                f"[{x_lo:.0f}, {x_hi:.0f}] x [{y_lo:.0f}, {y_hi:.0f}]")
+
+    for i, b in enumerate(base_xy):
+        inside(b, f"map.bases[{i}].position")
+    masts = [o for o in cfg.obstacles if o.kind == "mast"]
+    ridges = []
+    for i, o in enumerate(cfg.obstacles):
+        for p in o.points:
+            inside(p, f"map.obstacles[{i}].points")
+        if o.kind == "ridge":
+            ridges.append((np.asarray(o.points, dtype=float), o.radius_m, o.height_m))
+    return BorderMap(
+        length_m=cfg.length_m,
+        depth_m=cfg.depth_m,
+        border_xy=border,
+        grid=grid,
+        corridor=corridor,
+        elevation_m=elevation,
+        land_cover=cover,
+        no_fly=no_fly,
+        no_fly_polygons=polys,
+        entry_x_m=np.asarray(entry_x, dtype=float),
+        entry_weight=ew / ew.sum(),
+        jam_center=np.array([z.center for z in cfg.jamming], dtype=float).reshape(-1, 2),
+        jam_radius_m=np.array([z.radius_m for z in cfg.jamming], dtype=float),
+        jam_strength=np.array([z.strength for z in cfg.jamming], dtype=float),
+        base_xy=base_xy,
+        base_radius_m=base_r,
+        mast_xy=np.array([o.points[0] for o in masts], dtype=float).reshape(-1, 2),
+        mast_radius_m=np.array([o.radius_m for o in masts], dtype=float),
+        mast_height_m=np.array([o.height_m for o in masts], dtype=float),
+        ridges=tuple(ridges),
+    )

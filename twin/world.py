@@ -1,0 +1,363 @@
+"""The simulated world: drones in a pymunk space, altitude, energy, wind, intruders.
+
+One :class:`World` per env; :meth:`World.reset` rebuilds the pymunk space.
+Horizontal motion is pymunk: each drone is a dynamic circle; each physics substep
+its speed loop asks for m (v_cmd - v) / tau, limited to the tilt-limited thrust
+m g tan(tilt_max), and aerodynamic drag -1/2 rho S_FP |v - w| (v - w) acts on the
+airspeed (w = wind). Altitude is separate state: the autopilot follows the climb
+command within +-max_climb and keeps AGL within [min_agl, max_agl] (down to the
+ground over a base, where a drone docks and recharges). Drone-drone contacts count
+only when altitudes overlap (within two radii); obstacles only below their height.
+Both are crashes. The map's bounding box is a geofence (solid walls).
+
+Time is simulation time; everything random comes from the generator handed to
+:meth:`reset`.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pymunk
+import pymunk.batch as pb
+
+from twin.comms import Comms
+from twin.config import Scenario
+from twin.energy import GRAVITY_MPS2, RotorPowerModel
+from twin.intruders import Decoys, Intruders
+from twin.records import Event
+from twin.sensing import AnalyticSensor, Coverage, match_alerts
+from twin.terrain import BorderMap, build_map
+from twin.wind import WindField
+
+ACTIVE, FAILED, BATTERY_EMPTY, CRASHED = 0, 1, 2, 3
+DRONE_CT, OBSTACLE_CT, FENCE_CT = 1, 2, 3
+DOCK_AGL_M = 0.5
+
+
+class World:
+    def __init__(self, scenario: Scenario, border_map: BorderMap | None = None):
+        self.sc = scenario
+        self.map = border_map or build_map(scenario.map, scenario.source_path or scenario.name)
+        self.power = RotorPowerModel.from_config(scenario.drone)
+        self.wind = WindField(scenario.wind, self.map, scenario.map.terrain_seed)
+        self.coverage = Coverage(scenario, self.map)
+        self.sensor = AnalyticSensor(scenario, self.map)
+        self.comms = Comms(scenario.comms, self.map.base_xy)
+        self.intruders = Intruders(scenario.intruders, self.map)
+        self.decoys = Decoys(scenario.decoys, self.map)
+        self.n = scenario.swarm.n_drones
+        d = scenario.drone
+        self.max_force_n = d.mass_kg * GRAVITY_MPS2 * np.tan(np.deg2rad(d.max_tilt_deg))
+        self.dt_s = scenario.episode.control_dt_s
+        self.sub = scenario.episode.physics_substeps
+        self.alerts_xy = np.zeros((0, 2))
+        self.alerts_t = np.zeros(0)
+        self.alerts_known = np.zeros((self.n, 0), dtype=bool)
+
+    # ------------------------------------------------------------------ reset
+    def reset(self, rng: np.random.Generator) -> list[Event]:
+        sc, n, m = self.sc, self.n, self.map
+        self.rng = rng
+        self.t_s = 0.0
+        self.step_count = 0
+        base_i = np.arange(n) % len(m.base_xy)
+        ang = rng.uniform(0, 2 * np.pi, n)
+        rad = sc.swarm.launch_spread_m * np.sqrt(rng.uniform(0, 1, n))
+        self.pos = m.base_xy[base_i] + np.stack([np.cos(ang), np.sin(ang)], 1) * rad[:, None]
+        x0, y0, x1, y1 = m.bounds
+        self.pos[:, 0] = np.clip(self.pos[:, 0], x0 + 1, x1 - 1)
+        self.pos[:, 1] = np.clip(self.pos[:, 1], y0 + 1, y1 - 1)
+        self.vel = np.zeros((n, 2))
+        self.vz = np.zeros(n)
+        self.alt_msl = m.elevation_at(self.pos) + sc.drone.start_agl_m
+        self.agl = self.alt_msl - m.elevation_at(self.pos)
+        cap = sc.battery.capacity_wh
+        frac = sc.battery.initial_fraction - rng.uniform(0, sc.battery.initial_spread, n)
+        self.battery_wh = np.clip(frac, 0.0, 1.0) * cap
+        self.status = np.zeros(n, dtype=np.int8)
+        self.scanning = np.zeros(n, dtype=bool)
+        self.broadcasting = np.zeros(n, dtype=bool)
+        self.docked = np.zeros(n, dtype=bool)
+        self.in_no_fly = np.zeros(n, dtype=bool)
+        self.jam = m.jamming_at(self.pos)
+        self.was_jammed = self.jam > 0
+        self.nbr = np.full((n, sc.comms.max_messages_per_step), -1, dtype=np.int64)
+        self.had_links = np.zeros(n, dtype=bool)
+        self.command_ok = np.ones(n, dtype=bool)
+        self.energy_used_wh = np.zeros(n)
+        self.total_energy_wh = np.zeros(n)
+        self.wind.reset(n, rng)
+        self.coverage.reset(n)
+        self.decoys.reset(rng)
+        spawned = self.intruders.reset(rng)
+        self.alerts_xy = np.zeros((0, 2))
+        self.alerts_t = np.zeros(0)
+        self.alerts_known = np.zeros((n, 0), dtype=bool)
+        self._failures_done = np.zeros(len(sc.failures.scheduled), dtype=bool)
+        self._build_space()
+        return [Event(0.0, "spawn", intruder=i, x_m=float(self.intruders.xy[i, 0]),
+                      y_m=float(self.intruders.xy[i, 1])) for i in spawned]
+
+    def _build_space(self) -> None:
+        d, m = self.sc.drone, self.map
+        space = pymunk.Space()
+        space.gravity = (0.0, 0.0)
+        self.bodies = []
+        self._shape_drone: dict[pymunk.Shape, int] = {}
+        for i in range(self.n):
+            body = pymunk.Body(d.mass_kg, float("inf"))
+            body.position = tuple(self.pos[i])
+            shape = pymunk.Circle(body, d.radius_m)
+            shape.collision_type = DRONE_CT
+            shape.elasticity = 0.3
+            space.add(body, shape)
+            self.bodies.append(body)
+            self._shape_drone[shape] = i
+        self._obstacle_height: dict[pymunk.Shape, float] = {}
+        sb = space.static_body
+        for xy, r, h in zip(m.mast_xy, m.mast_radius_m, m.mast_height_m, strict=True):
+            s = pymunk.Circle(sb, float(r), tuple(xy))
+            s.collision_type = OBSTACLE_CT
+            space.add(s)
+            self._obstacle_height[s] = float(h)
+        for pts, r, h in m.ridges:
+            for a, b in zip(pts[:-1], pts[1:], strict=True):
+                s = pymunk.Segment(sb, tuple(a), tuple(b), float(r))
+                s.collision_type = OBSTACLE_CT
+                space.add(s)
+                self._obstacle_height[s] = float(h)
+        x0, y0, x1, y1 = m.bounds
+        for a, b in (((x0, y0), (x1, y0)), ((x1, y0), (x1, y1)), ((x1, y1), (x0, y1)), ((x0, y1), (x0, y0))):
+            s = pymunk.Segment(sb, a, b, 1.0)
+            s.collision_type = FENCE_CT
+            s.elasticity = 0.0
+            space.add(s)
+        space.on_collision(DRONE_CT, DRONE_CT, pre_solve=self._drone_contact)
+        space.on_collision(DRONE_CT, OBSTACLE_CT, pre_solve=self._obstacle_contact)
+        self.space = space
+        self._crashed_now: set[int] = set()
+        self._refresh_order()
+
+    def _refresh_order(self) -> None:
+        """Map pymunk's native body order (what the batch API reads and writes) to drone indices.
+
+        Rows are matched by exact position, because the batch API's body ids are not
+        reliable in pymunk 7.4 and its rows also include the static body."""
+        buf = pb.Buffer()
+        pb.get_space_bodies(self.space, pb.BodyFields.POSITION, buf)
+        rows = np.frombuffer(memoryview(buf.float_buf()), dtype=np.float64).reshape(-1, 2)
+        by_pos = {tuple(b.position): i for i, b in enumerate(self.bodies) if b is not None}
+        order = np.array([by_pos.get((float(x), float(y)), -1) for x, y in rows], dtype=np.int64)
+        if np.count_nonzero(order >= 0) != len(by_pos):
+            raise RuntimeError("pymunk body order could not be matched to drones")
+        self._rows = np.nonzero(order >= 0)[0]
+        self._order = order[self._rows]
+        self._n_rows = len(rows)
+        self._state_buf = pb.Buffer()
+
+    def _drone_contact(self, arbiter, space, data) -> None:
+        a, b = (self._shape_drone[s] for s in arbiter.shapes)
+        if abs(self.alt_msl[a] - self.alt_msl[b]) < 2 * self.sc.drone.radius_m and not (
+            self.docked[a] or self.docked[b]
+        ):
+            self._crashed_now.update((a, b))
+        else:
+            arbiter.process_collision = False
+
+    def _obstacle_contact(self, arbiter, space, data) -> None:
+        drone_shape, obstacle = arbiter.shapes
+        i = self._shape_drone[drone_shape]
+        if self.agl[i] < self._obstacle_height[obstacle]:
+            self._crashed_now.add(i)
+        else:
+            arbiter.process_collision = False
+
+    # ------------------------------------------------------------------- step
+    @property
+    def alive(self) -> np.ndarray:
+        return self.status == ACTIVE
+
+    def _get_bodies(self) -> None:
+        buf = self._state_buf
+        buf.clear()
+        pb.get_space_bodies(self.space, pb.BodyFields.POSITION | pb.BodyFields.VELOCITY, buf)
+        arr = np.frombuffer(memoryview(buf.float_buf()), dtype=np.float64).reshape(-1, 4)[self._rows]
+        self.pos[self._order] = arr[:, 0:2]
+        self.vel[self._order] = arr[:, 2:4]
+
+    def _set_forces(self, force: np.ndarray) -> None:
+        rows = np.zeros((self._n_rows, 2))
+        rows[self._rows] = force[self._order]
+        out = pb.Buffer()
+        out.set_float_buf(rows.tobytes())
+        pb.set_space_bodies(self.space, pb.BodyFields.FORCE, out)
+
+    def step(self, actions: np.ndarray) -> dict:
+        """Advance one control step. ``actions``: (N, 5) in [-1, 1]; rows of lost drones ignored."""
+        sc, m, d = self.sc, self.map, self.sc.drone
+        rng = self.rng
+        alive0 = self.alive.copy()
+        a = np.clip(np.nan_to_num(actions, nan=0.0), -1.0, 1.0)
+        a[~alive0] = 0.0
+        v_cmd = a[:, 0:2] * d.max_speed_mps
+        sp = np.linalg.norm(v_cmd, axis=1, keepdims=True)
+        v_cmd = np.where(sp > d.max_speed_mps, v_cmd / np.maximum(sp, 1e-9) * d.max_speed_mps, v_cmd)
+        climb_cmd = a[:, 2] * d.max_climb_mps
+        self.scanning = alive0 & (a[:, 3] > 0)
+        self.broadcasting = alive0 & (a[:, 4] > 0)
+        events: list[Event] = []
+        t0 = self.t_s
+        h = self.dt_s / self.sub
+        self.energy_used_wh = np.zeros(self.n)
+        over_base = np.zeros(self.n, dtype=bool)
+        for _ in range(self.sub):
+            self._get_bodies()
+            db2 = ((self.pos[:, None, :] - m.base_xy[None]) ** 2).sum(-1)
+            over_base = (db2 <= m.base_radius_m[None] ** 2).any(1)
+            floor = np.where(over_base, 0.0, d.min_agl_m)
+            lo = np.clip((floor - self.agl) / h, -d.max_climb_mps, d.max_climb_mps)
+            hi = np.clip((d.max_agl_m - self.agl) / h, -d.max_climb_mps, d.max_climb_mps)
+            self.vz = np.where(alive0, np.clip(climb_cmd, lo, np.maximum(lo, hi)), 0.0)
+            grounded = alive0 & over_base & (self.agl <= DOCK_AGL_M) & (self.vz <= 0.0)
+            wind = self.wind.at(self.pos)
+            air = self.vel - wind
+            air_speed = np.linalg.norm(air, axis=1)
+            f_ctrl = d.mass_kg * (v_cmd - self.vel) / d.velocity_time_constant_s
+            fn = np.linalg.norm(f_ctrl, axis=1, keepdims=True)
+            f_ctrl = np.where(fn > self.max_force_n, f_ctrl / np.maximum(fn, 1e-9) * self.max_force_n, f_ctrl)
+            f_drag = -self.power.parasite_coeff * air_speed[:, None] * air
+            force = f_ctrl + f_drag
+            force[grounded] = -d.mass_kg * self.vel[grounded] / h  # on the pad: held in place
+            force[~alive0] = 0.0
+            self._set_forces(force)
+            self.space.step(h)
+            self.wind.step(h, rng)
+            self.alt_msl = self.alt_msl + self.vz * h
+            p_air = self.power.battery_power_w(air_speed, self.vz, self.scanning, self.broadcasting)
+            p = np.where(grounded, self.power.avionics_w, p_air) * alive0
+            charge = np.where(grounded, sc.battery.charge_w, 0.0)
+            self.energy_used_wh += p * h / 3600.0
+            self.battery_wh = np.minimum(self.battery_wh + (charge - p) * h / 3600.0, sc.battery.capacity_wh)
+            self._get_bodies()
+            elev = m.elevation_at(self.pos)
+            ground_ok = over_base & (self.alt_msl < elev)
+            self.alt_msl = np.where(ground_ok, elev, self.alt_msl)
+            self.agl = self.alt_msl - elev
+        self.total_energy_wh += self.energy_used_wh
+        self.t_s = t0 + self.dt_s
+        self.step_count += 1
+        t = self.t_s
+
+        docked_now = alive0 & over_base & (self.agl <= DOCK_AGL_M)
+        for i in np.nonzero(docked_now != self.docked)[0]:
+            events.append(Event(t, "dock" if docked_now[i] else "undock", drone=int(i)))
+        self.docked = docked_now
+        self.scanning &= ~self.docked
+
+        # losses: crashes, terrain, battery, failures
+        lost_reason = np.full(self.n, -1, dtype=np.int8)
+        terrain = alive0 & (self.agl < -1e-6)
+        for i in sorted(self._crashed_now | set(np.nonzero(terrain)[0].tolist())):
+            if alive0[i]:
+                lost_reason[i] = CRASHED
+        self._crashed_now = set()
+        flat = alive0 & (self.battery_wh <= 0.0) & (lost_reason < 0)
+        lost_reason[flat] = BATTERY_EMPTY
+        fail = np.zeros(self.n, dtype=bool)
+        for k, ev in enumerate(sc.failures.scheduled):
+            if not self._failures_done[k] and t >= ev.time_s:
+                self._failures_done[k] = True
+                cand = np.nonzero(alive0 & (lost_reason < 0))[0]
+                n_fail = int(round(ev.fraction * np.count_nonzero(alive0)))
+                if n_fail and len(cand):
+                    fail[rng.choice(cand, size=min(n_fail, len(cand)), replace=False)] = True
+        if sc.failures.random_rate_per_h > 0:
+            p_fail = 1.0 - np.exp(-sc.failures.random_rate_per_h * self.dt_s / 3600.0)
+            fail |= alive0 & (rng.random(self.n) < p_fail) & (lost_reason < 0)
+        lost_reason[fail & (lost_reason < 0)] = FAILED
+        lost = lost_reason >= 0
+        kinds = {CRASHED: "crash", BATTERY_EMPTY: "battery_empty", FAILED: "failure"}
+        for i in np.nonzero(lost)[0]:
+            self.status[i] = lost_reason[i]
+            events.append(Event(t, kinds[int(lost_reason[i])], drone=int(i), x_m=float(self.pos[i, 0]),
+                                y_m=float(self.pos[i, 1])))
+            body = self.bodies[i]
+            self.space.remove(body, *body.shapes)
+            self.bodies[i] = None
+        if lost.any():
+            self._refresh_order()
+        alive = self.alive
+        self.vel[~alive] = 0.0
+        self.scanning &= alive
+        self.broadcasting &= alive
+
+        # zones
+        self.jam = m.jamming_at(self.pos) * alive
+        jammed = self.jam > 0
+        for i in np.nonzero(alive & (jammed != self.was_jammed))[0]:
+            events.append(Event(t, "jam_enter" if jammed[i] else "jam_leave", drone=int(i)))
+        self.was_jammed = jammed
+        nf = m.in_no_fly(self.pos) & alive & ~self.docked
+        for i in np.nonzero(nf & ~self.in_no_fly)[0]:
+            events.append(Event(t, "no_fly_enter", drone=int(i)))
+        self.in_no_fly = nf
+
+        # intruders move; sensing; alerts
+        spawned, exited = self.intruders.step(t, self.dt_s, self.pos[alive], rng)
+        for i in spawned:
+            events.append(Event(t, "spawn", intruder=i, x_m=float(self.intruders.xy[i, 0]), y_m=float(self.intruders.xy[i, 1])))
+        for i in exited:
+            events.append(Event(t, "exit", intruder=i, text="detected" if self.intruders.detected[i] else "missed"))
+        new, red = self.coverage.scan(t, self.pos, self.agl, self.scanning)
+        half = self.coverage.half_width_m(self.agl)
+        act = np.nonzero(self.intruders.active)[0]
+        a_drone, a_xy = self.sensor.detect(self.pos, self.agl, half, self.scanning, self.intruders.xy[act],
+                                           self.decoys.xy, self.decoys.emitter_xy, rng)
+        a_match = match_alerts(a_xy, self.intruders.xy[act], act, sc.sensor.match_radius_m)
+        a_first = np.zeros(len(a_xy), dtype=bool)
+        detections = np.zeros(self.n)
+        false_alarms = np.zeros(self.n)
+        for k in range(len(a_xy)):
+            j, i = int(a_match[k]), int(a_drone[k])
+            if j < 0:
+                false_alarms[i] += 1
+                events.append(Event(t, "false_alarm", drone=i, x_m=float(a_xy[k, 0]), y_m=float(a_xy[k, 1])))
+            elif not self.intruders.detected[j]:
+                self.intruders.detected[j] = True
+                self.intruders.detect_t[j] = t
+                a_first[k] = True
+                detections[i] += 1
+                events.append(Event(t, "detection", drone=i, intruder=j, x_m=float(a_xy[k, 0]), y_m=float(a_xy[k, 1]),
+                                    text=f"time to detect {t - self.intruders.spawn_t[j]:.0f} s"))
+        self._add_alerts(t, a_xy, a_drone)
+
+        # comms: links, knowledge and alert sharing, orders from bases
+        self.nbr, in_range = self.comms.links(self.pos, alive, self.broadcasting, self.jam, rng)
+        heard = (self.nbr >= 0).any(1)
+        for i in np.nonzero(alive & self.broadcasting & in_range & ~heard & self.had_links)[0]:
+            events.append(Event(t, "comms_loss", drone=int(i)))
+        self.had_links = heard
+        self.coverage.knowledge = self.comms.merge(self.coverage.knowledge, self.nbr)
+        if self.alerts_known.shape[1]:
+            self.alerts_known = self.comms.merge(self.alerts_known, self.nbr, op=np.logical_or)
+        self.command_ok = self.comms.command_link(self.pos, alive, self.jam, rng)
+
+        return {
+            "alive_before": alive0,
+            "lost": lost,
+            "new_cells": new,
+            "redundant_cells": red,
+            "detections": detections,
+            "false_alarms": false_alarms,
+            "alerts": (a_xy, a_drone, a_match, a_first),
+            "events": events,
+            "actions": a.astype(np.float32),
+        }
+
+    def _add_alerts(self, t: float, xy: np.ndarray, drone: np.ndarray) -> None:
+        keep = self.alerts_t >= t - self.sc.comms.alert_ttl_s
+        self.alerts_xy = np.concatenate([self.alerts_xy[keep], xy])
+        self.alerts_t = np.concatenate([self.alerts_t[keep], np.full(len(xy), t)])
+        known_new = np.zeros((self.n, len(xy)), dtype=bool)
+        known_new[drone, np.arange(len(xy))] = True
+        self.alerts_known = np.concatenate([self.alerts_known[:, keep], known_new], axis=1)
