@@ -366,8 +366,11 @@ def _resolve_extends(data: dict, label: str, path: Path | None, depth: int = 0) 
     target = parent
     if path is not None and (parent.endswith(".toml") or "/" in parent):
         target = str((path.parent / parent).resolve())
-    pdata, _, plabel, ppath = _read(target)
-    pdata = _resolve_extends(pdata, plabel, ppath, depth + 1)
+    try:
+        pdata, _, plabel, ppath = _read(target)
+        pdata = _resolve_extends(pdata, plabel, ppath, depth + 1)
+    except ScenarioError as e:
+        raise ScenarioError(f"{label}: key 'extends': {e}") from None
     pdata.pop("name", None)
     pdata.pop("description", None)
     return _merge(pdata, data)

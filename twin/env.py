@@ -51,7 +51,6 @@ decentralized may read only their own row of it.
 
 from __future__ import annotations
 
-import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -133,12 +132,10 @@ class BorderEnv(ParallelEnv):
         self._seed_rng: np.random.Generator | None = None
         self.rng: np.random.Generator | None = None
 
-    # spaces ---------------------------------------------------------------
-    @functools.lru_cache(maxsize=None)  # noqa: B019 - one space object per agent, as PettingZoo asks
     def observation_space(self, agent):
+        """The same space object for every agent and call, as PettingZoo asks."""
         return self._obs_space
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019
     def action_space(self, agent):
         return self._act_space
 
@@ -162,7 +159,6 @@ class BorderEnv(ParallelEnv):
         counts = mat.sum(0)
         return mat / np.maximum(counts, 1.0)
 
-    # listeners (recorders, metrics) -----------------------------------------
     def add_listener(self, listener) -> None:
         """Attach an object with ``on_reset(header)``, ``on_step(record)`` and optionally
         ``on_close()``; attribute ``wants_coverage_grid = True`` adds the truth grid to records."""
@@ -171,7 +167,6 @@ class BorderEnv(ParallelEnv):
     def remove_listener(self, listener) -> None:
         self._listeners.remove(listener)
 
-    # reset / step ------------------------------------------------------------
     def reset(self, seed: int | None = None, options: dict | None = None):
         if seed is None:
             if self._seed_rng is None:
@@ -245,7 +240,6 @@ class BorderEnv(ParallelEnv):
         rewards = np.where(alive0, (1 - r.team_share) * own + r.team_share * team, 0.0)
         return terms, rewards
 
-    # observations -------------------------------------------------------------
     def _observations(self, include=None) -> dict:
         w = self.world
         include = w.alive if include is None else include
@@ -377,7 +371,6 @@ class BorderEnv(ParallelEnv):
             footprint_half_width_m=cov.half_width_m(w.agl),
         )
 
-    # records ---------------------------------------------------------------------
     def episode_header(self) -> EpisodeHeader:
         sc, m, w = self.scenario, self.map, self.world
         return EpisodeHeader(

@@ -38,7 +38,7 @@ class Grid:
         """Row and column of the cell holding each point, clipped to the grid."""
         r = np.floor((xy[..., 1] - self.y0_m) / self.cell_m).astype(np.int64)
         c = np.floor((xy[..., 0] - self.x0_m) / self.cell_m).astype(np.int64)
-        return np.clip(r, 0, self.n_rows - 1), np.clip(c, 0, self.n_cols - 1)
+        return np.minimum(np.maximum(r, 0), self.n_rows - 1), np.minimum(np.maximum(c, 0), self.n_cols - 1)
 
     def centers(self) -> tuple[np.ndarray, np.ndarray]:
         """Cell-centre coordinates as two (n_rows, n_cols) arrays (x, y)."""

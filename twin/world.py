@@ -8,7 +8,11 @@ airspeed (w = wind). Altitude is separate state: the autopilot follows the climb
 command within +-max_climb and keeps AGL within [min_agl, max_agl] (down to the
 ground over a base, where a drone docks and recharges). Drone-drone contacts count
 only when altitudes overlap (within two radii); obstacles only below their height.
-Both are crashes. The map's bounding box is a geofence (solid walls).
+Both are crashes. Because pymunk has no continuous collision detection and drones
+are small and fast (two drones closing at 40 m/s move 10 m per 0.25 s substep), each
+substep also sweeps drone pairs that a k-d tree finds close: if their straight-line
+paths come within two radii at overlapping altitude, that is a crash too. The map's
+bounding box is a geofence: the autopilot stops a drone at its edge.
 
 Time is simulation time; everything random comes from the generator handed to
 :meth:`reset`.
@@ -19,6 +23,7 @@ from __future__ import annotations
 import numpy as np
 import pymunk
 import pymunk.batch as pb
+from scipy.spatial import cKDTree
 
 from twin.comms import Comms
 from twin.config import Scenario
@@ -30,7 +35,7 @@ from twin.terrain import BorderMap, build_map
 from twin.wind import WindField
 
 ACTIVE, FAILED, BATTERY_EMPTY, CRASHED = 0, 1, 2, 3
-DRONE_CT, OBSTACLE_CT, FENCE_CT = 1, 2, 3
+DRONE_CT, OBSTACLE_CT = 1, 2
 DOCK_AGL_M = 0.5
 
 
@@ -54,7 +59,6 @@ class World:
         self.alerts_t = np.zeros(0)
         self.alerts_known = np.zeros((self.n, 0), dtype=bool)
 
-    # ------------------------------------------------------------------ reset
     def reset(self, rng: np.random.Generator) -> list[Event]:
         sc, n, m = self.sc, self.n, self.map
         self.rng = rng
@@ -126,12 +130,6 @@ class World:
                 s.collision_type = OBSTACLE_CT
                 space.add(s)
                 self._obstacle_height[s] = float(h)
-        x0, y0, x1, y1 = m.bounds
-        for a, b in (((x0, y0), (x1, y0)), ((x1, y0), (x1, y1)), ((x1, y1), (x0, y1)), ((x0, y1), (x0, y0))):
-            s = pymunk.Segment(sb, a, b, 1.0)
-            s.collision_type = FENCE_CT
-            s.elasticity = 0.0
-            space.add(s)
         space.on_collision(DRONE_CT, DRONE_CT, pre_solve=self._drone_contact)
         space.on_collision(DRONE_CT, OBSTACLE_CT, pre_solve=self._obstacle_contact)
         self.space = space
@@ -172,7 +170,6 @@ class World:
         else:
             arbiter.process_collision = False
 
-    # ------------------------------------------------------------------- step
     @property
     def alive(self) -> np.ndarray:
         return self.status == ACTIVE
@@ -192,6 +189,34 @@ class World:
         out.set_float_buf(rows.tobytes())
         pb.set_space_bodies(self.space, pb.BodyFields.FORCE, out)
 
+    def _geofence(self) -> None:
+        x0, y0, x1, y1 = self.map.bounds
+        lo, hi = np.array([x0 + 1.0, y0 + 1.0]), np.array([x1 - 1.0, y1 - 1.0])
+        out = np.nonzero(((self.pos < lo) | (self.pos > hi)).any(1) & self.alive)[0]
+        for i in out:
+            p = np.clip(self.pos[i], lo, hi)
+            v = np.where((self.pos[i] < lo) | (self.pos[i] > hi), 0.0, self.vel[i])
+            self.bodies[i].position, self.bodies[i].velocity = tuple(p), tuple(v)
+            self.pos[i], self.vel[i] = p, v
+
+    def _swept_contacts(self, p_prev: np.ndarray, alive: np.ndarray) -> None:
+        idx = np.nonzero(alive & ~self.docked)[0]
+        if len(idx) < 2:
+            return
+        r2 = 2 * self.sc.drone.radius_m
+        move = np.linalg.norm(self.pos[idx] - p_prev[idx], axis=1).max()
+        pairs = cKDTree(self.pos[idx]).query_pairs(r2 + 2 * move, output_type="ndarray")
+        if len(pairs) == 0:
+            return
+        a, b = idx[pairs[:, 0]], idx[pairs[:, 1]]
+        d0 = p_prev[a] - p_prev[b]
+        dd = (self.pos[a] - self.pos[b]) - d0
+        t = np.clip(-(d0 * dd).sum(1) / np.maximum((dd * dd).sum(1), 1e-12), 0.0, 1.0)
+        closest = np.linalg.norm(d0 + t[:, None] * dd, axis=1)
+        hit = (closest < r2) & (np.abs(self.alt_msl[a] - self.alt_msl[b]) < r2)
+        self._crashed_now.update(a[hit].tolist())
+        self._crashed_now.update(b[hit].tolist())
+
     def step(self, actions: np.ndarray) -> dict:
         """Advance one control step. ``actions``: (N, 5) in [-1, 1]; rows of lost drones ignored."""
         sc, m, d = self.sc, self.map, self.sc.drone
@@ -210,8 +235,8 @@ class World:
         h = self.dt_s / self.sub
         self.energy_used_wh = np.zeros(self.n)
         over_base = np.zeros(self.n, dtype=bool)
+        self._get_bodies()
         for _ in range(self.sub):
-            self._get_bodies()
             db2 = ((self.pos[:, None, :] - m.base_xy[None]) ** 2).sum(-1)
             over_base = (db2 <= m.base_radius_m[None] ** 2).any(1)
             floor = np.where(over_base, 0.0, d.min_agl_m)
@@ -230,7 +255,11 @@ class World:
             force[grounded] = -d.mass_kg * self.vel[grounded] / h  # on the pad: held in place
             force[~alive0] = 0.0
             self._set_forces(force)
+            p_prev = self.pos.copy()
             self.space.step(h)
+            self._get_bodies()
+            self._geofence()
+            self._swept_contacts(p_prev, alive0)
             self.wind.step(h, rng)
             self.alt_msl = self.alt_msl + self.vz * h
             p_air = self.power.battery_power_w(air_speed, self.vz, self.scanning, self.broadcasting)
@@ -238,7 +267,6 @@ class World:
             charge = np.where(grounded, sc.battery.charge_w, 0.0)
             self.energy_used_wh += p * h / 3600.0
             self.battery_wh = np.minimum(self.battery_wh + (charge - p) * h / 3600.0, sc.battery.capacity_wh)
-            self._get_bodies()
             elev = m.elevation_at(self.pos)
             ground_ok = over_base & (self.alt_msl < elev)
             self.alt_msl = np.where(ground_ok, elev, self.alt_msl)

@@ -9,8 +9,6 @@ directions at ``speed_frac`` of max speed) x 3 vertical (hold, climb, descend at
 
 from __future__ import annotations
 
-import functools
-
 import numpy as np
 from gymnasium import spaces
 from pettingzoo.utils.wrappers import BaseParallelWrapper
@@ -31,7 +29,6 @@ class DiscreteActions(BaseParallelWrapper):
         self.table = action_table(speed_frac, climb_frac)
         self._space = spaces.Discrete(len(self.table))
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019 - the same space object per agent
     def action_space(self, agent):
         return self._space
 

@@ -1,0 +1,73 @@
+"""Env step throughput with random actions: bordertwin vs PettingZoo MPE simple_spread.
+
+    .venv/bin/python bench/env_step.py [--steps 300] [--sizes 10,50,200,500]
+
+Prints env steps/s and agent-steps/s per swarm size on ``normal``, and the same for
+MPE ``simple_spread`` (mpe2 package) at N = 10 and 50 measured in the same run, then
+the ratio at 50 and the cost-per-agent-step growth from 50 to the largest size.
+Actions are pre-drawn so the sampling cost is not timed. Single process.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import numpy as np
+
+import twin
+
+
+def time_env(env, steps: int, seed: int = 0) -> tuple[float, float]:
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    agents = list(env.possible_agents)
+    spaces = {a: env.action_space(a) for a in agents}
+    low = {a: spaces[a].low for a in agents}
+    high = {a: spaces[a].high for a in agents}
+    pre = [{a: rng.uniform(low[a], high[a]).astype(np.float32) for a in agents} for _ in range(steps)]
+    agent_steps = 0
+    t0 = time.perf_counter()
+    for k in range(steps):
+        if not env.agents:
+            env.reset(seed=seed + k)
+        live = env.agents
+        env.step({a: pre[k][a] for a in live})
+        agent_steps += len(live)
+    dt = time.perf_counter() - t0
+    return steps / dt, agent_steps / dt
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--sizes", default="10,50,200,500")
+    ap.add_argument("--scenario", default="normal")
+    args = ap.parse_args()
+    sizes = [int(s) for s in args.sizes.split(",")]
+    rows = []
+    for n in sizes:
+        env = twin.make_env(args.scenario, n_drones=n, max_steps=10**6)
+        rows.append(("bordertwin " + args.scenario, n, *time_env(env, args.steps)))
+    try:
+        from mpe2 import simple_spread_v3
+
+        for n in (10, 50):
+            env = simple_spread_v3.parallel_env(N=n, max_cycles=10**6, continuous_actions=True)
+            rows.append(("mpe2 simple_spread", n, *time_env(env, max(30, args.steps // (n // 10)))))
+    except ImportError:
+        print("mpe2 not installed: no reference row")
+    print(f"{'env':<22}{'N':>5}{'steps/s':>12}{'agent-steps/s':>16}{'us/agent-step':>15}")
+    for name, n, sps, asps in rows:
+        print(f"{name:<22}{n:>5}{sps:>12.1f}{asps:>16.0f}{1e6 / asps:>15.1f}")
+    ours = {n: a for name, n, _, a in rows if name.startswith("bordertwin")}
+    mpe = {n: a for name, n, _, a in rows if name.startswith("mpe2")}
+    if 50 in ours and 50 in mpe:
+        print(f"ratio at N=50: bordertwin / MPE agent-steps/s = {ours[50] / mpe[50]:.1f}x (target >= 10x)")
+    if 50 in ours and max(sizes) > 50:
+        big = max(sizes)
+        print(f"cost per agent-step, N={big} vs N=50: {ours[50] / ours[big]:.2f}x (target <= 2x)")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,26 @@
+import numpy as np
+import pytest
+
+import twin
+
+
+@pytest.fixture
+def small_env():
+    """A 4-drone, 100-step env on the normal scenario."""
+    return twin.make_env("normal", n_drones=4, max_steps=100)
+
+
+def random_actions(env, rng: np.random.Generator) -> dict:
+    return {a: rng.uniform(-1, 1, twin.ACTION_DIM).astype(np.float32) for a in env.agents}
+
+
+def place(env, i: int, xy, agl_m: float) -> None:
+    """Teleport drone i (test helper: sets the pymunk body and the altitude state)."""
+    w = env.world
+    w.bodies[i].position = tuple(float(v) for v in xy)
+    w.bodies[i].velocity = (0.0, 0.0)
+    w.pos[i] = xy
+    w.vel[i] = 0.0
+    elev = w.map.elevation_at(np.asarray(xy, dtype=float)[None])[0]
+    w.alt_msl[i] = elev + agl_m
+    w.agl[i] = agl_m

@@ -1,0 +1,48 @@
+"""The core CLI: scenarios, scenario check, simulate."""
+
+import json
+
+import pytest
+
+from bordertwin.cli import main
+
+
+def test_help_lists_core_commands(capsys):
+    with pytest.raises(SystemExit) as e:
+        main(["--help"])
+    assert e.value.code == 0
+    out = capsys.readouterr().out
+    for cmd in ("scenarios", "scenario", "simulate"):
+        assert cmd in out
+
+
+def test_scenarios_lists_builtins_with_descriptions(capsys):
+    assert main(["scenarios"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    names = [ln.split()[0] for ln in lines]
+    assert names == sorted(["normal", "intrusion_heavy", "agent_loss", "adversarial", "storm", "curriculum"])
+    assert all(len(ln.split(None, 1)[1]) > 10 for ln in lines)
+
+
+def test_scenario_check_ok_and_bad(tmp_path, capsys):
+    assert main(["scenario", "check", "storm"]) == 0
+    bad = tmp_path / "bad.toml"
+    bad.write_text('extends = "normal"\n[wind]\nmean_speed_mps = -4.0\n')
+    assert main(["scenario", "check", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert "wind.mean_speed_mps" in err and str(bad) in err and len(err.strip().splitlines()) == 1
+
+
+def test_simulate_json_metrics(capsys):
+    assert main(["simulate", "--scenario", "normal", "--policy", "random", "--drones", "4",
+                 "--steps", "80", "--seed", "3", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["n_drones"] == 4 and out["seed"] == 3
+    m = out["metrics"]
+    assert m["steps"] == 80 and m["duration_s"] == 80.0
+    assert 0.0 <= m["coverage_pct"] <= 100.0 and m["energy_wh_per_drone"] > 0
+
+
+def test_simulate_unknown_policy_exits_2(capsys):
+    assert main(["simulate", "--policy", "nosuch", "--steps", "5"]) == 2
+    assert "nosuch" in capsys.readouterr().err
