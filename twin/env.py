@@ -331,7 +331,7 @@ class BorderEnv(ParallelEnv):
         w, sc, m = self.world, self.scenario, self.map
         d = sc.drone
         cov = w.coverage
-        stale = np.clip((w.t_s - cov.last_seen.ravel()) / cov.tau_s, 0.0, 1.0)
+        stale = np.clip((w.t_s - cov.last_seen.ravel()) / cov.tau_s, 0.0, 1.0).astype(np.float32)
         cmap = stale @ self._state_map * 2 - 1
         x0, y0, x1, y1 = m.bounds
         per = np.zeros((w.n, 7))
