@@ -46,3 +46,12 @@ def test_simulate_json_metrics(capsys):
 def test_simulate_unknown_policy_exits_2(capsys):
     assert main(["simulate", "--policy", "nosuch", "--steps", "5"]) == 2
     assert "nosuch" in capsys.readouterr().err
+
+
+def test_scenario_keys_lists_defaults_and_ranges(capsys):
+    assert main(["scenario", "keys", "drone"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    row = next(ln for ln in lines if ln.startswith("drone.mass_kg "))
+    assert "0.915" in row and "[0.05, 50.0]" in row
+    assert all(ln.startswith("drone.") for ln in lines)
+    assert main(["scenario", "keys", "nosuchtable"]) == 2

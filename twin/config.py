@@ -137,6 +137,10 @@ class DroneConfig:
 
 @dataclass(frozen=True)
 class BatteryConfig:
+    """Defaults: the Mavic 3 Enterprise battery (77 Wh); 250 W is a docking-station class
+    charger (the DJI Dock 2 charges its 77 Wh battery 20 % -> 90 % in about 32 min, ~100 W;
+    ours is generous)."""
+
     capacity_wh: float = _f(77.0, lo=0.1, doc="Mavic 3E: 15.4 V x 5000 mAh")
     initial_fraction: float = _f(1.0, lo=0.0, hi=1.0)
     initial_spread: float = _f(0.0, lo=0.0, hi=1.0, doc="uniform spread below initial_fraction")
@@ -151,6 +155,11 @@ class SwarmConfig:
 
 @dataclass(frozen=True)
 class WindConfig:
+    """Defaults: a light breeze (Beaufort 2, 1.6-3.3 m/s); gusts as an OU process with a
+    1 m/s std (turbulence intensity ~0.3) and an 8 s time constant: our assumption, of
+    the order of low-altitude turbulence (Dryden length scales of tens of metres to a few
+    hundred, passed at a few m/s)."""
+
     mean_speed_mps: float = _f(3.0, lo=0.0, hi=40.0)
     direction_deg: float = _f(270.0, lo=0.0, hi=360.0, doc="where the wind blows from, compass")
     spatial_variation: float = _f(0.3, lo=0.0, hi=1.0, doc="relative speed change across the map")
@@ -166,6 +175,9 @@ class WeatherConfig:
 
 @dataclass(frozen=True)
 class IntruderConfig:
+    """Defaults: walking 1.0-2.0 m/s (human gait, ~1.4 m/s preferred speed), off-road
+    vehicles 5-15 m/s (18-54 km/h); arrival rates are scenario assumptions."""
+
     rate_per_h: float = _f(20.0, lo=0.0, hi=10_000.0, doc="Poisson arrival rate")
     vehicle_fraction: float = _f(0.2, lo=0.0, hi=1.0)
     foot_speed_mps: tuple[float, float] = _f((1.0, 2.0))
@@ -198,6 +210,10 @@ class FailureConfig:
 
 @dataclass(frozen=True)
 class CommsConfig:
+    """Defaults: 800 m drone-to-drone range, a conservative figure for a 2.4 GHz mesh radio
+    between small UAVs at low altitude; 2 % baseline packet loss; 6 km to a ground station
+    (an enterprise drone's OcuSync-class link reaches far more in clear line of sight)."""
+
     radio_range_m: float = _f(800.0, lo=1.0)
     base_drop_prob: float = _f(0.02, lo=0.0, hi=1.0)
     max_messages_per_step: int = _f(6, lo=1, hi=64, doc="a drone hears at most this many peers")
@@ -216,8 +232,21 @@ class SensorConfig:
     1 below. A decoy in view is reported with P(detect) * decoy_confusion * (1.5 - a(agl)):
     the higher the drone, the more a decoy looks like an intruder."""
 
-    kind: str = _f("analytic", choices=("analytic",))
+    kind: str = _f("analytic", choices=("camera", "analytic"),
+                   doc="camera: rendered frames + detector (twin.camera, twin.detector); analytic: this model")
     fov_deg: float = _f(70.0, lo=1.0, hi=170.0, doc="square nadir field of view")
+    resolution_px: int = _f(128, lo=16, hi=1024, doc="camera frame side (a gimbal camera downscaled)")
+    texture_m_per_px: float = _f(1.0, lo=0.1, hi=20.0, doc="resolution of the rendered ground raster")
+    psf_px: float = _f(0.5, lo=0.0, hi=5.0, doc="optics blur, Gaussian sigma in pixels")
+    exposure_s: float = _f(0.04, lo=0.0, hi=1.0, doc="integration time: motion blur = speed * exposure")
+    noise_std: float = _f(2.0, lo=0.0, hi=100.0, doc="sensor noise, grey levels (x (1 + rain/10))")
+    jam_drop_factor: float = _f(0.5, lo=0.0, hi=1.0, doc="P(frame dropped) / jamming level; others get noise bands")
+    detector: str = _f("cnn", choices=("cnn", "classical"), doc="twin.detector implementation")
+    weights: str = _f("", doc="CNN weights file; empty: the weights shipped in twin/weights")
+    threshold: float = _f(0.5, lo=0.0, hi=1.0, doc="detector score that makes a detection")
+    confirm_k: int = _f(1, lo=1, hi=100, doc="detections near one spot within the window to raise an alert")
+    confirm_window_s: float = _f(10.0, lo=0.0, doc="confirmation window")
+    obs_mode: str = _f("vector", choices=("vector", "pixels"), doc="pixels: add each drone's latest frame")
     p_max: float = _f(0.3, lo=0.0, hi=1.0, doc="per-frame detection probability at best_agl")
     best_agl_m: float = _f(40.0, lo=1.0)
     agl_scale_m: float = _f(60.0, lo=1.0)
@@ -231,6 +260,9 @@ class SensorConfig:
 
 @dataclass(frozen=True)
 class CoverageConfig:
+    """tau = 300 s: a foot intruder at 1.5 m/s crosses 450 m of a 1 km corridor in that time,
+    so a cell revisited within tau gives at least two looks at a crossing."""
+
     revisit_window_s: float = _f(300.0, lo=1.0, doc="tau: a cell seen within it is covered")
     redundant_window_s: float = _f(150.0, lo=0.0, doc="re-seeing a cell this fresh is redundant")
 

@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
-from twin.config import builtin_scenarios, load_curriculum, load_scenario
+import dataclasses
+import typing
+
+from twin.config import Scenario, builtin_scenarios, load_curriculum, load_scenario
 
 
 def register(sub) -> None:
@@ -14,6 +17,10 @@ def register(sub) -> None:
                         description="Validate a scenario (or curriculum) TOML file; exit 2 with a message naming the key on error.")
     c.add_argument("file", help="a .toml path or a built-in name")
     c.set_defaults(func=_check)
+    k = ssub.add_parser("keys", help="list every scenario key with its default, range and meaning",
+                        description="List every scenario key: dotted path, type, default, allowed range and meaning.")
+    k.add_argument("table", nargs="?", default="", help="only keys under this table, e.g. 'wind' or 'drone'")
+    k.set_defaults(func=_keys)
 
 
 def _list(args) -> int:
@@ -34,4 +41,45 @@ def _check(args) -> int:
             raise
         cur = load_curriculum(args.file)
         print(f"{args.file}: OK (curriculum, {len(cur.stages)} stages: {', '.join(s.name for s in cur.stages)})")
+    return 0
+
+
+def _walk(cls, prefix=""):
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        if f.metadata.get("internal"):
+            continue
+        key = f"{prefix}{f.name}"
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            yield from _walk(tp, key + ".")
+            continue
+        args = typing.get_args(tp)
+        if typing.get_origin(tp) is tuple and args and dataclasses.is_dataclass(args[0]):
+            yield key, "tables", "[]", "", f"array of [[{key}]] tables with the keys below"
+            yield from _walk(args[0], key + "[].")
+            continue
+        default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
+        m = f.metadata
+        rng = ""
+        if m.get("choices"):
+            rng = " | ".join(m["choices"])
+        elif m.get("lo") is not None and m.get("hi") is not None:
+            rng = f"[{m['lo']}, {m['hi']}]"
+        elif m.get("lo") is not None:
+            rng = f">= {m['lo']}"
+        elif m.get("hi") is not None:
+            rng = f"<= {m['hi']}"
+        name = getattr(tp, "__name__", str(tp)).replace("typing.", "")
+        yield key, name, repr(default), rng, m.get("doc", "")
+
+
+def _keys(args) -> int:
+    rows = [r for r in _walk(Scenario) if r[0].startswith(args.table)]
+    if not rows:
+        print(f"no keys under '{args.table}'")
+        return 2
+    w = max(len(r[0]) for r in rows)
+    for key, tp, default, rng, doc in rows:
+        print(f"{key:<{w}}  {tp:<8} {default:<12} {rng:<18} {doc}".rstrip())
     return 0
