@@ -58,7 +58,7 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from twin.config import Scenario, apply_overrides, load_scenario
-from twin.records import EpisodeHeader, StepRecord
+from twin.records import DRONE_STATUS, EpisodeHeader, StepRecord
 from twin.terrain import BorderMap, Grid
 from twin.world import ACTIVE, BATTERY_EMPTY, CRASHED, World
 
@@ -202,7 +202,6 @@ class BorderEnv(ParallelEnv):
         trunc = w.step_count >= sc.episode.max_steps
         obs = self._observations(include=alive0)
         rew, term, truncd, infos = {}, {}, {}, {}
-        status_names = ("active", "failed", "battery_empty", "crashed")
         for i in np.nonzero(alive0)[0]:
             a = self.possible_agents[i]
             rew[a] = float(rewards[i])
@@ -211,7 +210,7 @@ class BorderEnv(ParallelEnv):
             infos[a] = {
                 "reward_terms": {k: float(v[i]) for k, v in terms.items()},
                 "battery_wh": float(w.battery_wh[i]),
-                "status": status_names[w.status[i]],
+                "status": DRONE_STATUS[w.status[i]],
             }
         self.agents = [] if trunc else [a for a in self.agents if not lost[self.agent_index[a]]]
         self._last_actions = out["actions"]
