@@ -1,16 +1,32 @@
-"""Simple baselines: random walk and rule-based lawnmower patrol.
+"""Classical baselines: random walk, rule-based lawnmower patrol, and the flight helpers
+that the stronger baselines (``agents.central``, ``agents.idleness``) share.
 
-Both are decentralized and read only their own observation vector (layout in
-``twin.env``), except for RulePatrol's one-off segment assignment at reset,
-which uses the map geometry from ``env.oracle()`` as a mission planner would.
+* :class:`RandomWalk` reads only its own observation vector (layout in ``twin.env``).
+* :class:`RulePatrol` gives drone i the i-th of N equal corridor segments (along the
+  border) once, at reset, from the map geometry in ``env.oracle()`` as a mission
+  planner would, and then flies a back-and-forth boustrophedon over it for the whole
+  episode. Nothing is re-assigned when other drones fail. Each drone reads only its
+  own row of the oracle (position, AGL, battery, docked: its own state, unscaled).
+
+:class:`Pilot` is the on-board autopilot logic all three planners share: fly to a
+point at a set ground speed and AGL, route around no-fly zones (their bounding boxes
+plus a margin), and return to the nearest base to land and recharge when the battery
+no longer covers the way home. The energy needed to get home is estimated from the
+drone's own measured drain rate, so headwinds (``storm``) bring returns forward.
+:func:`lawnmower` builds boustrophedon waypoints over a corridor segment with lanes
+that follow the curved border, spaced one camera swath apart.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
 # observation indices (see twin.env module docstring)
 OBS_X, OBS_Y, OBS_AGL, OBS_BATT, OBS_BASE_DX, OBS_BASE_DY, OBS_DOCKED = 0, 1, 4, 5, 6, 7, 11
+
+PATROL, RETURN, CHARGE = 0, 1, 2
 
 
 def _return_to_base(o: np.ndarray, reserve: float) -> np.ndarray | None:
@@ -59,4 +75,248 @@ class RandomWalk:
                 self.cmd[a] = np.array([sp * np.cos(ang), sp * np.sin(ang), self.rng.uniform(-0.5, 0.5), 1, 1], dtype=np.float32)
                 self.until[a] = self.t + self.rng.exponential(self.hold_s)
             out[a] = self.cmd[a]
+        return out
+
+
+@dataclass
+class FlightParams:
+    """How the classical baselines fly; shared by rule, central and idleness."""
+
+    patrol_agl_m: float = 80.0  # camera swath 2 * 80 * tan(35 deg) = 112 m; above the 70 m mast
+    agl_stagger_m: float = 2.0  # drone i flies (i mod 5) * this higher: no two share an altitude
+    speed_mps: float = 0.0  # patrol ground speed; 0 means the rotor model's minimum-power speed
+    reserve_frac: float = 0.10  # battery fraction kept on landing
+    return_margin: float = 1.5  # energy home is estimated, then multiplied by this
+    charge_until_frac: float = 0.95  # take off again at this battery fraction
+    no_fly_margin_m: float = 60.0  # clearance kept around no-fly zones
+    waypoint_radius_m: float = 15.0  # a waypoint closer than this counts as reached
+
+
+def lane_spacing_m(params: FlightParams) -> float:
+    """One camera swath at the patrol AGL (70 degree square FOV, ``sensor.fov_deg`` default)."""
+    return 2.0 * params.patrol_agl_m * np.tan(np.deg2rad(35.0))
+
+
+def no_fly_boxes(border_map, margin_m: float) -> np.ndarray:
+    """(Z, 4) axis-aligned boxes (x0, y0, x1, y1) around each no-fly polygon, grown by the margin."""
+    boxes = [(p[:, 0].min() - margin_m, p[:, 1].min() - margin_m, p[:, 0].max() + margin_m, p[:, 1].max() + margin_m)
+             for p in border_map.no_fly_polygons]
+    return np.array(boxes, dtype=float).reshape(-1, 4)
+
+
+def in_boxes(xy: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """Whether each point lies inside any box."""
+    xy = np.atleast_2d(xy)
+    if len(boxes) == 0:
+        return np.zeros(len(xy), dtype=bool)
+    x, y = xy[:, 0:1], xy[:, 1:2]
+    return ((x > boxes[:, 0]) & (x < boxes[:, 2]) & (y > boxes[:, 1]) & (y < boxes[:, 3])).any(1)
+
+
+def _segment_hits_box(p: np.ndarray, q: np.ndarray, box: np.ndarray) -> bool:
+    """Liang-Barsky: does the segment p-q pass through the open box?"""
+    d = q - p
+    t0, t1 = 0.0, 1.0
+    for pk, qk in ((-d[0], p[0] - box[0]), (d[0], box[2] - p[0]), (-d[1], p[1] - box[1]), (d[1], box[3] - p[1])):
+        if abs(pk) < 1e-12:
+            if qk <= 0:
+                return False
+            continue
+        r = qk / pk
+        if pk < 0:
+            t0 = max(t0, r)
+        else:
+            t1 = min(t1, r)
+        if t0 >= t1:
+            return False
+    return t1 - t0 > 1e-9
+
+
+def detour(p: np.ndarray, q: np.ndarray, boxes: np.ndarray) -> np.ndarray:
+    """Next point to fly to on the way from p to q: q itself, or the best corner of a box in the way."""
+    for box in boxes:
+        if in_boxes(p, box[None])[0] or not _segment_hits_box(p, q, box):
+            continue
+        grow = 5.0
+        corners = np.array([[box[0] - grow, box[1] - grow], [box[2] + grow, box[1] - grow],
+                            [box[2] + grow, box[3] + grow], [box[0] - grow, box[3] + grow]])
+        best, best_len = None, np.inf
+        for c in corners:
+            if _segment_hits_box(p, c, box):
+                continue
+            length = np.linalg.norm(c - p) + np.linalg.norm(q - c)
+            if length < best_len:
+                best, best_len = c, length
+        if best is not None:
+            return best
+    return q
+
+
+def lawnmower(border_map, x0_m: float, x1_m: float, spacing_m: float, boxes: np.ndarray,
+              step_m: float = 50.0) -> np.ndarray:
+    """Boustrophedon waypoints (W, 2) over the corridor between x0 and x1.
+
+    Lanes run along whichever side of the segment needs the shorter path, spaced one
+    swath apart and offset from the border so that they follow its curve; waypoints
+    inside a no-fly box are dropped (the pilot flies around the box between them)."""
+    depth, width = border_map.depth_m, x1_m - x0_m
+    across = np.arange(spacing_m / 2, depth, spacing_m)  # lane offsets from the border, along-border lanes
+    along = np.arange(x0_m + spacing_m / 2, x1_m, spacing_m)  # lane x positions, across-border lanes
+    if len(along) == 0:
+        along = np.array([(x0_m + x1_m) / 2])
+    len_along_lanes = len(across) * width + depth
+    len_across_lanes = len(along) * depth + width
+    pts = []
+    if len_along_lanes <= len_across_lanes:
+        edge = min(spacing_m / 2, width / 2)
+        xs = np.linspace(x0_m + edge, x1_m - edge, max(2, int(np.ceil((width - 2 * edge) / step_m)) + 1))
+        for k, off in enumerate(across):
+            lane_x = xs if k % 2 == 0 else xs[::-1]
+            pts.append(np.stack([lane_x, border_map.border_y(lane_x) + off], 1))
+    else:
+        n_step = max(2, int(np.ceil(depth / step_m)) + 1)
+        offs = np.linspace(spacing_m / 2, depth - spacing_m / 2, n_step)
+        for k, x in enumerate(along):
+            o = offs if k % 2 == 0 else offs[::-1]
+            pts.append(np.stack([np.full(len(o), x), border_map.border_y(x) + o], 1))
+    wp = np.concatenate(pts)
+    keep = ~in_boxes(wp, boxes)
+    return wp[keep] if keep.any() else wp
+
+
+class Pilot:
+    """Per-drone on-board flight logic: go to a point, return home, land, recharge, take off."""
+
+    def __init__(self, env, params: FlightParams):
+        o = env.oracle()
+        sc = env.scenario
+        self.p = params
+        self.map = o.map
+        self.n = len(o.alive)
+        self.dt_s = sc.episode.control_dt_s
+        self.max_speed_mps = o.max_speed_mps
+        self.max_climb_mps = sc.drone.max_climb_mps
+        self.capacity_wh = o.battery_capacity_wh
+        self.speed_mps = params.speed_mps if params.speed_mps > 0 else o.cruise_speed_mps
+        self.boxes = no_fly_boxes(o.map, params.no_fly_margin_m)
+        self.agl_m = params.patrol_agl_m + (np.arange(self.n) % 5) * params.agl_stagger_m
+        self.mode = np.full(self.n, PATROL, dtype=np.int8)
+        self.prev_wh = o.battery_wh.copy()
+        # Wh per second while airborne, first guess: the minimum-power draw with camera and radio on
+        self.drain_whps = np.full(self.n, (o.hover_power_w * 0.8 + 7.0) / 3600.0)
+
+    def observe(self, o) -> None:
+        """Update each drone's own drain-rate estimate from its battery reading."""
+        used = (self.prev_wh - o.battery_wh) / self.dt_s
+        flying = o.alive & ~o.docked & (used > 0)
+        self.drain_whps[flying] = 0.95 * self.drain_whps[flying] + 0.05 * used[flying]
+        self.prev_wh = o.battery_wh.copy()
+
+    def nearest_base(self, xy: np.ndarray) -> int:
+        return int(np.argmin(np.linalg.norm(self.map.base_xy - xy, axis=1)))
+
+    def home_needed(self, i: int, o, margin: float) -> bool:
+        """True when the battery, less the reserve, no longer covers the way home times ``margin``."""
+        b = self.nearest_base(o.pos_m[i])
+        dist = float(np.linalg.norm(self.map.base_xy[b] - o.pos_m[i]))
+        t_home = dist / self.speed_mps + o.agl_m[i] / self.max_climb_mps + 10.0
+        need = self.drain_whps[i] * t_home * margin + self.p.reserve_frac * self.capacity_wh
+        return o.battery_wh[i] < need
+
+    def _action(self, v_mps: np.ndarray, climb: float, scan: bool) -> np.ndarray:
+        frac = v_mps / self.max_speed_mps
+        norm = np.linalg.norm(frac)
+        if norm > 1:
+            frac = frac / norm
+        return np.array([frac[0], frac[1], np.clip(climb, -1, 1), 1.0 if scan else -1.0, 1.0], dtype=np.float32)
+
+    def goto(self, i: int, o, target: np.ndarray, arrive: bool = False) -> np.ndarray:
+        """Fly toward ``target`` at patrol speed and AGL, around no-fly boxes, camera on."""
+        pos = o.pos_m[i]
+        aim = detour(pos, np.asarray(target, dtype=float), self.boxes)
+        d = aim - pos
+        dist = float(np.linalg.norm(d))
+        speed = self.speed_mps if not arrive else min(self.speed_mps, 0.5 * dist)
+        v = d / dist * speed if dist > 1e-6 else np.zeros(2)
+        climb = (self.agl_m[i] - o.agl_m[i]) / (2.0 * self.max_climb_mps)
+        return self._action(v, climb, scan=True)
+
+    def fly_home(self, i: int, o) -> np.ndarray | None:
+        """Return / land / charge / take off; None once the drone is back on patrol."""
+        if self.mode[i] == CHARGE:
+            if o.battery_wh[i] < self.p.charge_until_frac * self.capacity_wh:
+                return self._action(np.zeros(2), -1.0, scan=False)
+            self.mode[i] = PATROL
+            return None
+        b = self.nearest_base(o.pos_m[i])
+        base = self.map.base_xy[b]
+        if o.docked[i]:
+            self.mode[i] = CHARGE
+            return self._action(np.zeros(2), -1.0, scan=False)
+        d = base - o.pos_m[i]
+        dist = float(np.linalg.norm(d))
+        if dist < 0.4 * self.map.base_radius_m[b]:
+            return self._action(0.5 * d - 0.3 * o.vel_mps[i], -1.0, scan=False)
+        aim = detour(o.pos_m[i], base, self.boxes)
+        da = aim - o.pos_m[i]
+        v = da / max(np.linalg.norm(da), 1e-6) * min(self.speed_mps, max(0.5 * dist, 1.0))
+        climb = (self.agl_m[i] - o.agl_m[i]) / (2.0 * self.max_climb_mps)
+        return self._action(v, climb, scan=True)
+
+    def maybe_home(self, i: int, o, margin: float | None = None) -> np.ndarray | None:
+        """The home action if drone i must (or already does) go home, else None."""
+        if self.mode[i] == PATROL and self.home_needed(i, o, self.p.return_margin if margin is None else margin):
+            self.mode[i] = RETURN
+        if self.mode[i] == PATROL:
+            return None
+        return self.fly_home(i, o)
+
+
+class WaypointRoute:
+    """A drone's current route: waypoints flown in order, then back (ping-pong)."""
+
+    def __init__(self, waypoints: np.ndarray, start: int = 0):
+        self.wp = waypoints
+        self.k = int(start)
+        self.step = 1
+
+    def target(self, pos: np.ndarray, radius_m: float) -> np.ndarray:
+        if len(self.wp) > 1 and np.linalg.norm(self.wp[self.k] - pos) < radius_m:
+            if not 0 <= self.k + self.step < len(self.wp):
+                self.step = -self.step
+            self.k += self.step
+        return self.wp[self.k]
+
+
+class RulePatrol:
+    """Fixed back-and-forth lawnmower over a corridor segment assigned at start."""
+
+    name = "rule"
+    uses_global_state = False
+
+    def __init__(self, params: FlightParams | None = None):
+        self.params = params or FlightParams()
+
+    def reset(self, env, seed: int | None = None) -> None:
+        self.pilot = Pilot(env, self.params)
+        o = env.oracle()
+        n, length = self.pilot.n, o.map.length_m
+        spacing = lane_spacing_m(self.params)
+        edges = np.linspace(0.0, length, n + 1)
+        self.routes = [WaypointRoute(lawnmower(o.map, edges[i], edges[i + 1], spacing, self.pilot.boxes))
+                       for i in range(n)]
+        self.index = {a: i for i, a in enumerate(env.possible_agents)}
+
+    def act(self, obs, env):
+        o = env.oracle()
+        self.pilot.observe(o)
+        out = {}
+        for a in obs:
+            i = self.index[a]
+            home = self.pilot.maybe_home(i, o)
+            if home is not None:
+                out[a] = home
+                continue
+            tgt = self.routes[i].target(o.pos_m[i], self.params.waypoint_radius_m)
+            out[a] = self.pilot.goto(i, o, tgt)
         return out

@@ -1,6 +1,7 @@
 """Surveillance metrics, computed from step records (live, or read back from a recording).
 
-Definitions (names are the keys of :meth:`EpisodeMetrics.summary`, units in the name):
+Definitions (names are the keys of :meth:`EpisodeMetrics.summary`, units in the name;
+``docs/metrics.md`` has the full list with sources):
 
 * ``coverage_pct``: time-averaged percentage of corridor cells seen within the
   revisit window tau, averaged over steps with t >= tau (before that no cell can
@@ -16,6 +17,25 @@ Definitions (names are the keys of :meth:`EpisodeMetrics.summary`, units in the 
 * ``idleness_mean_s`` / ``idleness_worst_s``: time-averaged mean and the maximum over
   the episode of per-cell idleness (Machado et al., "Multi-agent patrolling: an
   empirical analysis of alternative architectures", MABS 2002).
+* ``crossing_detect_weakest_pct`` / ``crossing_detect_mean_pct``: probability that a
+  crossing is looked at, at the weakest entry segment and on average over segments
+  (after Agmon, Kaminka & Kraus, "Multi-robot perimeter patrol in adversarial
+  settings", ICRA 2008). The border is cut into ``segment_m`` segments; from every
+  segment, every ``crossing_every_s`` seconds from t = tau on, a virtual intruder
+  walks straight across the corridor at ``crossing_speed_mps``. It counts as looked
+  at if any step finds its cell scanned in that step. Only crossings that end
+  inside the episode count. This is the geometric (camera footprint) probability;
+  the sensor's per-frame detection probability is not applied. Needs the coverage
+  grid in the records (``wants_coverage_grid``), NaN without it.
+* resilience (NaN when no drone is lost, or the windows do not fit the episode): the
+  loss time t_f is the step in which most drones were lost (earliest on ties);
+  ``*_before_loss`` averages over [t_f - tau, t_f), ``*_after_loss`` over
+  [t_f + tau, t_f + 2 tau) (tau after the loss, once the cells the lost drones kept
+  fresh have gone stale and the survivors have re-planned). ``resilience_*_pct`` is
+  after / before x 100 for coverage and detection (100: no degradation; lower is
+  worse) and before / after x 100 for idleness (so lower is worse there too).
+  Detection before/after counts intruders by the window their entry falls in.
+* ``agl_mean_m``: mean AGL of airborne (alive, not docked) drones over drone-steps.
 * ``drones_lost``: drones that failed, crashed or ran flat.
 """
 
@@ -31,8 +51,14 @@ from twin.records import EpisodeHeader, StepRecord
 class EpisodeMetrics:
     """A listener (``env.add_listener``) that accumulates one episode's metrics."""
 
-    def __init__(self):
+    wants_coverage_grid = True
+
+    def __init__(self, segment_m: float = 100.0, crossing_speed_mps: float = 1.5,
+                 crossing_every_s: float = 10.0):
         self.header: EpisodeHeader | None = None
+        self.segment_m = segment_m
+        self.crossing_speed_mps = crossing_speed_mps
+        self.crossing_every_s = crossing_every_s
 
     def on_reset(self, header: EpisodeHeader) -> None:
         self.header = header
@@ -46,6 +72,39 @@ class EpisodeMetrics:
         self.alerts_true = 0
         self.alerts_false = 0
         self.lost = 0
+        self.lost_per_step: list[int] = []
+        self.agl_sum = 0.0
+        self.agl_count = 0
+        self._setup_crossings(header)
+
+    def _setup_crossings(self, h: EpisodeHeader) -> None:
+        x0, y0, x1, _ = h.bounds_m
+        length = x1 - x0
+        self.depth_m = h.corridor_area_km2 * 1e6 / length
+        n_seg = max(1, int(round(length / self.segment_m)))
+        self.seg_x = x0 + (np.arange(n_seg) + 0.5) * length / n_seg
+        self.seg_y0 = np.interp(self.seg_x, h.border_xy[:, 0], h.border_xy[:, 1])
+        self.grid_y0, self.grid_x0, self.cell_m = y0, x0, h.cell_m
+        self.cross_s = self.depth_m / self.crossing_speed_mps
+        end = h.max_steps * h.control_dt_s
+        self.launch_t = np.arange(h.revisit_window_s, end - self.cross_s + 1e-9, self.crossing_every_s)
+        self.looked = np.zeros((len(self.launch_t), n_seg), dtype=bool)
+        self.have_grid = False
+
+    def _observe_crossings(self, rec: StepRecord) -> None:
+        grid = rec.coverage_last_seen
+        if grid is None or len(self.launch_t) == 0:
+            return
+        self.have_grid = True
+        t = rec.t_s
+        act = np.nonzero((self.launch_t < t) & (t <= self.launch_t + self.cross_s + 1e-9))[0]
+        if len(act) == 0:
+            return
+        y = self.seg_y0[None, :] + self.crossing_speed_mps * (t - self.launch_t[act, None])
+        r = np.clip(np.floor((y - self.grid_y0) / self.cell_m).astype(np.int64), 0, grid.shape[0] - 1)
+        c = np.clip(np.floor((self.seg_x - self.grid_x0) / self.cell_m).astype(np.int64), 0, grid.shape[1] - 1)
+        seen = grid[r, c[None, :]] >= t - 0.5 * self.header.control_dt_s
+        self.looked[act] |= seen
 
     def on_step(self, rec: StepRecord) -> None:
         self.t_s = rec.t_s
@@ -53,6 +112,7 @@ class EpisodeMetrics:
         self.energy_wh += rec.energy_used_wh
         self.idle_mean.append(rec.idleness_mean_s)
         self.idle_max = max(self.idle_max, rec.idleness_max_s)
+        lost_now = 0
         for ev in rec.events:
             if ev.kind == "spawn":
                 self.spawn_t[ev.intruder] = ev.t_s
@@ -60,9 +120,64 @@ class EpisodeMetrics:
                 self.detect_t.setdefault(ev.intruder, ev.t_s)
             elif ev.kind in ("failure", "crash", "battery_empty"):
                 self.lost += 1
+                lost_now += 1
+        self.lost_per_step.append(lost_now)
         matched = rec.alert_intruder >= 0
         self.alerts_true += int(matched.sum())
         self.alerts_false += int((~matched).sum())
+        airborne = (rec.status == 0) & ~rec.docked
+        self.agl_sum += float(rec.agl_m[airborne].sum())
+        self.agl_count += int(airborne.sum())
+        self._observe_crossings(rec)
+
+    def coverage_series(self) -> tuple[np.ndarray, np.ndarray]:
+        """Step times (s) and covered fraction (0..1) at each step."""
+        if not self.coverage:
+            return np.zeros(0), np.zeros(0)
+        t, c = zip(*self.coverage, strict=True)
+        return np.array(t), np.array(c)
+
+    def _crossings(self) -> dict[str, float]:
+        done = self.launch_t + self.cross_s <= self.t_s + 1e-9
+        if not self.have_grid or not done.any():
+            return {"crossing_detect_weakest_pct": math.nan, "crossing_detect_mean_pct": math.nan}
+        per_segment = 100.0 * self.looked[done].mean(0)
+        return {"crossing_detect_weakest_pct": float(per_segment.min()),
+                "crossing_detect_mean_pct": float(per_segment.mean())}
+
+    def _detection_in(self, lo: float, hi: float) -> float:
+        ids = [i for i, t in self.spawn_t.items() if lo <= t < hi]
+        return 100.0 * sum(i in self.detect_t for i in ids) / len(ids) if ids else math.nan
+
+    def _resilience(self) -> dict[str, float]:
+        keys = ("loss_time_s", "coverage_before_loss_pct", "coverage_after_loss_pct", "resilience_coverage_pct",
+                "idleness_before_loss_s", "idleness_after_loss_s", "resilience_idleness_pct",
+                "detection_before_loss_pct", "detection_after_loss_pct", "resilience_detection_pct")
+        out = dict.fromkeys(keys, math.nan)
+        if not any(self.lost_per_step):
+            return out
+        k = int(np.argmax(self.lost_per_step))
+        t_f = self.coverage[k][0]
+        tau = self.header.revisit_window_s
+        t, c = self.coverage_series()
+        idle = np.array(self.idle_mean)
+        before = (t >= t_f - tau) & (t < t_f)
+        after = (t >= t_f + tau) & (t < t_f + 2 * tau)
+        out["loss_time_s"] = t_f
+        if not before.any() or not after.any():
+            return out
+        cb, ca = 100.0 * c[before].mean(), 100.0 * c[after].mean()
+        ib, ia = idle[before].mean(), idle[after].mean()
+        db, da = self._detection_in(t_f - tau, t_f), self._detection_in(t_f + tau, t_f + 2 * tau)
+        out.update({
+            "coverage_before_loss_pct": cb, "coverage_after_loss_pct": ca,
+            "resilience_coverage_pct": 100.0 * ca / cb if cb > 0 else math.nan,
+            "idleness_before_loss_s": ib, "idleness_after_loss_s": ia,
+            "resilience_idleness_pct": 100.0 * ib / ia if ia > 0 else math.nan,
+            "detection_before_loss_pct": db, "detection_after_loss_pct": da,
+            "resilience_detection_pct": 100.0 * da / db if db > 0 else math.nan,
+        })
+        return out
 
     def summary(self) -> dict[str, float]:
         h = self.header
@@ -85,6 +200,9 @@ class EpisodeMetrics:
             "alert_precision_pct": 100.0 * self.alerts_true / n_alerts if n_alerts else math.nan,
             "idleness_mean_s": float(np.mean(self.idle_mean)) if self.idle_mean else math.nan,
             "idleness_worst_s": self.idle_max,
+            **self._crossings(),
+            **self._resilience(),
+            "agl_mean_m": self.agl_sum / self.agl_count if self.agl_count else math.nan,
             "intrusions": float(n_int),
             "drones_lost": float(self.lost),
             "duration_s": self.t_s,

@@ -1,0 +1,124 @@
+"""Decentralized idleness-greedy patrol over a Voronoi partition among neighbours.
+
+The strong classical baseline (the paper has none like it). Each drone, using only
+what it knows itself:
+
+* its own row of ``knowledge_last_seen`` (what it saw plus what peers' broadcasts
+  merged into it, on the knowledge grid) and its own position, AGL and battery;
+* the positions carried by the messages it heard (``oracle.neighbors[i]``), kept
+  for ``forget_s`` seconds: a neighbour not heard for longer has vanished (failed,
+  jammed, out of range) and the partition is recomputed without it.
+
+Its region is the Voronoi cell of its position among itself and the neighbours it
+remembers. It flies to the region cell with the highest score
+``min(idleness, cap) - travel_weight * travel time`` (idleness-greedy with a
+distance cost, after Chevaleyre, "Theoretical analysis of the multi-agent patrolling
+problem", IAT 2004, and Machado et al., MABS 2002), keeps that target until the
+cell is seen (by anyone it hears of) or leaves its region, and picks again.
+Cells in or near no-fly zones are never targets and the pilot flies around them.
+
+Flight: patrol AGL 80 m (112 m camera swath at the 70 degree FOV, one knowledge cell
+wide, above the 70 m mast; the analytic sensor's per-frame detection is still 64 %
+of its best-altitude value), ground speed 12 m/s, above the 9.3 m/s minimum-power
+speed: it draws 96 W against 91 W but sweeps 30 % more ground per second, and a
+1200 s episode uses under half the battery. Every drone broadcasts every step (its
+knowledge is worth the 2 W). Battery returns as in :class:`agents.baselines.Pilot`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from agents.baselines import FlightParams, Pilot, in_boxes
+
+
+@dataclass
+class IdlenessParams:
+    """Tuning of the idleness-greedy patroller."""
+
+    flight: FlightParams = field(default_factory=lambda: FlightParams(speed_mps=12.0))  # see module doc
+    forget_s: float = 10.0  # a neighbour not heard for this long is dropped from the partition
+    idleness_cap_tau: float = 2.0  # idleness above cap * tau counts as cap * tau (never-seen cells)
+    travel_weight: float = 0.5  # seconds of idleness traded per second of flight to the cell
+
+
+class IdlenessPatroller:
+    """Each drone: go to the stalest reachable cell of its own Voronoi region."""
+
+    name = "idleness"
+    uses_global_state = False
+
+    def __init__(self, params: IdlenessParams | None = None):
+        self.params = params or IdlenessParams()
+
+    def reset(self, env, seed: int | None = None) -> None:
+        p = self.params
+        self.pilot = Pilot(env, p.flight)
+        o = env.oracle()
+        kx, ky = o.knowledge_grid.centers()
+        centers = np.stack([kx.ravel(), ky.ravel()], 1)
+        ok = o.knowledge_corridor & ~in_boxes(centers, self.pilot.boxes)
+        self.cells = np.nonzero(ok)[0]
+        self.centers = centers[self.cells]
+        self.tau_s = o.revisit_window_s
+        self.reach_m = 0.5 * o.knowledge_grid.cell_m
+        n = self.pilot.n
+        self.heard_t = np.full((n, n), -np.inf)
+        self.heard_xy = np.zeros((n, n, 2))
+        self.target = np.full(n, -1, dtype=np.int64)
+        self.target_seen = np.zeros(n)
+        self.index = {a: i for i, a in enumerate(env.possible_agents)}
+
+    def _listen(self, o) -> None:
+        for i in np.nonzero(o.alive)[0]:
+            js = o.neighbors[i]
+            js = js[js >= 0]
+            self.heard_t[i, js] = o.t_s
+            self.heard_xy[i, js] = o.pos_m[js]  # the position each message carried
+
+    def _region(self, i: int, o) -> np.ndarray:
+        """Indices into ``self.cells`` of drone i's Voronoi region."""
+        recent = (o.t_s - self.heard_t[i] <= self.params.forget_s)
+        recent[i] = False
+        d_me = np.linalg.norm(self.centers - o.pos_m[i], axis=1)
+        if not recent.any():
+            return np.arange(len(self.cells)), d_me
+        d_nb = np.linalg.norm(self.centers[:, None, :] - self.heard_xy[i, recent][None], axis=2).min(1)
+        mine = np.nonzero(d_me <= d_nb)[0]
+        return (mine if len(mine) else np.arange(len(self.cells))), d_me
+
+    def _choose(self, i: int, o) -> int:
+        p = self.params
+        region, d_me = self._region(i, o)
+        know = o.knowledge_last_seen[i, self.cells[region]]
+        idle = np.minimum(o.t_s - know, p.idleness_cap_tau * self.tau_s)
+        score = idle - p.travel_weight * d_me[region] / self.pilot.speed_mps
+        return int(region[np.argmax(score)])
+
+    def act(self, obs, env):
+        o = env.oracle()
+        self.pilot.observe(o)
+        self._listen(o)
+        out = {}
+        for a in obs:
+            i = self.index[a]
+            home = self.pilot.maybe_home(i, o)
+            if home is not None:
+                self.target[i] = -1
+                out[a] = home
+                continue
+            k = self.target[i]
+            if k >= 0:
+                seen = o.knowledge_last_seen[i, self.cells[k]] > self.target_seen[i]
+                reached = np.linalg.norm(self.centers[k] - o.pos_m[i]) < self.reach_m
+                region, _ = self._region(i, o)
+                if seen or reached or k not in region:
+                    k = -1
+            if k < 0:
+                k = self._choose(i, o)
+                self.target[i] = k
+                self.target_seen[i] = o.knowledge_last_seen[i, self.cells[k]]
+            out[a] = self.pilot.goto(i, o, self.centers[k])
+        return out
