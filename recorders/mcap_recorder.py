@@ -1,0 +1,257 @@
+"""``McapRecorder``: one episode to one MCAP file, readable by Foxglove and by ``replay``.
+
+    rec = McapRecorder("runs/x/episode_0000.mcap", metadata={"policy": "random"})
+    env.add_listener(rec)
+    ... fly the episode ...
+    rec.close()          # or env.close(); writes the summary and footer
+
+File layout (zstd chunks, Foxglove protobuf schemas; log times are simulation time,
+``EPOCH_NS`` + t_s, never wall clock):
+
+* metadata record ``bordertwin``: ``scenario_name``, ``scenario_text`` (the file as
+  written), ``scenario_resolved`` (JSON of ``twin.config.scenario_to_dict``, overrides
+  included), ``seed``, ``policy``, ``checkpoint_hash``, ``bordertwin_version``,
+  ``header`` (the EpisodeHeader as JSON), ``epoch_ns``. Written first, so a
+  truncated file still has it.
+* ``/scene`` ``foxglove.SceneUpdate``: entity ``map`` once (border, bases, no-fly and
+  jamming zones, decoys, emitters), then each step ``drones`` (spheres at altitude
+  with a stalk to the ground; blue cruising, green scanning, grey docked),
+  ``intruders`` (red cubes, orange once detected) and ``alerts`` (yellow true,
+  magenta false).
+* ``/drones/drone_<i>/image`` ``foxglove.CompressedImage`` (JPEG): only if the step
+  record carries ``camera_frames`` (mapping drone index -> H x W grey or H x W x 3
+  RGB uint8 frame, or JPEG bytes) and ``images=True``.
+* ``/events`` ``foxglove.Log``: one per ``twin.records.Event``.
+* ``/bordertwin/metrics`` and ``/bordertwin/state``: see ``recorders.schema``; the
+  state carries the cells seen each step, from which readers rebuild the truth
+  coverage grid of every step (``coverage=False`` leaves them out and stops asking
+  the env for the grid).
+
+A recorder killed mid-episode leaves a file without summary; readers keep every
+complete chunk (``replay.reader``). The file is flushed after every finished chunk.
+If the same recorder sees a second ``on_reset`` it closes the first file and writes
+the next episode to ``<stem>-1.mcap``, ``<stem>-2.mcap``, ...
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.Log_pb2 import Log
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from mcap.writer import CompressionType, Writer
+from mcap_protobuf.schema import register_schema
+
+from recorders.schema import (
+    METRICS_TOPIC,
+    STATE_TOPIC,
+    Metrics,
+    encode_step,
+    event_text,
+    header_to_json,
+)
+from twin.records import EpisodeHeader, StepRecord
+
+EPOCH_NS = 1_767_225_600 * 10**9  # 2026-01-01T00:00:00Z, time zero of every episode
+METADATA_NAME = "bordertwin"
+SCENE_TOPIC = "/scene"
+EVENTS_TOPIC = "/events"
+FRAME = "world"
+LEVELS = {"failure": Log.ERROR, "crash": Log.ERROR, "battery_empty": Log.ERROR, "false_alarm": Log.WARNING,
+          "comms_loss": Log.WARNING, "jam_enter": Log.WARNING, "no_fly_enter": Log.WARNING,
+          "detection": Log.INFO, "spawn": Log.INFO}
+DRONE_SIZE_M = 25.0  # drawn size, far larger than a real drone so it shows on a 5 km map
+INTRUDER_SIZE_M = 20.0
+JPEG_QUALITY = 85
+
+
+def encode_jpeg(frame) -> bytes:
+    """JPEG bytes of a camera frame: H x W grey or H x W x 3 RGB uint8 (bytes pass through)."""
+    if isinstance(frame, bytes | bytearray):
+        return bytes(frame)
+    a = np.ascontiguousarray(frame)
+    ok, jpg = cv2.imencode(".jpg", a if a.ndim == 2 else cv2.cvtColor(a, cv2.COLOR_RGB2BGR),
+                           [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+    if not ok:
+        raise ValueError(f"camera frame of shape {a.shape} could not be JPEG-encoded")
+    return jpg.tobytes()
+
+
+def sim_ns(t_s: float) -> int:
+    """Simulation time in ns since the fixed epoch."""
+    return EPOCH_NS + int(round(t_s * 1e9))
+
+
+def _rgba(c, r, g, b, a=1.0):
+    c.r, c.g, c.b, c.a = r, g, b, a
+
+
+class McapRecorder:
+    """Env listener writing one MCAP file per episode."""
+
+    def __init__(self, path: str | Path, *, metadata: dict[str, str] | None = None, images: bool = True,
+                 chunk_size: int = 256 * 1024, coverage: bool = True):
+        self.path = Path(path)  # file of the first episode
+        self.metadata = dict(metadata or {})  # extra metadata: policy, checkpoint_hash, scenario_resolved...
+        self.images = images  # write camera frames when records carry them
+        self.chunk_size = chunk_size  # bytes of messages per zstd chunk (what a hard kill can lose)
+        self.wants_coverage_grid = coverage  # record the cells seen each step (needs the env's grid)
+        self.paths: list[Path] = []  # every file written, in order
+        self._writer: Writer | None = None
+
+    def on_reset(self, header: EpisodeHeader) -> None:
+        self.close()
+        k = len(self.paths)
+        path = self.path if k == 0 else self.path.with_name(f"{self.path.stem}-{k}{self.path.suffix}")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.paths.append(path)
+        self._file = open(path, "wb")  # noqa: SIM115 - closed in close()
+        self._writer = w = Writer(self._file, chunk_size=self.chunk_size, compression=CompressionType.ZSTD)
+        w.start(profile="", library="bordertwin")
+        from bordertwin import __version__
+
+        meta = {"scenario_name": header.scenario_name, "scenario_text": header.scenario_text,
+                "scenario_path": header.scenario_path, "seed": str(header.seed),
+                "bordertwin_version": __version__, "epoch_ns": str(EPOCH_NS),
+                "header": header_to_json(header), "policy": "", "checkpoint_hash": ""}
+        meta.update({k: str(v) for k, v in self.metadata.items()})
+        w.add_metadata(METADATA_NAME, meta)
+        self._file.flush()
+        self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
+        self._header = header
+        self._detections = self._false_alarms = 0
+        self._pos = self._file.tell()
+        self._write(SCENE_TOPIC, self._static_scene(header), EPOCH_NS)
+
+    def _channel(self, topic: str, cls) -> int:
+        ch = self._channels.get(topic)
+        if ch is None:
+            name = cls.DESCRIPTOR.full_name
+            if name not in self._schemas:
+                self._schemas[name] = register_schema(self._writer, cls)
+            ch = self._channels[topic] = self._writer.register_channel(topic, "protobuf", self._schemas[name])
+        return ch
+
+    def _write(self, topic: str, msg, t_ns: int) -> None:
+        self._writer.add_message(self._channel(topic, type(msg)), log_time=t_ns, data=msg.SerializeToString(),
+                                 publish_time=t_ns)
+
+    def on_step(self, rec: StepRecord) -> None:
+        if self._writer is None:
+            return
+        t_ns = sim_ns(rec.t_s)
+        self._write(STATE_TOPIC, encode_step(rec), t_ns)
+        self._write(SCENE_TOPIC, self._scene(rec, t_ns), t_ns)
+        self._write(METRICS_TOPIC, self._metrics(rec), t_ns)
+        for ev in rec.events:
+            log = Log(level=LEVELS.get(ev.kind, Log.INFO), message=event_text(ev), name=ev.kind, file="twin")
+            log.timestamp.FromNanoseconds(sim_ns(ev.t_s))
+            self._write(EVENTS_TOPIC, log, t_ns)
+        frames = getattr(rec, "camera_frames", None)
+        if self.images and frames:
+            for i, frame in frames.items():
+                img = CompressedImage(frame_id=f"drone_{i}_camera", format="jpeg", data=encode_jpeg(frame))
+                img.timestamp.FromNanoseconds(t_ns)
+                self._write(f"/drones/drone_{i}/image", img, t_ns)
+        pos = self._file.tell()
+        if pos != self._pos:  # a chunk was written: make it durable
+            self._file.flush()
+            self._pos = pos
+
+    def _metrics(self, rec: StepRecord) -> Metrics:
+        alive = rec.status == 0
+        self._detections += int(rec.alert_first.sum())
+        self._false_alarms += int((rec.alert_intruder < 0).sum())
+        return Metrics(t_s=rec.t_s, coverage_pct=100.0 * rec.coverage_frac, idleness_mean_s=rec.idleness_mean_s,
+                       idleness_max_s=rec.idleness_max_s,
+                       mean_battery_wh=float(rec.battery_wh[alive].mean()) if alive.any() else 0.0,
+                       drones_alive=float(alive.sum()), intruders_in_corridor=float(len(rec.intruder_id)),
+                       detections_total=float(self._detections), false_alarms_total=float(self._false_alarms),
+                       reward_mean=float(rec.rewards[alive].mean()) if alive.any() else 0.0,
+                       reward_total=float(rec.rewards.sum()))
+
+    def _scene(self, rec: StepRecord, t_ns: int) -> SceneUpdate:
+        up = SceneUpdate()
+        e = up.entities.add(id="drones", frame_id=FRAME)
+        e.timestamp.FromNanoseconds(t_ns)
+        stalk = e.lines.add(type=2, thickness=1.0, scale_invariant=True)
+        _rgba(stalk.color, 0.6, 0.6, 0.6, 0.8)
+        alive = np.nonzero(rec.status == 0)[0]
+        xs, ys = rec.pos_m[alive, 0].tolist(), rec.pos_m[alive, 1].tolist()
+        zs, gs = rec.alt_msl_m[alive].tolist(), (rec.alt_msl_m[alive] - rec.agl_m[alive]).tolist()
+        scan, dock = rec.scanning[alive].tolist(), rec.docked[alive].tolist()
+        for x, y, z, g, sc, dk in zip(xs, ys, zs, gs, scan, dock, strict=True):
+            s = e.spheres.add()
+            p = s.pose.position
+            p.x, p.y, p.z = x, y, z
+            s.pose.orientation.w = 1.0
+            s.size.x = s.size.y = s.size.z = DRONE_SIZE_M
+            _rgba(s.color, *((0.5, 0.5, 0.5) if dk else (0.1, 0.8, 0.2) if sc else (0.2, 0.4, 1.0)))
+            a, b = stalk.points.add(), stalk.points.add()
+            a.x, a.y, a.z = x, y, g
+            b.x, b.y, b.z = x, y, z
+        e = up.entities.add(id="intruders", frame_id=FRAME)
+        e.timestamp.FromNanoseconds(t_ns)
+        for (x, y), det in zip(rec.intruder_xy.tolist(), rec.intruder_detected.tolist(), strict=True):
+            c = e.cubes.add()
+            c.pose.position.x, c.pose.position.y, c.pose.position.z = x, y, INTRUDER_SIZE_M / 2
+            c.pose.orientation.w = 1.0
+            c.size.x = c.size.y = c.size.z = INTRUDER_SIZE_M
+            _rgba(c.color, *((1.0, 0.6, 0.0) if det else (0.9, 0.1, 0.1)))
+        e = up.entities.add(id="alerts", frame_id=FRAME)
+        e.timestamp.FromNanoseconds(t_ns)
+        for (x, y), j in zip(rec.alert_xy.tolist(), rec.alert_intruder.tolist(), strict=True):
+            s = e.spheres.add()
+            s.pose.position.x, s.pose.position.y, s.pose.position.z = x, y, 5.0
+            s.pose.orientation.w = 1.0
+            s.size.x = s.size.y = s.size.z = 40.0
+            _rgba(s.color, *((1.0, 1.0, 0.0, 0.6) if j >= 0 else (1.0, 0.0, 1.0, 0.6)))
+        return up
+
+    def _static_scene(self, h: EpisodeHeader) -> SceneUpdate:
+        up = SceneUpdate()
+        e = up.entities.add(id="map", frame_id=FRAME)
+        e.timestamp.FromNanoseconds(EPOCH_NS)
+
+        def line(points, kind, rgba, thickness=2.0):
+            ln = e.lines.add(type=kind, thickness=thickness, scale_invariant=True)
+            _rgba(ln.color, *rgba)
+            for x, y in np.asarray(points).tolist():
+                p = ln.points.add()
+                p.x, p.y = x, y
+
+        line(h.border_xy, 0, (1.0, 1.0, 1.0, 1.0), 3.0)
+        for poly in h.no_fly_polygons:
+            line(poly, 1, (1.0, 0.2, 0.2, 1.0))
+        ang = np.linspace(0, 2 * np.pi, 48, endpoint=False)
+        for c, r in zip(h.jam_center, h.jam_radius_m, strict=True):
+            line(c + r * np.stack([np.cos(ang), np.sin(ang)], 1), 1, (0.7, 0.3, 1.0, 1.0))
+        for x, y in h.base_xy.tolist():
+            cy = e.cylinders.add()
+            cy.pose.position.x, cy.pose.position.y, cy.pose.position.z = x, y, 2.0
+            cy.pose.orientation.w = 1.0
+            cy.size.x = cy.size.y = 60.0
+            cy.size.z = 4.0
+            _rgba(cy.color, 0.9, 0.9, 0.2)
+        for pts, rgba in ((h.decoy_xy, (0.6, 0.6, 0.6, 1.0)), (h.emitter_xy, (0.7, 0.3, 1.0, 1.0))):
+            for x, y in np.asarray(pts).reshape(-1, 2).tolist():
+                c = e.cubes.add()
+                c.pose.position.x, c.pose.position.y, c.pose.position.z = x, y, 5.0
+                c.pose.orientation.w = 1.0
+                c.size.x = c.size.y = c.size.z = 10.0
+                _rgba(c.color, *rgba)
+        return up
+
+    def close(self) -> None:
+        """Finish the current file (summary, footer); safe to call twice."""
+        if self._writer is not None:
+            self._writer.finish()
+            self._file.close()
+            self._writer = None
+
+    on_close = close
+
