@@ -58,11 +58,13 @@ def audit(rec: Recording) -> dict:
         jam += (r.jammed > 0) * (r.status == 0) * h.control_dt_s
     every = max(1, math.ceil(len(steps) / COVERAGE_SAMPLES))
     coverage = [(r.t_s, 100.0 * r.coverage_frac) for r in steps[every - 1::every]]
-    metrics = EpisodeMetrics()
-    metrics.on_reset(h)
-    for r in rec.iter_steps():
-        metrics.on_step(r)
-    summary = {k: _num(v) for k, v in metrics.summary().items()}
+    summary = {}
+    if steps:
+        metrics = EpisodeMetrics()
+        metrics.on_reset(h)
+        for r in rec.iter_steps():
+            metrics.on_step(r)
+        summary = {k: _num(v) for k, v in metrics.summary().items()}
     return {
         "file": str(rec.path),
         "scenario": h.scenario_name,
@@ -127,7 +129,7 @@ def format_audit(a: dict) -> str:
     out.append("coverage over time: " + ", ".join(f"{t:.0f} s {c:.1f}%" for t, c in a["coverage"]))
     out.append("")
     out.append("metrics")
-    width = max(len(k) for k in a["metrics"])
+    width = max((len(k) for k in a["metrics"]), default=0)
     for k, v in a["metrics"].items():
         out.append(f"  {k:<{width}}  {'n/a' if v is None else f'{v:12.2f}'}")
     return "\n".join(out)

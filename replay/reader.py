@@ -36,6 +36,8 @@ from recorders.schema import (
 )
 from twin.records import EpisodeHeader, StepRecord
 
+MAGIC = b"\x89MCAP0\r\n"
+
 
 class RecordingError(ValueError):
     """A file that is not a readable bordertwin recording (one line, names the file)."""
@@ -79,6 +81,8 @@ def scan(path: str | Path) -> Scan:
     if not p.is_file():
         raise RecordingError(f"{p}: no such file")
     data = p.read_bytes()
+    if not data.startswith(MAGIC):
+        raise RecordingError(f"{p}: not an MCAP file")
     reader = StreamReader(io.BytesIO(data), emit_chunks=True, record_size_limit=len(data))
     schemas: dict[int, Schema] = {}
     channels: dict[int, Channel] = {}
@@ -112,9 +116,7 @@ def scan(path: str | Path) -> Scan:
             if isinstance(r, Footer):
                 complete = True
     except InvalidMagic:
-        if not data.startswith(b"\x89MCAP0\r\n"):
-            raise RecordingError(f"{p}: not an MCAP file") from None
-        problem = "no end magic"
+        problem = "bad end magic"
     except Exception as e:  # noqa: BLE001 - any decoding failure past the magic means a cut or corrupt tail
         problem = f"{type(e).__name__}: {e}".rstrip(": ") if str(e) else type(e).__name__
     return Scan(p, metadata, messages, schemas, n_chunks, complete, problem)

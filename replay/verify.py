@@ -4,7 +4,8 @@
     result.ok, result.steps, result.divergence   # Divergence(step, entity, field, recorded, replayed)
 
 The scenario is rebuilt from the ``scenario_resolved`` metadata (the fully resolved
-scenario, overrides included), the env is reset with the recorded seed, and each
+scenario, overrides included; files without it fall back to the scenario text plus
+the swarm size, episode length and time step from the header), the env is reset with the recorded seed, and each
 recorded step's actions are fed back for the drones still alive. After every step
 the re-simulated :class:`twin.records.StepRecord` must equal the recorded one
 bit for bit (NaN equals NaN): every array and scalar field, the reward terms, the
@@ -17,13 +18,15 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import tempfile
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from recorders.schema import ARRAY_FIELDS, SCALAR_FIELDS, header_to_json
 from replay.reader import Recording, RecordingError, read_recording
-from twin.config import Scenario, ScenarioError, apply_overrides, scenario_to_dict
+from twin.config import Scenario, ScenarioError, apply_overrides, load_scenario, scenario_to_dict
 from twin.env import BorderEnv
 from twin.records import StepRecord
 
@@ -54,10 +57,28 @@ class VerifyResult:
         return self.divergence is None
 
 
-def scenario_from_metadata(meta: dict[str, str], label: str) -> Scenario:
-    """The exact scenario an episode ran, from its ``scenario_resolved`` metadata."""
+def _from_text(meta: dict[str, str], header, label: str) -> Scenario:
+    """Fallback for files without ``scenario_resolved``: the scenario text plus the
+    overrides the header shows (swarm size, episode length, time step)."""
+    text = meta.get("scenario_text", "")
+    if not text:
+        raise RecordingError(f"{label}: no scenario in the metadata; cannot re-simulate")
+    with tempfile.TemporaryDirectory() as d:
+        p = Path(d) / "scenario.toml"
+        p.write_text(text)
+        try:
+            sc = load_scenario(p, n_drones=header.n_drones, max_steps=header.max_steps,
+                               control_dt_s=header.control_dt_s, physics_substeps=header.physics_substeps)
+        except ScenarioError as e:
+            raise RecordingError(f"{label}: recorded scenario text no longer loads: {e}") from None
+    return dataclasses.replace(sc, source_text=text, source_path=meta.get("scenario_path", ""))
+
+
+def scenario_from_metadata(meta: dict[str, str], label: str, header=None) -> Scenario:
+    """The exact scenario an episode ran, from its ``scenario_resolved`` metadata (or,
+    without it, from the scenario text and the header's overrides)."""
     if "scenario_resolved" not in meta:
-        raise RecordingError(f"{label}: no 'scenario_resolved' metadata; cannot re-simulate")
+        return _from_text(meta, header, label)
     resolved = json.loads(meta["scenario_resolved"])
     try:
         sc = apply_overrides(Scenario(), **resolved)
@@ -150,7 +171,7 @@ def _short(v):
 def verify(recording: Recording) -> VerifyResult:
     """Re-simulate ``recording`` and compare; see the module docstring."""
     label = str(recording.path)
-    sc = scenario_from_metadata(recording.metadata, label)
+    sc = scenario_from_metadata(recording.metadata, label, recording.header)
     env = BorderEnv(sc)
     col = _Collector(recording.has_coverage)
     env.add_listener(col)
