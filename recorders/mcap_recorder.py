@@ -18,9 +18,10 @@ File layout (zstd chunks, Foxglove protobuf schemas; log times are simulation ti
   with a stalk to the ground; blue cruising, green scanning, grey docked),
   ``intruders`` (red cubes, orange once detected) and ``alerts`` (yellow true,
   magenta false).
-* ``/drones/drone_<i>/image`` ``foxglove.CompressedImage`` (JPEG): only if the step
-  record carries ``camera_frames`` (mapping drone index -> H x W grey or H x W x 3
-  RGB uint8 frame, or JPEG bytes) and ``images=True``.
+* ``/drones/drone_<i>/image`` ``foxglove.CompressedImage`` (JPEG): with ``images=True``
+  the recorder sets ``wants_camera_frames`` and writes the step record's
+  ``camera_frames`` (drone index -> H x W grey or H x W x 3 RGB uint8, or JPEG
+  bytes) when the twin's camera sensor produced any.
 * ``/events`` ``foxglove.Log``: one per ``twin.records.Event``.
 * ``/bordertwin/metrics`` and ``/bordertwin/state``: see ``recorders.schema``; the
   state carries the cells seen each step, from which readers rebuild the truth
@@ -39,9 +40,17 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from foxglove_schemas_protobuf.Color_pb2 import Color
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
 from foxglove_schemas_protobuf.Log_pb2 import Log
+from foxglove_schemas_protobuf.Point3_pb2 import Point3
+from foxglove_schemas_protobuf.Pose_pb2 import Pose
+from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
+from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+from foxglove_schemas_protobuf.SpherePrimitive_pb2 import SpherePrimitive
+from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
@@ -53,6 +62,7 @@ from recorders.schema import (
     event_text,
     header_to_json,
 )
+from recorders.wire import PackedItems, field_record
 from twin.records import EpisodeHeader, StepRecord
 
 EPOCH_NS = 1_767_225_600 * 10**9  # 2026-01-01T00:00:00Z, time zero of every episode
@@ -89,6 +99,17 @@ def _rgba(c, r, g, b, a=1.0):
     c.r, c.g, c.b, c.a = r, g, b, a
 
 
+STATE_RGB = {"cruise": (0.2, 0.4, 1.0), "scan": (0.1, 0.8, 0.2), "dock": (0.5, 0.5, 0.5)}
+_SPHERES = PackedItems(SceneEntity, "spheres", SpherePrimitive(
+    pose=Pose(position=Vector3(x=1.0e9 + 1, y=1.0e9 + 2, z=1.0e9 + 3), orientation=Quaternion(w=1.0)),
+    size=Vector3(x=DRONE_SIZE_M, y=DRONE_SIZE_M, z=DRONE_SIZE_M), color=Color(r=1e9 + 4, g=1e9 + 5, b=1e9 + 6, a=1.0)),
+    {"x": 1.0e9 + 1, "y": 1.0e9 + 2, "z": 1.0e9 + 3, "r": 1e9 + 4, "g": 1e9 + 5, "b": 1e9 + 6})
+_POINTS = PackedItems(LinePrimitive, "points", Point3(x=1.0e9 + 1, y=1.0e9 + 2, z=1.0e9 + 3),
+                      {"x": 1.0e9 + 1, "y": 1.0e9 + 2, "z": 1.0e9 + 3})
+_STALK = LinePrimitive(type=LinePrimitive.LINE_LIST, thickness=1.0, scale_invariant=True,
+                       color=Color(r=0.6, g=0.6, b=0.6, a=0.8))
+
+
 class McapRecorder:
     """Env listener writing one MCAP file per episode."""
 
@@ -97,6 +118,7 @@ class McapRecorder:
         self.path = Path(path)  # file of the first episode
         self.metadata = dict(metadata or {})  # extra metadata: policy, checkpoint_hash, scenario_resolved...
         self.images = images  # write camera frames when records carry them
+        self.wants_camera_frames = images  # ask the env for them (camera sensor only)
         self.chunk_size = chunk_size  # bytes of messages per zstd chunk (what a hard kill can lose)
         self.wants_coverage_grid = coverage  # record the cells seen each step (needs the env's grid)
         self.paths: list[Path] = []  # every file written, in order
@@ -137,15 +159,17 @@ class McapRecorder:
         return ch
 
     def _write(self, topic: str, msg, t_ns: int) -> None:
-        self._writer.add_message(self._channel(topic, type(msg)), log_time=t_ns, data=msg.SerializeToString(),
-                                 publish_time=t_ns)
+        self._write_bytes(topic, type(msg), msg.SerializeToString(), t_ns)
+
+    def _write_bytes(self, topic: str, cls, data: bytes, t_ns: int) -> None:
+        self._writer.add_message(self._channel(topic, cls), log_time=t_ns, data=data, publish_time=t_ns)
 
     def on_step(self, rec: StepRecord) -> None:
         if self._writer is None:
             return
         t_ns = sim_ns(rec.t_s)
         self._write(STATE_TOPIC, encode_step(rec), t_ns)
-        self._write(SCENE_TOPIC, self._scene(rec, t_ns), t_ns)
+        self._write_bytes(SCENE_TOPIC, SceneUpdate, self._scene(rec, t_ns), t_ns)
         self._write(METRICS_TOPIC, self._metrics(rec), t_ns)
         for ev in rec.events:
             log = Log(level=LEVELS.get(ev.kind, Log.INFO), message=event_text(ev), name=ev.kind, file="twin")
@@ -174,26 +198,22 @@ class McapRecorder:
                        reward_mean=float(rec.rewards[alive].mean()) if alive.any() else 0.0,
                        reward_total=float(rec.rewards.sum()))
 
-    def _scene(self, rec: StepRecord, t_ns: int) -> SceneUpdate:
+    def _scene(self, rec: StepRecord, t_ns: int) -> bytes:
+        """The step's SceneUpdate, serialized; the drone entity is packed with numpy (recorders.wire)."""
+        alive = rec.status == 0
+        pos, alt = rec.pos_m[alive], rec.alt_msl_m[alive]
+        color = np.where(rec.docked[alive, None], STATE_RGB["dock"],
+                         np.where(rec.scanning[alive, None], STATE_RGB["scan"], STATE_RGB["cruise"]))
+        drones = SceneEntity(id="drones", frame_id=FRAME)
+        drones.timestamp.FromNanoseconds(t_ns)
+        ends = np.empty((2 * len(pos), 3))  # stalk from the ground under each drone up to it
+        ends[0::2, :2] = ends[1::2, :2] = pos
+        ends[0::2, 2] = alt - rec.agl_m[alive]
+        ends[1::2, 2] = alt
+        stalk = _STALK.SerializeToString() + _POINTS.encode(x=ends[:, 0], y=ends[:, 1], z=ends[:, 2])
+        entity = (drones.SerializeToString() + field_record(11, stalk)
+                  + _SPHERES.encode(x=pos[:, 0], y=pos[:, 1], z=alt, r=color[:, 0], g=color[:, 1], b=color[:, 2]))
         up = SceneUpdate()
-        e = up.entities.add(id="drones", frame_id=FRAME)
-        e.timestamp.FromNanoseconds(t_ns)
-        stalk = e.lines.add(type=2, thickness=1.0, scale_invariant=True)
-        _rgba(stalk.color, 0.6, 0.6, 0.6, 0.8)
-        alive = np.nonzero(rec.status == 0)[0]
-        xs, ys = rec.pos_m[alive, 0].tolist(), rec.pos_m[alive, 1].tolist()
-        zs, gs = rec.alt_msl_m[alive].tolist(), (rec.alt_msl_m[alive] - rec.agl_m[alive]).tolist()
-        scan, dock = rec.scanning[alive].tolist(), rec.docked[alive].tolist()
-        for x, y, z, g, sc, dk in zip(xs, ys, zs, gs, scan, dock, strict=True):
-            s = e.spheres.add()
-            p = s.pose.position
-            p.x, p.y, p.z = x, y, z
-            s.pose.orientation.w = 1.0
-            s.size.x = s.size.y = s.size.z = DRONE_SIZE_M
-            _rgba(s.color, *((0.5, 0.5, 0.5) if dk else (0.1, 0.8, 0.2) if sc else (0.2, 0.4, 1.0)))
-            a, b = stalk.points.add(), stalk.points.add()
-            a.x, a.y, a.z = x, y, g
-            b.x, b.y, b.z = x, y, z
         e = up.entities.add(id="intruders", frame_id=FRAME)
         e.timestamp.FromNanoseconds(t_ns)
         for (x, y), det in zip(rec.intruder_xy.tolist(), rec.intruder_detected.tolist(), strict=True):
@@ -210,7 +230,7 @@ class McapRecorder:
             s.pose.orientation.w = 1.0
             s.size.x = s.size.y = s.size.z = 40.0
             _rgba(s.color, *((1.0, 1.0, 0.0, 0.6) if j >= 0 else (1.0, 0.0, 1.0, 0.6)))
-        return up
+        return field_record(2, entity) + up.SerializeToString()
 
     def _static_scene(self, h: EpisodeHeader) -> SceneUpdate:
         up = SceneUpdate()

@@ -72,6 +72,7 @@ class RerunRecorder:
         self.rrd_path = Path(rrd_path) if rrd_path is not None else None  # .rrd file to write
         self.live = live  # None, "spawn" (start a viewer) or "connect" (to a running one)
         self.images = images  # log camera frames when records carry them
+        self.wants_camera_frames = images  # ask the env for them (camera sensor only)
         self.name = name  # recording name shown in the viewer
         self.heatmap_every = heatmap_every  # steps between coverage heatmaps (0: none)
         self.flush_every = flush_every or (10 if live else 200)  # steps buffered per send_columns

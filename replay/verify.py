@@ -84,10 +84,23 @@ def scenario_from_metadata(meta: dict[str, str], label: str, header=None) -> Sce
         sc = apply_overrides(Scenario(), **resolved)
     except ScenarioError as e:
         raise RecordingError(f"{label}: recorded scenario no longer loads: {e}") from None
-    if json.loads(json.dumps(scenario_to_dict(sc))) != resolved:
-        raise RecordingError(f"{label}: recorded scenario does not round-trip through twin.config")
+    bad = _changed_key(resolved, json.loads(json.dumps(scenario_to_dict(sc))))
+    if bad:
+        raise RecordingError(f"{label}: recorded scenario key '{bad}' does not load back the same")
     return dataclasses.replace(sc, source_text=meta.get("scenario_text", ""),
                                source_path=meta.get("scenario_path", ""))
+
+
+def _changed_key(recorded, rebuilt, prefix: str = "") -> str | None:
+    """First recorded key whose value the rebuilt scenario does not reproduce (keys added to
+    twin.config since the recording are fine: they take their defaults)."""
+    if isinstance(recorded, dict) and isinstance(rebuilt, dict):
+        for k, v in recorded.items():
+            bad = _changed_key(v, rebuilt.get(k), f"{prefix}.{k}" if prefix else k)
+            if bad:
+                return bad
+        return None
+    return None if recorded == rebuilt else prefix
 
 
 class _Collector:

@@ -204,3 +204,18 @@ def test_simulate_records_by_default_and_respects_no_record(tmp_path, monkeypatc
     assert "exists" in err and "--force" in err and len(err.splitlines()) == 1
     assert main([*args, "--out", "mine", "--force", "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["recording"] == [str(Path("mine") / "normal-random-seed2.mcap")]
+
+
+def test_packed_spheres_decode_like_ordinary_protobuf():
+    from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+
+    from recorders.mcap_recorder import _SPHERES, DRONE_SIZE_M
+
+    xyz = np.array([[0.0, -3.5, 120.25], [4999.75, 1e-7, 0.0]])
+    rgb = np.array([[0.2, 0.4, 1.0], [0.0, 0.8, 0.2]])
+    e = SceneEntity.FromString(_SPHERES.encode(x=xyz[:, 0], y=xyz[:, 1], z=xyz[:, 2], r=rgb[:, 0], g=rgb[:, 1], b=rgb[:, 2]))
+    assert len(e.spheres) == 2
+    for s, p, c in zip(e.spheres, xyz, rgb, strict=True):
+        assert [s.pose.position.x, s.pose.position.y, s.pose.position.z] == p.tolist()
+        assert [s.color.r, s.color.g, s.color.b, s.color.a] == [*c.tolist(), 1.0]
+        assert s.size.x == s.size.y == s.size.z == DRONE_SIZE_M and s.pose.orientation.w == 1.0

@@ -5,7 +5,7 @@
 rewrites ``tests/golden/*.mcap`` on purpose after an intended behaviour change.
 ``tests/golden/test_golden.py`` re-runs each case, decodes every message of both
 files into a canonical form (:func:`canonical`: the ``bordertwin`` metadata minus
-the package version, then per message its topic, log time and the protobuf as a
+:data:`VOLATILE_METADATA`, then per message its topic, log time and the protobuf as a
 dict with every field) and compares them with :data:`REL_TOL` / :data:`ABS_TOL`
 on floats (exact on everything else); it also runs ``verify`` on each golden file.
 """
@@ -33,7 +33,10 @@ ABS_TOL = 1e-9  # absolute float tolerance (values near zero)
 N_DRONES = 4
 STEPS = 60
 POLICY = "random"
-VOLATILE_METADATA = ("bordertwin_version",)
+# not compared: the package version, and the resolved scenario (an input; keys added to
+# twin.config change it without changing behaviour; what the scenario does shows in
+# the header and the messages)
+VOLATILE_METADATA = ("bordertwin_version", "scenario_resolved")
 
 
 @dataclass(frozen=True)
@@ -66,7 +69,6 @@ def canonical(path: Path) -> tuple[dict, list[tuple[str, int, dict]]]:
     """(metadata, [(topic, log_time_ns, message as dict)]) of a recording."""
     sc = scan(path)
     meta = {k: v for k, v in sc.metadata.get("bordertwin", {}).items() if k not in VOLATILE_METADATA}
-    meta["scenario_resolved"] = json.loads(meta.get("scenario_resolved", "null"))
     meta["header"] = json.loads(meta.get("header", "null"))
     decode = decoder_for_scan(sc)
     msgs = [(m.topic, m.log_time_ns, MessageToDict(decode(m), always_print_fields_with_no_presence=True,
