@@ -19,7 +19,7 @@ that follow the curved border, spaced one camera swath apart.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -132,10 +132,16 @@ def _segment_hits_box(p: np.ndarray, q: np.ndarray, box: np.ndarray) -> bool:
     return t1 - t0 > 1e-9
 
 
-def detour(p: np.ndarray, q: np.ndarray, boxes: np.ndarray) -> np.ndarray:
-    """Next point to fly to on the way from p to q: q itself, or the best corner of a box in the way."""
-    for box in boxes:
-        if in_boxes(p, box[None])[0] or not _segment_hits_box(p, q, box):
+def detour(p: np.ndarray, q: np.ndarray, boxes: np.ndarray, *inner: np.ndarray) -> np.ndarray:
+    """Next point to fly to on the way from p to q: q itself, or the best corner of a box in the way.
+
+    A drone already inside a box's margin avoids the same zone with the next smaller
+    margin of ``inner`` instead; inside all of them it flies straight on (out of the zone)."""
+    for k in range(len(boxes)):
+        box = next((b[k] for b in (boxes, *inner) if not in_boxes(p, b[k][None])[0]), None)
+        if box is None:
+            continue
+        if not _segment_hits_box(p, q, box):
             continue
         grow = 5.0
         corners = np.array([[box[0] - grow, box[1] - grow], [box[2] + grow, box[1] - grow],
@@ -145,6 +151,8 @@ def detour(p: np.ndarray, q: np.ndarray, boxes: np.ndarray) -> np.ndarray:
             if _segment_hits_box(p, c, box):
                 continue
             length = np.linalg.norm(c - p) + np.linalg.norm(q - c)
+            if _segment_hits_box(c, q, box):  # still blocked from there: a second corner is needed
+                length += 2 * ((box[2] - box[0]) + (box[3] - box[1]))
             if length < best_len:
                 best, best_len = c, length
         if best is not None:
@@ -199,6 +207,7 @@ class Pilot:
         self.capacity_wh = o.battery_capacity_wh
         self.speed_mps = params.speed_mps if params.speed_mps > 0 else o.cruise_speed_mps
         self.boxes = no_fly_boxes(o.map, params.no_fly_margin_m)
+        self.inner_boxes = [no_fly_boxes(o.map, m) for m in (0.5 * params.no_fly_margin_m, 0.0)]
         self.agl_m = params.patrol_agl_m + (np.arange(self.n) % 5) * params.agl_stagger_m
         self.mode = np.full(self.n, PATROL, dtype=np.int8)
         self.prev_wh = o.battery_wh.copy()
@@ -233,7 +242,7 @@ class Pilot:
     def goto(self, i: int, o, target: np.ndarray, arrive: bool = False) -> np.ndarray:
         """Fly toward ``target`` at patrol speed and AGL, around no-fly boxes, camera on."""
         pos = o.pos_m[i]
-        aim = detour(pos, np.asarray(target, dtype=float), self.boxes)
+        aim = detour(pos, np.asarray(target, dtype=float), self.boxes, *self.inner_boxes)
         d = aim - pos
         dist = float(np.linalg.norm(d))
         speed = self.speed_mps if not arrive else min(self.speed_mps, 0.5 * dist)
@@ -257,7 +266,7 @@ class Pilot:
         dist = float(np.linalg.norm(d))
         if dist < 0.4 * self.map.base_radius_m[b]:
             return self._action(0.5 * d - 0.3 * o.vel_mps[i], -1.0, scan=False)
-        aim = detour(o.pos_m[i], base, self.boxes)
+        aim = detour(o.pos_m[i], base, self.boxes, *self.inner_boxes)
         da = aim - o.pos_m[i]
         v = da / max(np.linalg.norm(da), 1e-6) * min(self.speed_mps, max(0.5 * dist, 1.0))
         climb = (self.agl_m[i] - o.agl_m[i]) / (2.0 * self.max_climb_mps)
@@ -288,20 +297,27 @@ class WaypointRoute:
         return self.wp[self.k]
 
 
+@dataclass
+class RuleParams:
+    """Tuning of the rule-based patrol."""
+
+    flight: FlightParams = field(default_factory=FlightParams)  # minimum-power speed, 80 m AGL
+
+
 class RulePatrol:
     """Fixed back-and-forth lawnmower over a corridor segment assigned at start."""
 
     name = "rule"
     uses_global_state = False
 
-    def __init__(self, params: FlightParams | None = None):
-        self.params = params or FlightParams()
+    def __init__(self, params: RuleParams | None = None):
+        self.params = params or RuleParams()
 
     def reset(self, env, seed: int | None = None) -> None:
-        self.pilot = Pilot(env, self.params)
+        self.pilot = Pilot(env, self.params.flight)
         o = env.oracle()
         n, length = self.pilot.n, o.map.length_m
-        spacing = lane_spacing_m(self.params)
+        spacing = lane_spacing_m(self.params.flight)
         edges = np.linspace(0.0, length, n + 1)
         self.routes = [WaypointRoute(lawnmower(o.map, edges[i], edges[i + 1], spacing, self.pilot.boxes))
                        for i in range(n)]
@@ -313,10 +329,12 @@ class RulePatrol:
         out = {}
         for a in obs:
             i = self.index[a]
+            if not o.alive[i]:
+                continue
             home = self.pilot.maybe_home(i, o)
             if home is not None:
                 out[a] = home
                 continue
-            tgt = self.routes[i].target(o.pos_m[i], self.params.waypoint_radius_m)
+            tgt = self.routes[i].target(o.pos_m[i], self.params.flight.waypoint_radius_m)
             out[a] = self.pilot.goto(i, o, tgt)
         return out

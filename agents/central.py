@@ -68,7 +68,7 @@ class CentralControl:
         o = env.oracle()
         pilot = self.pilot
         pilot.observe(o)
-        live = [self.index[a] for a in obs]
+        live = [self.index[a] for a in obs if o.alive[self.index[a]]]
         for i in live:
             if pilot.mode[i] == PATROL and not self.home_ordered[i] and o.command_ok[i] and pilot.home_needed(
                     i, o, self.params.flight.return_margin):
@@ -81,8 +81,8 @@ class CentralControl:
             if self.pending[i] is not None and o.command_ok[i]:
                 self.routes[i], self.pending[i] = self.pending[i], None
         out = {}
-        for a in obs:
-            i = self.index[a]
+        for i in live:
+            a = env.possible_agents[i]
             margin = np.inf if self.home_ordered[i] else self.params.failsafe_margin
             home = pilot.maybe_home(i, o, margin)
             if home is not None:

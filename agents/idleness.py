@@ -79,19 +79,22 @@ class IdlenessPatroller:
             self.heard_xy[i, js] = o.pos_m[js]  # the position each message carried
 
     def _region(self, i: int, o) -> np.ndarray:
-        """Indices into ``self.cells`` of drone i's Voronoi region."""
+        """Drone i's Voronoi region (indices into ``self.cells``) and its distance to every cell."""
         recent = (o.t_s - self.heard_t[i] <= self.params.forget_s)
         recent[i] = False
-        d_me = np.linalg.norm(self.centers - o.pos_m[i], axis=1)
+        dx = self.centers - o.pos_m[i]
+        d_me = np.sqrt(np.einsum("ij,ij->i", dx, dx))
         if not recent.any():
             return np.arange(len(self.cells)), d_me
-        d_nb = np.linalg.norm(self.centers[:, None, :] - self.heard_xy[i, recent][None], axis=2).min(1)
-        mine = np.nonzero(d_me <= d_nb)[0]
+        dn = self.centers[:, None, :] - self.heard_xy[i, recent][None]
+        d_nb2 = np.einsum("ijk,ijk->ij", dn, dn).min(1)
+        mine = np.nonzero(d_me**2 <= d_nb2)[0]
         return (mine if len(mine) else np.arange(len(self.cells))), d_me
 
-    def _choose(self, i: int, o) -> int:
+    def _choose(self, i: int, o, region: np.ndarray | None = None, d_me: np.ndarray | None = None) -> int:
         p = self.params
-        region, d_me = self._region(i, o)
+        if region is None:
+            region, d_me = self._region(i, o)
         know = o.knowledge_last_seen[i, self.cells[region]]
         idle = np.minimum(o.t_s - know, p.idleness_cap_tau * self.tau_s)
         score = idle - p.travel_weight * d_me[region] / self.pilot.speed_mps
@@ -104,20 +107,22 @@ class IdlenessPatroller:
         out = {}
         for a in obs:
             i = self.index[a]
+            if not o.alive[i]:
+                continue
             home = self.pilot.maybe_home(i, o)
             if home is not None:
                 self.target[i] = -1
                 out[a] = home
                 continue
             k = self.target[i]
+            region, d_me = self._region(i, o)
             if k >= 0:
                 seen = o.knowledge_last_seen[i, self.cells[k]] > self.target_seen[i]
-                reached = np.linalg.norm(self.centers[k] - o.pos_m[i]) < self.reach_m
-                region, _ = self._region(i, o)
-                if seen or reached or k not in region:
+                reached = d_me[k] < self.reach_m
+                if seen or reached or not np.isin(k, region):
                     k = -1
             if k < 0:
-                k = self._choose(i, o)
+                k = self._choose(i, o, region, d_me)
                 self.target[i] = k
                 self.target_seen[i] = o.knowledge_last_seen[i, self.cells[k]]
             out[a] = self.pilot.goto(i, o, self.centers[k])

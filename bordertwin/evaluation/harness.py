@@ -1,0 +1,181 @@
+"""Run an :class:`~bordertwin.evaluation.grid.EvalSpec` in parallel, durably.
+
+An episode that raises is written to ``OUT/errors.jsonl`` and the rest go on; it
+is not in the results, the report lists it, and ``--resume`` retries it. Each
+finished episode is appended to ``OUT/episodes.jsonl`` (flushed and synced)
+the moment it comes back, so an interrupted eval (Ctrl-C, a killed worker, a lost
+Ray node) keeps every finished episode and ``resume=True`` skips them. At the end,
+or on interruption, ``results.csv``, ``results.json``, ``report.md`` and the plots
+are (re)written from everything finished so far, each through a temporary file and
+an atomic rename.
+
+Backends: ``process`` (default) is a local process pool of ``jobs`` workers (inline
+when jobs = 1); ``ray`` sends each episode as a Ray task, to ``ray.init(address=...)``
+for a real cluster or a local Ray instance with ``jobs`` CPUs otherwise (Ray is the
+optional ``ray`` extra: ``pip install -e '.[ray]'``).
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import multiprocessing
+import os
+import sys
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
+
+from tqdm import tqdm
+
+from bordertwin.evaluation.grid import EpisodeKey, EvalSpec, run_one_safe
+
+EPISODES_FILE = "episodes.jsonl"
+ERRORS_FILE = "errors.jsonl"
+KEY_FIELDS = ("policy", "scenario", "n_drones", "seed", "sweep", "steps")
+SERIES_FIELDS = ("coverage_curve_pct",)
+
+
+class WorkerLost(RuntimeError):
+    """A worker process died; finished episodes are kept."""
+
+
+def record_id(rec: dict) -> str:
+    return EpisodeKey(**{k: rec[k] for k in KEY_FIELDS}).id
+
+
+def load_errors(out_dir: str | Path) -> list[dict]:
+    """Episodes of the last run that raised (key fields plus ``error``)."""
+    path = Path(out_dir) / ERRORS_FILE
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
+
+
+def load_done(out_dir: Path) -> dict[str, dict]:
+    """Finished episode records in ``out_dir`` by id (a torn last line is ignored)."""
+    path = out_dir / EPISODES_FILE
+    done: dict[str, dict] = {}
+    if not path.exists():
+        return done
+    for line in path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        done[record_id(rec)] = rec
+    return done
+
+
+def _append(path: Path, rec: dict) -> None:
+    with path.open("a") as f:
+        f.write(json.dumps(rec) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def atomic_write(path: Path, data: str | bytes) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_bytes(data.encode() if isinstance(data, str) else data)
+    os.replace(tmp, path)
+
+
+def _pool_run(todo, jobs, record_dir, on_done):
+    ctx = multiprocessing.get_context("spawn")
+    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx)
+    try:
+        pending = {pool.submit(run_one_safe, k, record_dir): k for k in todo}
+        while pending:
+            finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                pending.pop(fut)
+                on_done(fut.result())
+    except BrokenProcessPool as e:
+        raise WorkerLost(str(e) or "a worker process died") from None
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _ray_run(todo, jobs, record_dir, on_done, address):
+    try:
+        import ray
+    except ImportError:
+        raise RuntimeError("--backend ray needs Ray: pip install -e '.[ray]'") from None
+    started = not ray.is_initialized()
+    if started:
+        if address:
+            ray.init(address=address, log_to_driver=False)
+        else:
+            ray.init(num_cpus=jobs, include_dashboard=False, log_to_driver=False)
+    pending: dict = {}
+    try:
+        task = ray.remote(num_cpus=1, max_retries=0)(run_one_safe)
+        pending = {task.remote(k, record_dir): k for k in todo}
+        while pending:
+            finished, _ = ray.wait(list(pending), num_returns=1)
+            for ref in finished:
+                pending.pop(ref)
+                try:
+                    on_done(ray.get(ref))
+                except ray.exceptions.WorkerCrashedError as e:
+                    raise WorkerLost(str(e)) from None
+    finally:
+        for ref in pending:
+            ray.cancel(ref, force=True)
+        if started:
+            ray.shutdown()
+
+
+def run_grid(spec: EvalSpec, out_dir: str | Path, *, jobs: int = 1, backend: str = "process",
+             ray_address: str | None = None, resume: bool = False, progress: bool = True) -> list[dict]:
+    """Run every episode of ``spec`` not already in ``out_dir``; return all records in grid order."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    done = load_done(out) if resume else {}
+    if not resume:
+        (out / EPISODES_FILE).unlink(missing_ok=True)
+    keys = spec.episodes()
+    todo = [k for k in keys if k.id not in done]
+    bar = tqdm(total=len(keys), initial=len(keys) - len(todo), desc="eval", unit="ep",
+               disable=not progress, file=sys.stderr)
+    path, err_path = out / EPISODES_FILE, out / ERRORS_FILE
+    err_path.unlink(missing_ok=True)
+
+    def on_done(rec: dict) -> None:
+        if "error" in rec:
+            _append(err_path, rec)
+        else:
+            _append(path, rec)
+            done[record_id(rec)] = rec
+        bar.update(1)
+
+    try:
+        if todo and backend == "ray":
+            _ray_run(todo, jobs, spec.record_dir, on_done, ray_address)
+        elif todo and jobs <= 1:
+            for k in todo:
+                on_done(run_one_safe(k, spec.record_dir))
+        elif todo:
+            _pool_run(todo, jobs, spec.record_dir, on_done)
+    finally:
+        bar.close()
+    return [done[k.id] for k in keys if k.id in done]
+
+
+def records_csv(records: list[dict]) -> str:
+    cols: list[str] = []
+    for rec in records:
+        for k in rec:
+            if k not in cols and k not in SERIES_FIELDS:
+                cols.append(k)
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=cols, extrasaction="ignore", lineterminator="\n")
+    w.writeheader()
+    for rec in records:
+        w.writerow({k: ("" if rec.get(k) is None else rec.get(k)) for k in cols})
+    return buf.getvalue()
+
+
+def write_results(out_dir: str | Path, records: list[dict]) -> None:
+    out = Path(out_dir)
+    atomic_write(out / "results.csv", records_csv(records))
+    atomic_write(out / "results.json", json.dumps(records, indent=1))

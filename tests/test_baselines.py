@@ -1,0 +1,178 @@
+"""The classical baselines: they fly safely, cover the corridor, recharge, and obey their information limits."""
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+import twin
+from agents.baselines import FlightParams, detour, lawnmower, no_fly_boxes
+from agents.central import CentralControl
+from agents.idleness import IdlenessPatroller
+from agents.registry import make_policy
+from bordertwin.runner import run_episode
+
+
+class Events:
+    def on_reset(self, header):
+        self.kinds: dict[str, int] = {}
+
+    def on_step(self, rec):
+        for e in rec.events:
+            self.kinds[e.kind] = self.kinds.get(e.kind, 0) + 1
+
+
+SMALL_MAP = {  # a 1.5 km corridor, so that 4 drones can cover it within the revisit window
+    "map.length_m": 1500.0,
+    "map.entry_points": [{"x_m": 700.0}],
+    "map.obstacles": [{"kind": "mast", "points": [[300.0, 600.0]], "height_m": 70.0}],
+    "map.no_fly": [{"polygon": [[600.0, 450.0], [850.0, 450.0], [850.0, 700.0], [600.0, 700.0]]}],
+}
+
+
+def fly(name, seed=0, scenario="normal", **overrides):
+    env = twin.make_env(scenario, **{"n_drones": 4, "max_steps": 150, **SMALL_MAP, **overrides})
+    ev = Events()
+    m = run_episode(env, make_policy(name, env), seed=seed, listeners=[ev])
+    return m, ev.kinds
+
+
+@pytest.fixture(scope="module")
+def episodes():
+    return {name: fly(name, max_steps=400) for name in ("random", "rule", "central", "idleness")}
+
+
+@pytest.mark.parametrize("name", ["rule", "central", "idleness"])
+def test_baseline_flies_safely_and_covers(episodes, name):
+    m, kinds = episodes[name]
+    assert m["drones_lost"] == 0
+    assert kinds.get("no_fly_enter", 0) == 0
+    assert m["coverage_pct"] > 55.0
+    assert 75.0 <= m["agl_mean_m"] <= 95.0  # patrol altitude 80 m plus the per-drone stagger
+
+
+def test_idleness_is_the_strongest_baseline(episodes):
+    cov = {k: m["coverage_pct"] for k, (m, _) in episodes.items()}
+    assert cov["idleness"] > max(cov["random"], cov["rule"], cov["central"]) + 5.0
+
+
+@pytest.mark.parametrize("name", ["rule", "central", "idleness"])
+def test_baseline_is_deterministic(name):
+    a, _ = fly(name, seed=5, max_steps=60)
+    b, _ = fly(name, seed=5, max_steps=60)
+    assert a == b
+
+
+def test_low_battery_drones_land_recharge_and_survive():
+    for name in ("rule", "central", "idleness"):
+        m, kinds = fly(name, n_drones=2, max_steps=220, **{"battery.initial_fraction": 0.14})
+        assert kinds.get("dock", 0) == 2, name
+        assert kinds.get("battery_empty", 0) == 0 and m["drones_lost"] == 0, name
+
+
+def test_lawnmower_follows_the_border_and_skips_no_fly():
+    env = twin.make_env("normal", n_drones=4, max_steps=10)
+    m = env.map
+    boxes = no_fly_boxes(m, 60.0)
+    wp = lawnmower(m, 2200.0, 2700.0, 112.0, boxes)
+    off = wp[:, 1] - m.border_y(wp[:, 0])
+    assert off.min() > 0 and off.max() < m.depth_m
+    assert not m.in_no_fly(wp).any()
+    assert len(np.unique(np.round(off))) >= 8  # 1000 m deep / 112 m swath: about 9 lanes
+
+
+def test_detour_goes_around_a_box():
+    box = np.array([[0.0, 0.0, 10.0, 10.0]])
+    p, q = np.array([-5.0, 5.0]), np.array([15.0, 5.0])
+    c = detour(p, q, box)
+    assert tuple(c) in {(-5.0, -5.0), (-5.0, 15.0)}
+    assert (detour(p, np.array([-5.0, 20.0]), box) == [-5.0, 20.0]).all()
+
+
+class JammedOrders:
+    """The env, but no base-station order ever reaches a drone."""
+
+    def __init__(self, env):
+        self._env = env
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+    def oracle(self):
+        o = self._env.oracle()
+        return dataclasses.replace(o, command_ok=np.zeros_like(o.command_ok))
+
+
+def test_central_changes_orders_only_over_working_links():
+    env = twin.make_env("normal", n_drones=4, max_steps=40)
+    obs, _ = env.reset(seed=0)
+    pol = CentralControl()
+    jammed = JammedOrders(env)
+    pol.reset(jammed, seed=0)
+    start = env.oracle().pos_m.copy()
+    for _ in range(30):
+        obs, *_ = env.step(pol.act(obs, jammed))
+    assert all(r is None for r in pol.routes)  # planned, but never delivered
+    assert np.linalg.norm(env.oracle().pos_m - start, axis=1).max() < 20.0  # hovering on station
+    obs, _ = env.reset(seed=0)
+    pol.reset(env, seed=0)
+    for _ in range(30):
+        obs, *_ = env.step(pol.act(obs, env))
+    assert all(r is not None for r in pol.routes)
+    assert np.linalg.norm(env.oracle().pos_m - start, axis=1).min() > 100.0
+
+
+def test_central_replans_when_drones_are_lost():
+    env = twin.make_env("normal", n_drones=4, max_steps=60, **{"failures.scheduled": [{"time_s": 3.0, "fraction": 0.25}]})
+    obs, _ = env.reset(seed=1)
+    pol = CentralControl()
+    pol.reset(env, seed=1)
+    obs, *_ = env.step(pol.act(obs, env))
+    assert len(pol.patrol_set) == 4
+    while len(env.agents) == 4:
+        obs, *_ = env.step(pol.act(obs, env))
+    obs, *_ = env.step(pol.act(obs, env))
+    survivors = tuple(sorted(int(a.split("_")[1]) for a in env.agents))
+    assert pol.patrol_set == survivors and len(survivors) == 3
+    for i in survivors:
+        route = pol.pending[i] or pol.routes[i]
+        assert np.ptp(route.wp[:, 0]) > 5000.0 / 4  # each survivor's segment grew from a quarter to a third
+
+
+def test_idleness_region_shrinks_with_neighbours_and_regrows_when_they_vanish():
+    env = twin.make_env("normal", n_drones=4, max_steps=20)
+    obs, _ = env.reset(seed=0)
+    pol = IdlenessPatroller()
+    pol.reset(env, seed=0)
+    o = env.oracle()
+    alone, _ = pol._region(0, o)
+    pol.heard_t[0, 1] = o.t_s
+    pol.heard_xy[0, 1] = o.pos_m[0] + np.array([500.0, 0.0])
+    shared, _ = pol._region(0, o)
+    assert len(shared) < len(alone) == len(pol.cells)
+    pol.heard_t[0, 1] = o.t_s - pol.params.forget_s - 1.0
+    again, _ = pol._region(0, o)
+    assert len(again) == len(alone)
+
+
+def test_idleness_uses_only_its_own_knowledge_row():
+    env = twin.make_env("normal", n_drones=4, max_steps=20)
+    obs, _ = env.reset(seed=0)
+    pol = IdlenessPatroller()
+    pol.reset(env, seed=0)
+    for _ in range(5):
+        obs, *_ = env.step(pol.act(obs, env))
+    o = env.oracle()
+    k0 = pol._choose(0, o)
+    scrambled = o.knowledge_last_seen.copy()
+    scrambled[1:] = o.t_s  # everyone else "saw everything": must not change drone 0's choice
+    o2 = dataclasses.replace(o, knowledge_last_seen=scrambled, coverage_last_seen=np.zeros_like(o.coverage_last_seen))
+    assert pol._choose(0, o2) == k0
+
+
+def test_flight_params_default_to_min_power_speed():
+    env = twin.make_env("normal", n_drones=2, max_steps=5)
+    env.reset(seed=0)
+    from agents.baselines import Pilot
+    assert Pilot(env, FlightParams()).speed_mps == pytest.approx(env.cruise_speed_mps)
+    assert Pilot(env, FlightParams(speed_mps=12.0)).speed_mps == 12.0

@@ -1,0 +1,152 @@
+"""bordertwin eval: grid, outputs, statistics, resume, interruption, bad input, backends."""
+
+import csv
+import json
+import math
+
+import numpy as np
+import pytest
+
+import bordertwin.evaluation.harness as harness
+from bordertwin.cli import main
+from bordertwin.commands.eval import parse_seeds, parse_sweeps
+from bordertwin.evaluation import EvalSpec, run_grid
+from bordertwin.evaluation.report import mean_ci, paired_p
+
+TINY = ["--scenarios", "normal", "--drones", "3", "--steps", "30", "--no-progress"]
+
+
+def cli(*args):
+    return main(["eval", *args])
+
+
+def read_csv(path):
+    with open(path) as f:
+        return list(csv.DictReader(f))
+
+
+def test_seeds_are_a_count_or_a_list():
+    assert parse_seeds("3") == [0, 1, 2]
+    assert parse_seeds("7,19,23") == [7, 19, 23]
+    assert parse_seeds("7,") == [7]
+
+
+def test_sweeps_combine_as_a_product():
+    s = parse_sweeps(["reward.w_coverage=0.5,1", "policy.flight.patrol_agl_m=60,90"])
+    assert len(s) == 4 and s[0] == [("reward.w_coverage", 0.5), ("policy.flight.patrol_agl_m", 60)]
+
+
+def test_ci_and_paired_test_by_hand():
+    m, h = mean_ci(np.array([1.0, 2.0, 3.0, 4.0]))
+    assert m == 2.5 and h == pytest.approx(3.182446 * np.std([1, 2, 3, 4], ddof=1) / 2, rel=1e-5)
+    a = [{"seed": s, "x": v} for s, v in enumerate([1.0, 2.0, 3.0])]
+    b = [{"seed": s, "x": v} for s, v in enumerate([2.0, 2.5, 4.5])]
+    p, n = paired_p(a, b, "x")
+    assert n == 3 and p == pytest.approx(0.0742, abs=1e-3)  # diffs 1, .5, 1.5: t = 3.46 on 2 dof
+
+
+def test_grid_outputs_and_pairing(tmp_path):
+    out = tmp_path / "ev"
+    assert cli("--policies", "random,rule", "--seeds", "2", "--jobs", "1", "--out", str(out), *TINY) == 0
+    rows = read_csv(out / "results.csv")
+    assert [(r["policy"], r["seed"]) for r in rows] == [("random", "0"), ("rule", "0"), ("random", "1"), ("rule", "1")]
+    for col in ("coverage_pct", "detection_accuracy_pct", "false_alarms_per_h", "energy_wh_per_drone",
+                "crossing_detect_weakest_pct", "resilience_coverage_pct", "n_drones", "steps_flown"):
+        assert col in rows[0]
+    assert all(r["n_drones"] == "3" and r["steps_flown"] == "30.0" for r in rows)
+    recs = json.loads((out / "results.json").read_text())
+    assert len(recs) == 4 and len(recs[0]["coverage_curve_pct"]) == 3  # one point per 10 s
+    report = (out / "report.md").read_text()
+    assert "bordertwin eval --policies random,rule" in report.splitlines()[3]
+    assert "Student t" in report and "paired t-test" in report
+    assert "| Policy | Coverage (%) | Energy (Wh/drone) | Detection accuracy (%) | False alarms (/h) |" in report
+    cov = [float(r["coverage_pct"]) for r in rows if r["policy"] == "rule"]
+    mean, half = mean_ci(np.array(cov))
+    assert f"{mean:.1f} ± {half:.1f}" in report
+    for png in ("coverage_over_time", "scalability", "resilience", "detection_vs_altitude"):
+        assert (out / "plots" / f"{png}.png").stat().st_size > 1000
+
+
+def test_process_pool_matches_inline(tmp_path):
+    spec = EvalSpec(policies=["idleness"], scenarios=["normal"], seeds=[0, 1], drones=[3], steps=30)
+    inline = run_grid(spec, tmp_path / "a", jobs=1, progress=False)
+    pooled = run_grid(spec, tmp_path / "b", jobs=2, progress=False)
+    strip = [{k: v for k, v in r.items() if k != "wall_s"} for r in inline]
+    assert strip == [{k: v for k, v in r.items() if k != "wall_s"} for r in pooled]
+
+
+def test_resume_runs_only_missing_episodes(tmp_path, monkeypatch):
+    out = tmp_path / "ev"
+    assert cli("--policies", "rule", "--seeds", "3", "--jobs", "1", "--out", str(out), *TINY) == 0
+    lines = (out / "episodes.jsonl").read_text().splitlines()
+    (out / "episodes.jsonl").write_text("\n".join(lines[:2]) + "\n")
+    assert cli("--policies", "rule", "--seeds", "3", "--jobs", "1", "--out", str(out), *TINY) == 2  # refuses
+    ran = []
+    real = harness.run_one_safe
+    monkeypatch.setattr(harness, "run_one_safe", lambda k, d: ran.append(k.seed) or real(k, d))
+    assert cli("--policies", "rule", "--seeds", "3", "--jobs", "1", "--out", str(out), "--resume", *TINY) == 0
+    assert ran == [2]
+    assert len(read_csv(out / "results.csv")) == 3
+
+
+def test_interrupt_keeps_finished_episodes(tmp_path, monkeypatch):
+    out = tmp_path / "ev"
+    real = harness.run_one_safe
+    calls = []
+
+    def flaky(k, d):
+        calls.append(k)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(k, d)
+
+    monkeypatch.setattr(harness, "run_one_safe", flaky)
+    assert cli("--policies", "rule", "--seeds", "4", "--jobs", "1", "--out", str(out), *TINY) == 130
+    assert len(read_csv(out / "results.csv")) == 2
+    assert "2 of 4 planned episodes finished" in (out / "report.md").read_text()
+
+
+def test_failing_episode_is_reported_not_fatal(tmp_path, monkeypatch, capsys):
+    out = tmp_path / "ev"
+    real = harness.run_one_safe
+    monkeypatch.setattr(harness, "run_one_safe",
+                        lambda k, d: {**real(k, d), "error": "RuntimeError: boom"} if k.seed == 1 else real(k, d))
+    assert cli("--policies", "rule", "--seeds", "3", "--jobs", "1", "--out", str(out), *TINY) == 2
+    assert "1 of 3 episodes failed" in capsys.readouterr().err
+    assert len(read_csv(out / "results.csv")) == 2
+    assert "RuntimeError: boom" in (out / "report.md").read_text()
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--policies", "rule,nonsense"], ["unknown policy 'nonsense'", "idleness"]),
+    (["--policies", "rule", "--scenarios", "atlantis"], ["atlantis", "agent_loss"]),
+    (["--policies", "missing.pt"], ["missing.pt"]),
+    (["--policies", "rule", "--sweep", "wind.no_such_key=1,2"], ["no_such_key"]),
+    (["--policies", "random", "--sweep", "policy.flight.patrol_agl_m=60"], ["random", "patrol_agl_m"]),
+    (["--policies", "rule", "--seeds", "x"], ["--seeds"]),
+])
+def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, args, words):
+    out = tmp_path / "ev"
+    full = [*TINY, *args] if "--scenarios" not in args else [*args, "--drones", "3", "--no-progress"]
+    assert cli(*full, "--out", str(out)) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and all(w in err for w in words), err
+    assert not out.exists()
+
+
+def test_sweep_changes_the_world_and_the_policy(tmp_path):
+    spec = EvalSpec(policies=["rule"], scenarios=["normal"], seeds=[0], drones=[3], steps=30,
+                    sweeps=parse_sweeps(["policy.flight.patrol_agl_m=60,100"]))
+    recs = run_grid(spec, tmp_path, jobs=1, progress=False)
+    assert [r["sweep"] for r in recs] == ["policy.flight.patrol_agl_m=60", "policy.flight.patrol_agl_m=100"]
+    assert recs[1]["agl_mean_m"] > recs[0]["agl_mean_m"] + 20
+
+
+def test_ray_backend_matches_process_backend(tmp_path):
+    pytest.importorskip("ray")
+    spec = EvalSpec(policies=["rule"], scenarios=["normal"], seeds=[0, 1], drones=[3], steps=20)
+    local = run_grid(spec, tmp_path / "p", jobs=1, progress=False)
+    ray_recs = run_grid(spec, tmp_path / "r", jobs=2, backend="ray", progress=False)
+    for a, b in zip(local, ray_recs, strict=True):
+        assert a["coverage_pct"] == b["coverage_pct"] and a["episode_reward"] == b["episode_reward"]
+        assert math.isclose(a["energy_wh_per_drone"], b["energy_wh_per_drone"])

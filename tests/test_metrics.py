@@ -1,0 +1,159 @@
+"""Every metric of twin.metrics on hand-built episodes whose answer is known."""
+
+import math
+
+import numpy as np
+import pytest
+
+from twin.metrics import EpisodeMetrics
+from twin.records import EpisodeHeader, Event, StepRecord
+
+
+def header(n=2, tau=2.0, max_steps=10, bounds=(0.0, 0.0, 100.0, 40.0), cell=10.0):
+    length, depth = bounds[2] - bounds[0], bounds[3] - bounds[1]
+    return EpisodeHeader(
+        scenario_name="hand", scenario_text="", scenario_path="", seed=0, n_drones=n, control_dt_s=1.0,
+        physics_substeps=1, max_steps=max_steps, bounds_m=bounds,
+        border_xy=np.array([[bounds[0], bounds[1]], [bounds[2], bounds[1]]]),
+        corridor_cells=int(length * depth / cell**2), cell_m=cell, corridor_area_km2=length * depth / 1e6,
+        base_xy=np.zeros((1, 2)), no_fly_polygons=(), jam_center=np.zeros((0, 2)), jam_radius_m=np.zeros(0),
+        decoy_xy=np.zeros((0, 2)), emitter_xy=np.zeros((0, 2)), revisit_window_s=tau, hover_power_w=100.0,
+        battery_capacity_wh=77.0)
+
+
+def step(t, n=2, cov=0.0, energy=None, events=(), alerts=(), agl=None, status=None, docked=None, grid=None,
+         idle=(0.0, 0.0)):
+    alerts = np.asarray(alerts, dtype=np.int64)
+    return StepRecord(
+        step=int(t), t_s=float(t), pos_m=np.zeros((n, 2)), vel_mps=np.zeros((n, 2)), alt_msl_m=np.zeros(n),
+        agl_m=np.full(n, 50.0) if agl is None else np.asarray(agl, float),
+        battery_wh=np.full(n, 50.0), energy_used_wh=np.zeros(n) if energy is None else np.asarray(energy, float),
+        status=np.zeros(n, np.int8) if status is None else np.asarray(status, np.int8),
+        scanning=np.ones(n, bool), broadcasting=np.ones(n, bool),
+        docked=np.zeros(n, bool) if docked is None else np.asarray(docked, bool), jammed=np.zeros(n),
+        actions=np.zeros((n, 5), np.float32), rewards=np.zeros(n), reward_terms={},
+        intruder_id=np.zeros(0, np.int64), intruder_xy=np.zeros((0, 2)), intruder_kind=np.zeros(0, np.int8),
+        intruder_detected=np.zeros(0, bool), alert_xy=np.zeros((len(alerts), 2)),
+        alert_drone=np.zeros(len(alerts), np.int64), alert_intruder=alerts, alert_first=np.zeros(len(alerts), bool),
+        coverage_frac=cov, new_cells=0, idleness_mean_s=idle[0], idleness_max_s=idle[1], events=tuple(events),
+        coverage_last_seen=grid)
+
+
+def run(h, steps, **kw):
+    m = EpisodeMetrics(**kw)
+    m.on_reset(h)
+    for s in steps:
+        m.on_step(s)
+    return m.summary()
+
+
+def test_coverage_energy_idleness():
+    h = header(tau=2.0)
+    fracs = [0.1, 0.5, 0.7, 0.9]
+    steps = [step(t + 1, cov=c, energy=[1.0, 3.0], idle=(10.0 * (t + 1), 100.0 + t)) for t, c in enumerate(fracs)]
+    s = run(h, steps)
+    assert s["coverage_pct"] == pytest.approx(70.0)  # mean of the steps with t >= tau: 0.5, 0.7, 0.9
+    assert s["energy_wh_per_drone"] == pytest.approx(8.0)  # (4 + 12) / 2
+    assert s["energy_wh_per_km2"] == pytest.approx(16.0 / (0.004 * 0.7))
+    assert s["idleness_mean_s"] == pytest.approx(25.0)
+    assert s["idleness_worst_s"] == pytest.approx(103.0)
+    assert s["duration_s"] == 4.0
+
+
+def test_detection_ttd_false_alarms():
+    h = header()
+    ev = [Event(0.0, "spawn", intruder=i) for i in range(4)]
+    steps = [step(1, events=ev), step(11, events=[Event(11.0, "detection", intruder=0)], alerts=[0, -1]),
+             step(21, events=[Event(21.0, "detection", intruder=1), Event(21.0, "detection", intruder=0)],
+                  alerts=[1, -1, -1]),
+             step(3600, events=[Event(3600.0, "detection", intruder=2)], alerts=[2])]
+    s = run(h, steps)
+    assert s["detection_accuracy_pct"] == pytest.approx(75.0)  # 3 of 4; the repeat on intruder 0 ignored
+    assert s["ttd_median_s"] == pytest.approx(21.0)  # 11, 21, 3600
+    assert s["ttd_p90_s"] == pytest.approx(np.percentile([11, 21, 3600], 90))
+    assert s["false_alarms_per_h"] == pytest.approx(3.0)  # 3 false alerts in one hour
+    assert s["alert_precision_pct"] == pytest.approx(50.0)  # 3 true of 6
+    assert s["intrusions"] == 4.0
+
+
+def test_no_intrusions_and_no_losses_are_nan_not_zero():
+    s = run(header(), [step(t) for t in range(1, 6)])
+    for k in ("detection_accuracy_pct", "ttd_median_s", "alert_precision_pct", "resilience_coverage_pct",
+              "coverage_before_loss_pct", "loss_time_s"):
+        assert math.isnan(s[k]), k
+    assert s["drones_lost"] == 0.0
+
+
+def test_resilience_windows():
+    h = header(n=4, tau=2.0, max_steps=10)
+    cov = {1: 0.2, 2: 0.2, 3: 0.8, 4: 0.6, 5: 0.1, 6: 0.1, 7: 0.4, 8: 0.5, 9: 0.9, 10: 0.9}
+    idle = {3: 10.0, 4: 30.0, 7: 40.0, 8: 60.0}
+    events = {2: [Event(2.0, "crash", drone=3)],
+              5: [Event(5.0, "failure", drone=0), Event(5.0, "failure", drone=1)],
+              1: [Event(0.0, "spawn", intruder=0), Event(0.0, "spawn", intruder=1)],
+              4: [Event(4.0, "spawn", intruder=2), Event(4.0, "detection", intruder=2)],
+              7: [Event(7.0, "spawn", intruder=3), Event(7.0, "spawn", intruder=4),
+                  Event(8.0, "detection", intruder=3)]}
+    steps = [step(t, n=4, cov=cov[t], idle=(idle.get(t, 0.0), 0.0), events=events.get(t, ())) for t in range(1, 11)]
+    s = run(h, steps)
+    assert s["loss_time_s"] == 5.0  # the step losing two drones, not the earlier single crash
+    assert s["coverage_before_loss_pct"] == pytest.approx(70.0)  # t in [3, 5): 0.8, 0.6
+    assert s["coverage_after_loss_pct"] == pytest.approx(45.0)  # t in [7, 9): 0.4, 0.5
+    assert s["resilience_coverage_pct"] == pytest.approx(100.0 * 45.0 / 70.0)
+    assert s["idleness_before_loss_s"] == pytest.approx(20.0)
+    assert s["idleness_after_loss_s"] == pytest.approx(50.0)
+    assert s["resilience_idleness_pct"] == pytest.approx(40.0)
+    assert s["detection_before_loss_pct"] == pytest.approx(100.0)  # intruder 2 entered at t = 4
+    assert s["detection_after_loss_pct"] == pytest.approx(50.0)  # intruders 3 and 4 entered at t = 7
+    assert s["resilience_detection_pct"] == pytest.approx(50.0)
+    assert s["drones_lost"] == 3.0
+
+
+def test_resilience_nan_when_after_window_does_not_fit():
+    h = header(n=2, tau=3.0, max_steps=8)
+    steps = [step(t, cov=0.5, events=[Event(6.0, "failure", drone=0)] if t == 6 else ()) for t in range(1, 9)]
+    s = run(h, steps)
+    assert s["loss_time_s"] == 6.0
+    assert math.isnan(s["resilience_coverage_pct"])
+
+
+def test_weakest_entry_segment():
+    # 100 m x 40 m corridor, 10 m cells (4 rows x 10 cols), border along y = 0. Two 50 m segments
+    # (columns 2 and 7); virtual crossers walk north at 10 m/s (4 s across), launched at t = 1, 2, 3, 4
+    # (from tau = 1 until max_steps - 4 = 4).
+    h = header(tau=1.0, max_steps=8)
+    steps = []
+    for t in range(1, 9):
+        grid = np.full((4, 10), -1e9, dtype=np.float32)
+        grid[:, 2] = t  # segment 0's column is scanned every step
+        if t == 3:
+            grid[1, 7] = t  # segment 1 only once, at t = 3, rows y in [10, 20): the crosser launched at t = 2
+        steps.append(step(t, grid=grid))
+    s = run(h, steps, segment_m=50.0, crossing_speed_mps=10.0, crossing_every_s=1.0)
+    assert s["crossing_detect_weakest_pct"] == pytest.approx(25.0)
+    assert s["crossing_detect_mean_pct"] == pytest.approx(62.5)
+
+
+def test_weakest_segment_nan_without_grid():
+    s = run(header(tau=1.0, max_steps=8), [step(t) for t in range(1, 9)], segment_m=50.0, crossing_speed_mps=10.0)
+    assert math.isnan(s["crossing_detect_weakest_pct"])
+
+
+def test_agl_mean_counts_airborne_only():
+    steps = [step(1, agl=[50.0, 0.0], docked=[False, True]), step(2, agl=[70.0, 90.0], status=[0, 3])]
+    s = run(header(), steps)
+    assert s["agl_mean_m"] == pytest.approx(60.0)
+
+
+def test_live_episode_matches_records(small_env):
+    """The listener on a real env: covered fraction and energy agree with the world's own counters."""
+    m = EpisodeMetrics()
+    small_env.add_listener(m)
+    small_env.reset(seed=3)
+    rng = np.random.default_rng(0)
+    while small_env.agents:
+        small_env.step({a: rng.uniform(-1, 1, 5).astype(np.float32) for a in small_env.agents})
+    s = m.summary()
+    assert s["energy_wh_per_drone"] == pytest.approx(small_env.world.total_energy_wh.sum() / 4)
+    assert s["duration_s"] == 100.0
+    assert 0.0 < s["coverage_pct"] < 100.0
