@@ -32,6 +32,10 @@ Observation (Box [-1, 1], float32), in this order:
   (/ alert TTL), present flag;
 * meta (3): agent index (-1 .. 1), fraction of the swarm alive, episode time.
 
+With ``sensor.obs_mode = "pixels"`` (needs ``sensor.kind = "camera"``) each
+observation is a dict: ``vector`` (the above) and ``pixels``, the drone's latest
+camera frame ((H, W) uint8; zeros until it first scans).
+
 ``env.state()`` (for centralized critics): a coarse map of true coverage
 staleness (state_rows x state_cols), then per drone (x, y, vx, vy, AGL,
 battery, alive), then time and alive fraction.
@@ -57,7 +61,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from twin.config import Scenario, apply_overrides, load_scenario
+from twin.config import Scenario, ScenarioError, apply_overrides, load_scenario
 from twin.records import DRONE_STATUS, EpisodeHeader, StepRecord
 from twin.terrain import BorderMap, Grid
 from twin.world import ACTIVE, BATTERY_EMPTY, CRASHED, World
@@ -122,6 +126,12 @@ class BorderEnv(ParallelEnv):
         self.obs_dim = 12 + o.patch_cells**2 + o.summary_rows * o.summary_cols + 5 * o.n_neighbors + 4 * o.n_threats + 3
         self.state_dim = o.state_rows * o.state_cols + 7 * n + 2
         self._obs_space = spaces.Box(-1.0, 1.0, (self.obs_dim,), np.float32)
+        self.pixels = sc.sensor.obs_mode == "pixels"
+        if self.pixels:  # Dict observation: the vector above plus the drone's latest camera frame
+            if sc.sensor.kind != "camera":
+                raise ScenarioError(f"{sc.source_path or sc.name}: key 'sensor.obs_mode': 'pixels' needs sensor.kind = 'camera'")
+            r = sc.sensor.resolution_px
+            self._obs_space = spaces.Dict({"vector": self._obs_space, "pixels": spaces.Box(0, 255, (r, r), np.uint8)})
         self._act_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
         self.state_space = spaces.Box(-1.0, 1.0, (self.state_dim,), np.float32)
         self._listeners: list = []
@@ -179,6 +189,9 @@ class BorderEnv(ParallelEnv):
         events = self.world.reset(self.rng)
         self.agents = list(self.possible_agents)
         self._last_actions = np.zeros((self.world.n, ACTION_DIM), dtype=np.float32)
+        if self.pixels:
+            r = self.scenario.sensor.resolution_px
+            self._latest_frames = np.zeros((self.world.n, r, r), dtype=np.uint8)
         header = self.episode_header()
         for lis in self._listeners:
             lis.on_reset(header)
@@ -196,6 +209,8 @@ class BorderEnv(ParallelEnv):
             if i is not None and w.status[i] == ACTIVE:
                 act[i] = v
         out = w.step(act)
+        if self.pixels and w.sensor.frames is not None:
+            self._latest_frames[w.sensor.frame_drones] = w.sensor.frames.images
         terms, rewards = self._rewards(out)
         alive0 = out["alive_before"]
         lost = out["lost"]
@@ -246,6 +261,9 @@ class BorderEnv(ParallelEnv):
         if len(idx) == 0:
             return {}
         full = self._obs_matrix(idx)
+        if self.pixels:
+            return {self.possible_agents[i]: {"vector": full[k], "pixels": self._latest_frames[i].copy()}
+                    for k, i in enumerate(idx)}
         return {self.possible_agents[i]: full[k] for k, i in enumerate(idx)}
 
     def _obs_matrix(self, idx: np.ndarray) -> np.ndarray:
@@ -436,7 +454,15 @@ class BorderEnv(ParallelEnv):
             idleness_max_s=idle_max,
             events=events,
             coverage_last_seen=w.coverage.last_seen.astype(np.float32) if want_grid else None,
+            camera_frames=self._camera_frames(),
         )
+
+    def _camera_frames(self) -> dict[int, np.ndarray] | None:
+        """This step's frames by drone, when the camera sensor runs and a listener sets ``wants_camera_frames``."""
+        frames = getattr(self.world.sensor, "frames", None)
+        if frames is None or not any(getattr(lis, "wants_camera_frames", False) for lis in self._listeners):
+            return None
+        return {int(i): frames.images[k].copy() for k, i in enumerate(self.world.sensor.frame_drones)}
 
     def close(self) -> None:
         for lis in self._listeners:

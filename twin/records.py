@@ -109,3 +109,4 @@ class StepRecord:
     idleness_max_s: float
     events: tuple[Event, ...] = field(default=())
     coverage_last_seen: np.ndarray | None = None  # (rows, cols) float32, only when asked for
+    camera_frames: dict[int, np.ndarray] | None = None  # drone -> (H, W) uint8 frame, camera sensor, when asked for

@@ -1,4 +1,4 @@
-"""Coverage bookkeeping and the analytic detection sensor.
+"""Coverage bookkeeping, the analytic detection sensor and the camera sensor.
 
 Coverage truth is a grid of last-seen times over the corridor. A scanning drone's
 nadir footprint is the square of half-width agl * tan(fov / 2) around it; every
@@ -17,6 +17,12 @@ footprint) with the probability in :class:`twin.config.SensorConfig`; decoys,
 emitters and clutter make false alerts. An alert within ``match_radius_m`` of an
 intruder in the corridor is a true positive; the first one on an intruder is its
 detection. All draws come from the episode generator.
+
+Detection with ``sensor.kind = "camera"`` (:class:`CameraSensor`) renders a frame
+per scanning drone (:mod:`twin.camera`) and runs the detector on the batch
+(:mod:`twin.detector`); its detections, confirmed, are the alerts. The analytic
+model's parameters are calibrated from that detector's measured curves
+(``docs/detector.md``). :func:`make_sensor` picks one by ``sensor.kind``.
 """
 
 from __future__ import annotations
@@ -128,8 +134,10 @@ class AnalyticSensor:
         d = np.abs(obj_xy[None, :, :] - xy[:, None, :])
         return (d[..., 0] <= half[:, None]) & (d[..., 1] <= half[:, None])
 
-    def detect(self, xy, agl_m, half_m, scanning, intruder_xy, decoy_xy, emitter_xy, rng):
-        """Alerts raised by scanning drones this frame: (drone index, ground position)."""
+    def detect(self, xy, agl_m, half_m, scanning, intruder_xy, decoy_xy, emitter_xy, rng, **camera_context):
+        """Alerts raised by scanning drones this frame: (drone index, ground position).
+        ``camera_context`` (velocities, jamming, intruder ids and kinds, time) is for
+        :class:`CameraSensor` and unused here."""
         c = self.cfg
         idx = np.nonzero(scanning)[0]
         drones, points = [], []
@@ -181,3 +189,69 @@ def match_alerts(alert_xy: np.ndarray, intruder_xy: np.ndarray, intruder_ids: np
     ok = d2[np.arange(len(alert_xy)), j] <= radius_m**2
     out[ok] = intruder_ids[j[ok]]
     return out
+
+
+class CameraSensor:
+    """``sensor.kind = "camera"``: render a frame per scanning drone, detect, confirm, raise alerts.
+
+    Frames come from :class:`twin.camera.Camera` (heading along the velocity, motion
+    blur from speed, fog and rain from ``[weather]``, corruption from the jamming
+    level at the drone); detections from :mod:`twin.detector` (``sensor.detector``,
+    ``sensor.threshold``); alerts need ``confirm_k`` detections within
+    ``match_radius_m`` in ``confirm_window_s``. False radio emitters add alerts as in
+    the analytic model. ``frames`` and ``frame_drones`` hold the last step's batch.
+    """
+
+    def __init__(self, scenario: Scenario, border_map: BorderMap):
+        from twin.camera import Camera
+        from twin.detector import AlertConfirmer, make_detector
+
+        self.cfg = c = scenario.sensor
+        self.weather = scenario.weather
+        self.decoys = scenario.decoys
+        self.dt_s = scenario.episode.control_dt_s
+        self.camera = Camera(c, scenario.map)
+        self.detector = make_detector(c.detector, self.camera, c.weights)
+        self.confirmer = AlertConfirmer(c.confirm_k, c.confirm_window_s, c.match_radius_m)
+        self.frames = None
+        self.frame_drones = np.zeros(0, dtype=np.int64)
+        self._last_t = -np.inf
+
+    def detect(self, xy, agl_m, half_m, scanning, intruder_xy, decoy_xy, emitter_xy, rng, *,
+               vel_mps, jam, intruder_ids, intruder_kind, t_s):
+        """Alerts raised by scanning drones this frame: (drone index, ground position)."""
+        from twin.camera import SceneObjects, heading_rad
+
+        if t_s <= self._last_t:  # a new episode
+            self.confirmer.reset()
+        self._last_t = t_s
+        idx = np.nonzero(scanning)[0]
+        self.frame_drones = idx
+        if len(idx) == 0:
+            self.frames = None
+            return np.zeros(0, dtype=np.int64), np.zeros((0, 2))
+        poses = np.column_stack([xy[idx], agl_m[idx], heading_rad(vel_mps[idx])])
+        speed = np.hypot(vel_mps[idx, 0], vel_mps[idx, 1])
+        objs = SceneObjects.from_world(intruder_ids, intruder_xy, intruder_kind, decoy_xy)
+        n = len(idx)
+        self.frames = self.camera.render(poses, speed, np.full(n, self.weather.visibility_m),
+                                         np.full(n, self.weather.rain_mm_per_h), jam[idx], objs, rng)
+        det = self.detector.detect(self.frames, self.cfg.threshold)
+        ok = self.confirmer.confirm(t_s, det.xy_m)
+        drones, points = [idx[det.frame[ok]]], [det.xy_m[ok]]
+        if len(emitter_xy):
+            d2 = ((xy[idx][:, None, :] - emitter_xy[None]) ** 2).sum(-1)
+            near = d2 <= self.decoys.emitter_range_m**2
+            lam = self.decoys.emitter_rate_per_h * self.dt_s / 3600.0
+            k = rng.poisson(lam, near.shape) * near
+            di, ei = np.nonzero(k)
+            drones.append(idx[di])
+            points.append(emitter_xy[ei] + rng.normal(0.0, 30.0, (len(di), 2)))
+        return np.concatenate(drones).astype(np.int64), np.concatenate(points).reshape(-1, 2)
+
+
+def make_sensor(scenario: Scenario, border_map: BorderMap):
+    """The sensor ``scenario.sensor.kind`` names."""
+    if scenario.sensor.kind == "camera":
+        return CameraSensor(scenario, border_map)
+    return AnalyticSensor(scenario, border_map)

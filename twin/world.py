@@ -30,7 +30,7 @@ from twin.config import Scenario
 from twin.energy import GRAVITY_MPS2, RotorPowerModel
 from twin.intruders import Decoys, Intruders
 from twin.records import Event
-from twin.sensing import AnalyticSensor, Coverage, match_alerts
+from twin.sensing import Coverage, make_sensor, match_alerts
 from twin.terrain import BorderMap, build_map
 from twin.wind import WindField
 
@@ -46,7 +46,7 @@ class World:
         self.power = RotorPowerModel.from_config(scenario.drone)
         self.wind = WindField(scenario.wind, self.map, scenario.map.terrain_seed)
         self.coverage = Coverage(scenario, self.map)
-        self.sensor = AnalyticSensor(scenario, self.map)
+        self.sensor = make_sensor(scenario, self.map)
         self.comms = Comms(scenario.comms, self.map.base_xy)
         self.intruders = Intruders(scenario.intruders, self.map)
         self.decoys = Decoys(scenario.decoys, self.map)
@@ -340,7 +340,9 @@ class World:
         half = self.coverage.half_width_m(self.agl)
         act = np.nonzero(self.intruders.active)[0]
         a_drone, a_xy = self.sensor.detect(self.pos, self.agl, half, self.scanning, self.intruders.xy[act],
-                                           self.decoys.xy, self.decoys.emitter_xy, rng)
+                                           self.decoys.xy, self.decoys.emitter_xy, rng, vel_mps=self.vel,
+                                           jam=self.jam, intruder_ids=act, intruder_kind=self.intruders.kind[act],
+                                           t_s=t)
         a_match = match_alerts(a_xy, self.intruders.xy[act], act, sc.sensor.match_radius_m)
         a_first = np.zeros(len(a_xy), dtype=bool)
         detections = np.zeros(self.n)

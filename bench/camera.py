@@ -1,0 +1,96 @@
+"""Camera sensor throughput: frames rendered/s, detector frames/s (batched), env agent-steps/s.
+
+    .venv/bin/python bench/camera.py [--steps 100] [--sizes 10,50] [--batch 50]
+
+One thread for torch and OpenCV (the target is for one core). Renders ``--batch``
+frames per call at random poses over ``normal`` (people, vehicles, decoys in view)
+and times the renderer, the classical detector and the CNN detector on them. Then
+steps ``normal`` at each swarm size with every drone scanning (and flying at
+random), with ``sensor.kind = "camera"`` (CNN and classical) and with the
+analytic sensor, in the same run. Target: >= 1,000 agent-steps/s at 50 drones,
+all scanning, camera + CNN.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import cv2
+import numpy as np
+import torch
+
+import twin
+from twin.camera import VEHICLE, Camera, SceneObjects
+from twin.detector import ClassicalDetector, CNNDetector, sample_frames
+from twin.terrain import build_map
+
+
+def time_env(env, steps: int, seed: int = 0) -> float:
+    env.reset(seed=seed)
+    rng = np.random.default_rng(seed)
+    agents = list(env.possible_agents)
+    pre = []
+    for _ in range(steps):
+        a = rng.uniform(-1, 1, (len(agents), 5)).astype(np.float32)
+        a[:, 2] = rng.uniform(-0.3, 0.3, len(agents))
+        a[:, 3] = 1.0  # every drone scanning
+        pre.append({ag: a[i] for i, ag in enumerate(agents)})
+    n = 0
+    t0 = time.perf_counter()
+    for k in range(steps):
+        if not env.agents:
+            env.reset(seed=seed + k + 1)
+        live = env.agents
+        env.step({ag: pre[k][ag] for ag in live})
+        n += len(live)
+    return n / (time.perf_counter() - t0)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--sizes", default="10,50")
+    ap.add_argument("--batch", type=int, default=50)
+    ap.add_argument("--reps", type=int, default=10)
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    sc = twin.load_scenario("normal")
+    cam = Camera(sc.sensor, sc.map)
+    m = build_map(sc.map)
+    rng = np.random.default_rng(0)
+    data = sample_frames(cam, m, args.batch, rng)
+    fr = data.frames
+    speed = np.full(args.batch, 10.0)
+    vis = np.full(args.batch, 1e4)
+    zero = np.zeros(args.batch)
+    objs_xy = data.intruder_xy
+    objs = SceneObjects.from_world(np.arange(len(objs_xy)), objs_xy, (data.intruder_kind == VEHICLE).astype(int), data.decoy_xy)
+    t0 = time.perf_counter()
+    for _ in range(args.reps):
+        cam.render(fr.poses, speed, vis, zero, zero, objs, rng)
+    render_fps = args.reps * args.batch / (time.perf_counter() - t0)
+    rows = [("render (twin.camera)", render_fps)]
+    for det in (ClassicalDetector(cam), CNNDetector(cam)):
+        det.detect(fr)
+        t0 = time.perf_counter()
+        for _ in range(args.reps):
+            det.detect(fr)
+        rows.append((f"detect {det.name}", args.reps * args.batch / (time.perf_counter() - t0)))
+    print(f"frames of {cam.res} x {cam.res} px, batches of {args.batch}, 1 thread")
+    print(f"{'stage':<24}{'frames/s':>12}{'ms per batch':>14}")
+    for name, fps in rows:
+        print(f"{name:<24}{fps:>12.0f}{1000 * args.batch / fps:>14.1f}")
+    print(f"\n{'sensor':<22}{'N':>5}{'agent-steps/s':>16}{'us/agent-step':>15}")
+    for n in (int(s) for s in args.sizes.split(",")):
+        for label, over in (("camera + cnn", {"sensor.kind": "camera"}),
+                            ("camera + classical", {"sensor.kind": "camera", "sensor.detector": "classical"}),
+                            ("analytic", {"sensor.kind": "analytic"})):
+            env = twin.make_env(sc, n_drones=n, max_steps=10**6, **over)
+            asps = time_env(env, args.steps)
+            print(f"{label:<22}{n:>5}{asps:>16.0f}{1e6 / asps:>15.1f}")
+
+
+if __name__ == "__main__":
+    main()

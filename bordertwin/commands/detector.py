@@ -1,0 +1,213 @@
+"""``bordertwin detector``: train the camera CNN detector, and evaluate it against the classical one.
+
+    bordertwin detector train --steps 1500 --seed 0 --out twin/weights/detector_cnn.pt
+    bordertwin detector eval --frames 3000 --seed 2026 --plot docs/detector_recall_vs_altitude.png
+    bordertwin detector calibrate --frames-per-bin 150 --seed 31337
+
+Training frames are rendered fresh each step by the scenario's camera with exact
+labels; ``--heldout`` frames from a different seed are scored at the end. ``eval``
+renders its own held-out set and prints precision, recall and false alarms per
+100 frames for both detectors, overall and binned by altitude, visibility and
+land cover. ``calibrate`` fits the analytic sensor (``sensor.kind = "analytic"``)
+to the CNN's per-frame recall and false alarms and prints a ``[sensor]`` table.
+Everything uses one CPU thread.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+HELDOUT_SEED_OFFSET = 1_000_003
+
+
+def register(sub) -> None:
+    p = sub.add_parser("detector", help="train or evaluate the camera intrusion detector",
+                       description="Train the CNN intrusion detector on the twin's frames, or evaluate it.")
+    dsub = p.add_subparsers(dest="detector_command", metavar="ACTION", required=True)
+    t = dsub.add_parser("train", help="train the CNN on freshly rendered, exactly labelled frames")
+    t.add_argument("--scenario", default="normal", help="whose map and camera settings (default: normal)")
+    t.add_argument("--steps", type=int, default=1500, help="optimiser steps (default: 1500)")
+    t.add_argument("--batch", type=int, default=32, help="frames per step (default: 32)")
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--heldout", type=int, default=1000, help="held-out frames scored after training")
+    t.add_argument("--out", default="twin/weights/detector_cnn.pt", help="weights file to write")
+    t.set_defaults(func=run_train)
+    e = dsub.add_parser("eval", help="precision/recall of both detectors on a fresh held-out set")
+    e.add_argument("--scenario", default="normal")
+    e.add_argument("--frames", type=int, default=3000, help="held-out frames (default: 3000)")
+    e.add_argument("--seed", type=int, default=2026, help="seed of the held-out set")
+    e.add_argument("--weights", default="", help="CNN weights (default: the shipped ones)")
+    e.add_argument("--threshold", type=float, default=None, help="score threshold (default: sensor.threshold)")
+    e.add_argument("--plot", default="", help="write a PNG of recall vs altitude here")
+    e.add_argument("--json", action="store_true", help="print the results as JSON")
+    e.set_defaults(func=run_eval)
+    c = dsub.add_parser("calibrate", help="fit the analytic sensor's parameters to the CNN's measured curves")
+    c.add_argument("--scenario", default="normal")
+    c.add_argument("--frames-per-bin", type=int, default=150, help="frames per 10 m altitude bin (default: 150)")
+    c.add_argument("--seed", type=int, default=31337)
+    c.add_argument("--weights", default="", help="CNN weights (default: the shipped ones)")
+    c.set_defaults(func=run_calibrate)
+
+
+def _setup(scenario: str):
+    import torch
+
+    from twin.camera import Camera
+    from twin.config import load_scenario
+    from twin.terrain import build_map
+
+    torch.set_num_threads(1)
+    sc = load_scenario(scenario)
+    return sc, Camera(sc.sensor, sc.map), build_map(sc.map, sc.source_path or sc.name)
+
+
+def run_train(args) -> int:
+    from tqdm import tqdm
+
+    from bordertwin.cli import CliError
+    from twin.detector import (
+        CNNDetector,
+        TrainConfig,
+        evaluate,
+        sample_frames,
+        save_weights,
+        train_cnn,
+    )
+
+    if args.steps < 1 or args.batch < 1 or args.heldout < 0:
+        raise CliError("--steps and --batch must be >= 1, --heldout >= 0")
+    out = Path(args.out)
+    if not out.parent.is_dir():
+        raise CliError(f"{out.parent}: no such directory")
+    sc, camera, border_map = _setup(args.scenario)
+    cfg = TrainConfig(seed=args.seed, steps=args.steps, batch=args.batch, scenario=args.scenario)
+    t0 = time.perf_counter()
+    with tqdm(total=cfg.steps, desc="detector train", unit="step") as bar:
+        def progress(loss):
+            bar.update(1)
+            bar.set_postfix(loss=f"{loss:.4f}")
+
+        net, losses = train_cnn(camera, border_map, cfg, progress)
+    save_weights(net, out, cfg)
+    n_params = sum(p.numel() for p in net.parameters())
+    print(f"wrote {out} ({out.stat().st_size / 1024:.1f} KiB, {n_params} parameters) after "
+          f"{time.perf_counter() - t0:.0f} s; loss first 50 steps {sum(losses[:50]) / len(losses[:50]):.4f}, "
+          f"last 50 {sum(losses[-50:]) / len(losses[-50:]):.4f}")
+    if args.heldout:
+        import numpy as np
+
+        data = sample_frames(camera, border_map, args.heldout, np.random.default_rng(args.seed + HELDOUT_SEED_OFFSET))
+        det = CNNDetector(camera, net=net, logit_offset=-float(np.log(cfg.pos_weight))).detect(
+            data.frames, sc.sensor.threshold)
+        o = evaluate(data, det)["overall"]
+        print(f"held-out ({args.heldout} frames, seed {args.seed + HELDOUT_SEED_OFFSET}): recall {o['recall']:.3f}, "
+              f"precision {o['precision']:.3f}, false alarms/100 frames {o['false_alarms_per_100_frames']:.1f}")
+    return 0
+
+
+def _fmt(v: float, pct: bool = True) -> str:
+    if v != v:
+        return "     -"
+    return f"{100 * v:5.1f}%" if pct else f"{v:6.1f}"
+
+
+def print_tables(results: dict, frames: int, seed: int, threshold: float) -> None:
+    print(f"held-out set: {frames} frames, seed {seed}, threshold {threshold}")
+    names = list(results)
+    head = "".join(f"  {n + ' R':>8} {n + ' P':>8} {n + ' FA':>8}" for n in names)
+    for section in ("overall", "by_altitude", "by_visibility", "by_land_cover"):
+        print(f"\n{section.replace('_', ' ')}")
+        print(f"  {'bin':<16}{'frames':>7}{'truth':>7}{head}")
+        rows = {"all": results[names[0]]["overall"]} if section == "overall" else results[names[0]][section]
+        for key in rows:
+            cells = ""
+            for n in names:
+                r = results[n]["overall"] if section == "overall" else results[n][section][key]
+                cells += f"  {_fmt(r['recall']):>8} {_fmt(r['precision']):>8} {_fmt(r['false_alarms_per_100_frames'], False):>8}"
+            print(f"  {key:<16}{rows[key]['frames']:>7}{rows[key]['intruders']:>7}{cells}")
+    print("\nR recall, P precision, FA false alarms per 100 frames; truth: intruders in view")
+    for n in names:
+        print(f"{n}: {100 * results[n]['decoy_false_alarm_fraction']:.0f}% of false alarms were on decoys")
+
+
+def plot_recall(results: dict, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    for n, r in results.items():
+        bins = r["by_altitude"]
+        mids = [sum(float(x) for x in k.split(" ")[0].split("-")) / 2 for k in bins]
+        ax.plot(mids, [b["recall"] for b in bins.values()], "o-", label=f"{n} recall")
+        ax.plot(mids, [b["precision"] for b in bins.values()], "s--", alpha=0.6, label=f"{n} precision")
+    ax.set_xlabel("altitude above ground (m)")
+    ax.set_ylabel("per-frame fraction")
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title("Intruder detection vs altitude (held-out frames)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def run_eval(args) -> int:
+    import numpy as np
+
+    from bordertwin.cli import CliError
+    from twin.detector import ClassicalDetector, CNNDetector, evaluate, sample_frames
+
+    if args.frames < 1:
+        raise CliError("--frames must be >= 1")
+    if args.weights and not Path(args.weights).is_file():
+        raise CliError(f"{args.weights}: no such weights file")
+    sc, camera, border_map = _setup(args.scenario)
+    thr = sc.sensor.threshold if args.threshold is None else args.threshold
+    if not 0.0 <= thr <= 1.0:
+        raise CliError("--threshold must be within [0, 1]")
+    try:
+        cnn = CNNDetector(camera, args.weights or sc.sensor.weights)
+    except FileNotFoundError as e:
+        raise CliError(str(e)) from None
+    data = sample_frames(camera, border_map, args.frames, np.random.default_rng(args.seed))
+    results = {}
+    for det in (ClassicalDetector(camera), cnn):
+        results[det.name] = evaluate(data, det.detect(data.frames, thr))
+    if args.json:
+        print(json.dumps({"frames": args.frames, "seed": args.seed, "threshold": thr, "results": results},
+                         indent=2, allow_nan=True))
+    else:
+        print_tables(results, args.frames, args.seed, thr)
+    if args.plot:
+        plot_recall(results, args.plot)
+        if not args.json:
+            print(f"wrote {args.plot}")
+    return 0
+
+
+def run_calibrate(args) -> int:
+    import numpy as np
+
+    from bordertwin.cli import CliError
+    from twin.detector import CNNDetector, calibrate_analytic
+
+    if args.frames_per_bin < 10:
+        raise CliError("--frames-per-bin must be >= 10")
+    sc, camera, border_map = _setup(args.scenario)
+    try:
+        cnn = CNNDetector(camera, args.weights or sc.sensor.weights)
+    except FileNotFoundError as e:
+        raise CliError(str(e)) from None
+    fit = calibrate_analytic(camera, border_map, cnn, np.random.default_rng(args.seed), args.frames_per_bin,
+                             sc.sensor.threshold)
+    curve = ", ".join(f"{k} m {100 * v:.0f}%" for k, v in fit["measured_recall_by_altitude"].items())
+    print(f"CNN per-frame recall on open ground, clear weather ({fit['frames']} frames, seed {args.seed}): {curve}")
+    print("[sensor]")
+    for k in ("p_max", "best_agl_m", "agl_scale_m", "forest_factor", "settlement_factor", "decoy_confusion",
+              "clutter_per_frame"):
+        print(f"{k} = {fit[k]:.4g}")
+    return 0
