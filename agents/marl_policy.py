@@ -1,0 +1,147 @@
+"""Learned policies: the networks the trainers share, and the ``marl`` / ``.pt`` policies.
+
+``load_shipped(env)`` is the built-in policy ``marl`` (weights in
+``agents/weights/marl_mappo.pt``); ``load_checkpoint(path, env)`` loads any
+``policy.pt`` or checkpoint written by ``bordertwin train``. Both return a
+decentralized :class:`MarlPolicy`: each drone runs the same actor on its own
+observation only (the agent index and swarm fraction in the observation are its
+role features), so a policy trained at one swarm size flies any other. Actions
+are deterministic (the Gaussian mean, the deterministic actor, or the greedy
+Q-value mapped through ``twin.wrappers.action_table``).
+"""
+
+from __future__ import annotations
+
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from twin.wrappers import action_table
+
+SHIPPED = "marl_mappo.pt"
+
+
+def mlp(n_in: int, hidden: int, n_out: int, out_gain: float = 1.0) -> nn.Sequential:
+    net = nn.Sequential(nn.Linear(n_in, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(), nn.Linear(hidden, n_out))
+    for layer in net:
+        if isinstance(layer, nn.Linear):
+            nn.init.orthogonal_(layer.weight, np.sqrt(2) if layer is not net[-1] else out_gain)
+            nn.init.zeros_(layer.bias)
+    return net
+
+
+class GaussianActor(nn.Module):
+    """MAPPO actor: diagonal Gaussian over the 5 action dims, state-independent std."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int, init_log_std: float = -0.5):
+        super().__init__()
+        self.mean = mlp(obs_dim, hidden, act_dim, out_gain=0.01)
+        with torch.no_grad():
+            self.mean[-1].bias[3:] = 0.5  # start with camera and radio on (scan, comm > 0)
+        self.log_std = nn.Parameter(torch.full((act_dim,), float(init_log_std)))
+
+    def dist(self, obs: torch.Tensor) -> torch.distributions.Normal:
+        return torch.distributions.Normal(self.mean(obs), self.log_std.exp().expand(obs.shape[0], -1))
+
+    def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.mean(obs).clamp(-1.0, 1.0)
+
+
+class DeterministicActor(nn.Module):
+    """MADDPG actor: tanh-bounded action."""
+
+    def __init__(self, obs_dim: int, act_dim: int, hidden: int):
+        super().__init__()
+        self.net = mlp(obs_dim, hidden, act_dim, out_gain=0.01)
+        with torch.no_grad():
+            self.net[-1].bias[3:] = 0.5  # start with camera and radio on (scan, comm > 0)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.net(obs))
+
+    def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
+        return self(obs)
+
+
+class QNetwork(nn.Module):
+    """QMIX agent network: one Q-value per discrete action."""
+
+    def __init__(self, obs_dim: int, n_actions: int, hidden: int):
+        super().__init__()
+        self.net = mlp(obs_dim, hidden, n_actions)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.net(obs)
+
+
+def build_actor(algo: str, obs_dim: int, hidden: int) -> nn.Module:
+    if algo == "mappo":
+        return GaussianActor(obs_dim, 5, hidden)
+    if algo == "maddpg":
+        return DeterministicActor(obs_dim, 5, hidden)
+    if algo == "qmix":
+        return QNetwork(obs_dim, len(action_table()), hidden)
+    raise ValueError(f"unknown algorithm {algo!r}")
+
+
+class MarlPolicy:
+    """A trained actor flying every drone from its own observation."""
+
+    uses_global_state = False
+
+    def __init__(self, algo: str, actor: nn.Module, name: str = "marl"):
+        self.algo, self.actor, self.name = algo, actor.eval(), name
+        self.table = torch.from_numpy(action_table())
+
+    def reset(self, env, seed: int | None = None) -> None:
+        return None
+
+    @torch.no_grad()
+    def act_array(self, obs: np.ndarray) -> np.ndarray:
+        x = torch.as_tensor(obs, dtype=torch.float32)
+        if self.algo == "qmix":
+            return self.table[self.actor(x).argmax(-1)].numpy()
+        return self.actor.deterministic(x).numpy()
+
+    def act(self, obs: dict, env) -> dict:
+        if not obs:
+            return {}
+        names = list(obs)
+        a = self.act_array(np.stack([obs[k] for k in names]))
+        return {k: a[i] for i, k in enumerate(names)}
+
+
+def load_checkpoint(path: Path | str, env=None, name: str | None = None) -> MarlPolicy:
+    from agents import checkpoint
+
+    data = checkpoint.load(path)
+    if env is not None:
+        _check_obs(data, env, path)
+    actor = build_actor(data["algo"], int(data["spec"]["obs_dim"]), int(data["config"]["hidden"]))
+    actor.load_state_dict(data["models"]["actor"])
+    return MarlPolicy(data["algo"], actor, name or str(path))
+
+
+def _check_obs(data: dict, env, path) -> None:
+    """Policies act on raw observations (QMIX through the action table), so only obs_dim must match."""
+    from agents import checkpoint
+
+    have = int(getattr(env, "unwrapped", env).obs_dim)
+    if int(data["spec"]["obs_dim"]) != have:
+        raise checkpoint.CheckpointError(f"{path}: trained for obs_dim={data['spec']['obs_dim']}, but this env has obs_dim={have}")
+
+
+def shipped_path() -> Path:
+    return Path(str(resources.files("agents") / "weights" / SHIPPED))
+
+
+def load_shipped(env=None) -> MarlPolicy:
+    from agents.registry import PolicyError
+
+    p = shipped_path()
+    if not p.is_file():
+        raise PolicyError(f"the shipped MARL weights are missing ({p})")
+    return load_checkpoint(p, env, name="marl")
