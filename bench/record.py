@@ -4,7 +4,10 @@ images, and a Rerun file; then replay of the MCAP to ``.rrd`` against real time.
     .venv/bin/python bench/record.py [--drones 50] [--steps 300] [--repeats 3]
 
 Every configuration flies the same seeded episode of the ``random`` policy on
-``normal``; only ``env.step`` is timed (the policy is not), best of ``--repeats``.
+``normal``; the whole episode is timed (reset, steps with the policy, closing the
+files), best of ``--repeats``, configurations interleaved. The cost is read from the
+process CPU time (``time.process_time``), which load from other processes on a shared
+machine disturbs far less than wall time; both are printed.
 "MCAP with images" feeds synthetic ``--image-px`` square grey frames (a crop of a
 fixed, smoothed noise texture that moves with the drone) for every scanning drone,
 because the default analytic sensor renders none; it measures the recorder's JPEG + write
@@ -62,24 +65,22 @@ class _Proxy:
         return getattr(self._rec, name)
 
 
-def run(args, listeners) -> float:
-    """Seconds spent in env.step over one episode with ``listeners`` attached."""
+def run(args, listeners) -> tuple[float, float]:
+    """(CPU, wall) seconds of one episode with ``listeners`` attached: reset, every step
+    (policy included, the same in every configuration) and closing the recorders."""
     env = make_env("normal", n_drones=args.drones, max_steps=args.steps)
     for lis in listeners:
         env.add_listener(lis)
     policy = make_policy("random", env)
+    cpu, wall = time.process_time(), time.perf_counter()
     obs, _ = env.reset(seed=0)
     policy.reset(env, seed=0)
-    spent = 0.0
     while env.agents:
-        act = policy.act(obs, env)
-        t = time.perf_counter()
-        obs, *_ = env.step(act)
-        spent += time.perf_counter() - t
+        obs, *_ = env.step(policy.act(obs, env))
     for lis in listeners:
         if hasattr(lis, "close"):
             lis.close()
-    return spent
+    return time.process_time() - cpu, time.perf_counter() - wall
 
 
 def main() -> None:
@@ -98,17 +99,20 @@ def main() -> None:
                                     SyntheticFrames(McapRecorder(out / f"img{k}.mcap"), args.image_px)],
         "Rerun .rrd": lambda k: [EpisodeMetrics(), RerunRecorder(out / f"rr{k}.rrd")],
     }
-    best = {name: float("inf") for name in configs}
+    cpu = {name: float("inf") for name in configs}
+    wall = dict(cpu)
     for k in range(args.repeats):  # interleaved, so load from other processes hits every configuration
         for name, make in configs.items():
-            best[name] = min(best[name], run(args, make(k)))
-    base = best["metrics only"]
-    print(f"normal, {args.drones} drones, {args.steps} steps, best of {args.repeats} (env.step time only)")
-    print(f"  {'configuration':<18} {'steps/s':>9} {'ms/step':>8} {'vs metrics only':>16}  file")
+            c, w = run(args, make(k))
+            cpu[name], wall[name] = min(cpu[name], c), min(wall[name], w)
+    base_c, base_w = cpu["metrics only"], wall["metrics only"]
+    print(f"normal, {args.drones} drones, {args.steps} steps, best of {args.repeats} (whole episode, policy included)")
+    print(f"  {'configuration':<18} {'steps/s':>8} {'CPU ms/step':>12} {'CPU vs metrics':>15} {'wall vs metrics':>16}  file")
     files = {"MCAP, no images": out / "noimg0.mcap", "MCAP + images": out / "img0.mcap", "Rerun .rrd": out / "rr0.rrd"}
-    for name, t in best.items():
+    for name in configs:
         size = f"{files[name].stat().st_size / 2**20:.2f} MiB" if name in files else ""
-        print(f"  {name:<18} {args.steps / t:9.1f} {1e3 * t / args.steps:8.3f} {100 * (t / base - 1):+15.1f}%  {size}")
+        print(f"  {name:<18} {args.steps / wall[name]:8.1f} {1e3 * cpu[name] / args.steps:12.3f} "
+              f"{100 * (cpu[name] / base_c - 1):+14.1f}% {100 * (wall[name] / base_w - 1):+15.1f}%  {size}")
     rec = read_recording(out / "noimg0.mcap")
     speeds = [replay_to_rerun(rec, out / f"replay{k}.rrd")["speedup"] for k in range(args.repeats)]
     t_read = time.perf_counter()

@@ -61,7 +61,8 @@ def attach_recorders(env, out_dir: str | Path, episode_name: str, *, rrd: bool =
     if rrd or rerun:
         listeners.append(RerunRecorder(rrd_path if rrd else None, live=rerun, images=images,
                                        name=f"{env.scenario.name} {episode_name}", heatmap_every=HEATMAP_EVERY,
-                                       camera_fov_deg=env.scenario.sensor.fov_deg))
+                                       camera_fov_deg=env.scenario.sensor.fov_deg,
+                                       camera_px=env.scenario.sensor.resolution_px))
     for lis in listeners:
         env.add_listener(lis)
     return listeners

@@ -15,7 +15,7 @@ File layout (zstd chunks, Foxglove protobuf schemas; log times are simulation ti
   truncated file still has it.
 * ``/scene`` ``foxglove.SceneUpdate``: entity ``map`` once (border, bases, no-fly and
   jamming zones, decoys, emitters), then each step ``drones`` (spheres at altitude
-  with a stalk to the ground; blue cruising, green scanning, grey docked),
+  MSL; blue cruising, green scanning, grey docked),
   ``intruders`` (red cubes, orange once detected) and ``alerts`` (yellow true,
   magenta false).
 * ``/drones/drone_<i>/image`` ``foxglove.CompressedImage`` (JPEG): with ``images=True``
@@ -42,9 +42,7 @@ import cv2
 import numpy as np
 from foxglove_schemas_protobuf.Color_pb2 import Color
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
-from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
 from foxglove_schemas_protobuf.Log_pb2 import Log
-from foxglove_schemas_protobuf.Point3_pb2 import Point3
 from foxglove_schemas_protobuf.Pose_pb2 import Pose
 from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
 from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
@@ -58,6 +56,7 @@ from recorders.schema import (
     METRICS_TOPIC,
     STATE_TOPIC,
     Metrics,
+    StepState,
     encode_step,
     event_text,
     header_to_json,
@@ -104,10 +103,6 @@ _SPHERES = PackedItems(SceneEntity, "spheres", SpherePrimitive(
     pose=Pose(position=Vector3(x=1.0e9 + 1, y=1.0e9 + 2, z=1.0e9 + 3), orientation=Quaternion(w=1.0)),
     size=Vector3(x=DRONE_SIZE_M, y=DRONE_SIZE_M, z=DRONE_SIZE_M), color=Color(r=1e9 + 4, g=1e9 + 5, b=1e9 + 6, a=1.0)),
     {"x": 1.0e9 + 1, "y": 1.0e9 + 2, "z": 1.0e9 + 3, "r": 1e9 + 4, "g": 1e9 + 5, "b": 1e9 + 6})
-_POINTS = PackedItems(LinePrimitive, "points", Point3(x=1.0e9 + 1, y=1.0e9 + 2, z=1.0e9 + 3),
-                      {"x": 1.0e9 + 1, "y": 1.0e9 + 2, "z": 1.0e9 + 3})
-_STALK = LinePrimitive(type=LinePrimitive.LINE_LIST, thickness=1.0, scale_invariant=True,
-                       color=Color(r=0.6, g=0.6, b=0.6, a=0.8))
 
 
 class McapRecorder:
@@ -168,7 +163,7 @@ class McapRecorder:
         if self._writer is None:
             return
         t_ns = sim_ns(rec.t_s)
-        self._write(STATE_TOPIC, encode_step(rec), t_ns)
+        self._write_bytes(STATE_TOPIC, StepState, encode_step(rec), t_ns)
         self._write_bytes(SCENE_TOPIC, SceneUpdate, self._scene(rec, t_ns), t_ns)
         self._write(METRICS_TOPIC, self._metrics(rec), t_ns)
         for ev in rec.events:
@@ -206,13 +201,8 @@ class McapRecorder:
                          np.where(rec.scanning[alive, None], STATE_RGB["scan"], STATE_RGB["cruise"]))
         drones = SceneEntity(id="drones", frame_id=FRAME)
         drones.timestamp.FromNanoseconds(t_ns)
-        ends = np.empty((2 * len(pos), 3))  # stalk from the ground under each drone up to it
-        ends[0::2, :2] = ends[1::2, :2] = pos
-        ends[0::2, 2] = alt - rec.agl_m[alive]
-        ends[1::2, 2] = alt
-        stalk = _STALK.SerializeToString() + _POINTS.encode(x=ends[:, 0], y=ends[:, 1], z=ends[:, 2])
-        entity = (drones.SerializeToString() + field_record(11, stalk)
-                  + _SPHERES.encode(x=pos[:, 0], y=pos[:, 1], z=alt, r=color[:, 0], g=color[:, 1], b=color[:, 2]))
+        entity = drones.SerializeToString() + _SPHERES.encode(x=pos[:, 0], y=pos[:, 1], z=alt, r=color[:, 0],
+                                                              g=color[:, 1], b=color[:, 2])
         up = SceneUpdate()
         e = up.entities.add(id="intruders", frame_id=FRAME)
         e.timestamp.FromNanoseconds(t_ns)

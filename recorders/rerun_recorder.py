@@ -66,7 +66,7 @@ class RerunRecorder:
 
     def __init__(self, rrd_path: str | Path | None = None, *, live: str | None = None, images: bool = True,
                  name: str = "bordertwin", heatmap_every: int = 10, flush_every: int | None = None,
-                 camera_fov_deg: float = 70.0, connect_url: str | None = None):
+                 camera_fov_deg: float = 70.0, camera_px: int = 128, connect_url: str | None = None):
         if rrd_path is None and live is None:
             raise ValueError("RerunRecorder needs an rrd_path, live='spawn'|'connect', or both")
         self.rrd_path = Path(rrd_path) if rrd_path is not None else None  # .rrd file to write
@@ -77,6 +77,7 @@ class RerunRecorder:
         self.heatmap_every = heatmap_every  # steps between coverage heatmaps (0: none)
         self.flush_every = flush_every or (10 if live else 200)  # steps buffered per send_columns
         self.camera_fov_deg = camera_fov_deg  # drawn frustum of the nadir camera
+        self.camera_px = camera_px  # frame side in pixels (the pinhole's resolution)
         self.connect_url = connect_url  # gRPC url for live="connect" (None: the default local viewer)
         self.stream: rr.RecordingStream | None = None
         self._step = 0
@@ -131,7 +132,8 @@ class RerunRecorder:
                 s.log(f"world/map/{ent}", rr.Points3D(lift(xy, 2.0), colors=[col], radii=[6.0]), static=True)
         fov = np.deg2rad(self.camera_fov_deg)
         down = rr.Transform3D(rotation=rr.RotationAxisAngle(axis=[1, 0, 0], degrees=180))
-        pin = rr.Pinhole(fov_y=fov, aspect_ratio=1.0, width=64, height=64, image_plane_distance=40.0)
+        pin = rr.Pinhole(fov_y=fov, aspect_ratio=1.0, width=self.camera_px, height=self.camera_px,
+                         image_plane_distance=40.0)
         for i in range(h.n_drones):
             s.log(f"world/drones/drone_{i}/camera", down, pin, static=True)
 

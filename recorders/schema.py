@@ -6,9 +6,10 @@ package ``bordertwin``:
 * ``bordertwin.StepState`` on topic ``/bordertwin/state``: one per step, every field
   of :class:`twin.records.StepRecord` (arrays flattened row-major, shapes implied by
   the drone/intruder/alert counts), its events, and the truth coverage grid as the
-  cells seen in this step (``seen_cells``: little-endian int32 flat row-major
-  indices of the cells whose last-seen time became this step's time; the grid of
-  any step is rebuilt exactly by :class:`CoverageReplay`). It is what ``verify``
+  cells seen in this step (``seen_cells``: little-endian int32 (start, length)
+  pairs of runs of consecutive flat row-major indices of the cells whose last-seen
+  time became this step's time; the grid of any step is rebuilt exactly by
+  :class:`CoverageReplay`). It is what ``verify``
   re-simulates from and what ``replay`` rebuilds everything else from.
 * ``bordertwin.Metrics`` on topic ``/bordertwin/metrics``: per-step scalars for plots.
 
@@ -115,8 +116,8 @@ StepState = _CLASSES["StepState"]
 Metrics = _CLASSES["Metrics"]
 
 
-def encode_step(rec: StepRecord) -> StepState:
-    """A StepRecord as a ``bordertwin.StepState`` message (lossless)."""
+def encode_step(rec: StepRecord) -> bytes:
+    """A StepRecord as a serialized ``bordertwin.StepState`` (lossless)."""
     msg = StepState()
     for name, _, _ in SCALAR_FIELDS:
         setattr(msg, name, getattr(rec, name))
@@ -130,8 +131,8 @@ def encode_step(rec: StepRecord) -> StepState:
     grid = rec.coverage_last_seen
     if grid is not None:
         msg.coverage_rows, msg.coverage_cols = grid.shape
-        msg.seen_cells = np.flatnonzero(grid == np.float32(rec.t_s)).astype("<i4").tobytes()
-    return msg
+        msg.seen_cells = runs_of(np.flatnonzero(grid == np.float32(rec.t_s))).astype("<i4").tobytes()
+    return msg.SerializeToString()
 
 
 def decode_step(msg) -> StepRecord:
@@ -146,11 +147,31 @@ def decode_step(msg) -> StepRecord:
     return StepRecord(**kw)
 
 
+def runs_of(idx: np.ndarray) -> np.ndarray:
+    """Sorted flat indices as (start, length) pairs of consecutive runs, flattened."""
+    if len(idx) == 0:
+        return np.zeros(0, dtype=np.int64)
+    brk = np.nonzero(np.diff(idx) != 1)[0]
+    starts = idx[np.r_[0, brk + 1]]
+    ends = idx[np.r_[brk, len(idx) - 1]]
+    return np.column_stack([starts, ends - starts + 1]).ravel()
+
+
+def cells_of(runs: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`runs_of`."""
+    starts, lengths = runs[0::2], runs[1::2]
+    if len(starts) == 0:
+        return np.zeros(0, dtype=np.int64)
+    offsets = np.arange(lengths.sum()) - np.repeat(np.cumsum(lengths) - lengths, lengths)
+    return np.repeat(starts, lengths) + offsets
+
+
 def decode_seen_cells(msg) -> tuple[tuple[int, int], np.ndarray] | None:
     """(grid shape, flat indices of the cells seen in this step), or None if not recorded."""
     if not msg.coverage_rows:
         return None
-    return (msg.coverage_rows, msg.coverage_cols), np.frombuffer(msg.seen_cells, dtype="<i4").astype(np.int64)
+    runs = np.frombuffer(msg.seen_cells, dtype="<i4").astype(np.int64)
+    return (msg.coverage_rows, msg.coverage_cols), cells_of(runs)
 
 
 class CoverageReplay:

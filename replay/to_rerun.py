@@ -46,12 +46,12 @@ def replay_to_rerun(rec: Recording, rrd_path: str | Path | None = None, *, spawn
                     images: bool = True) -> dict[str, float]:
     """Write ``rrd_path`` and/or stream to a spawned viewer; returns steps, sim and wall seconds."""
     t0 = time.perf_counter()
-    fov = 70.0
-    if "scenario_resolved" in rec.metadata:
-        fov = float(json.loads(rec.metadata["scenario_resolved"])["sensor"]["fov_deg"])
+    sensor = json.loads(rec.metadata.get("scenario_resolved", "{}")).get("sensor", {})
+    fov, px = float(sensor.get("fov_deg", 70.0)), int(sensor.get("resolution_px", 128))
     rr_rec = RerunRecorder(rrd_path, live="spawn" if spawn else None, images=images,
                            name=f"{rec.header.scenario_name} {rec.path.stem} (replay)",
-                           heatmap_every=HEATMAP_EVERY if rec.has_coverage else 0, camera_fov_deg=fov)
+                           heatmap_every=HEATMAP_EVERY if rec.has_coverage else 0, camera_fov_deg=fov,
+                           camera_px=px)
     rr_rec.on_reset(rec.header)
     frames = _frames_by_time(rec) if images else {}
     for r in rec.iter_steps(grids=rec.has_coverage):

@@ -197,7 +197,7 @@ def test_simulate_records_by_default_and_respects_no_record(tmp_path, monkeypatc
     assert main([*args, "--no-record"]) == 0
     assert not (tmp_path / "runs" / "simulate-001").exists()
     assert main([*args, "--out", "mine", "--rrd", "--no-images"]) == 0
-    assert (tmp_path / "mine" / "normal-random-seed2.rrd").is_file()
+    rrd_verify(tmp_path / "mine" / "normal-random-seed2.rrd")
     capsys.readouterr()
     assert main([*args, "--out", "mine"]) == 2
     err = capsys.readouterr().err.strip()
@@ -219,3 +219,15 @@ def test_packed_spheres_decode_like_ordinary_protobuf():
         assert [s.pose.position.x, s.pose.position.y, s.pose.position.z] == p.tolist()
         assert [s.color.r, s.color.g, s.color.b, s.color.a] == [*c.tolist(), 1.0]
         assert s.size.x == s.size.y == s.size.z == DRONE_SIZE_M and s.pose.orientation.w == 1.0
+
+
+def test_seen_cell_runs_round_trip():
+    from recorders.schema import cells_of, runs_of
+
+    rng = np.random.default_rng(0)
+    for n in (0, 1, 2, 50, 400):
+        idx = np.unique(rng.integers(0, 600, n))
+        runs = runs_of(idx)
+        assert np.array_equal(cells_of(runs), idx)
+        assert len(runs) <= 2 * len(idx)
+    assert runs_of(np.array([3, 4, 5, 9, 10, 20])).tolist() == [3, 3, 9, 2, 20, 1]

@@ -155,6 +155,7 @@ def test_truncated_files_recover_every_complete_chunk(tmp_path, capsys):
         assert "truncated" in out and f"recovered {n} messages" in out
         assert main(["replay", str(p), "--rrd", str(tmp_path / f"cut{frac}.rrd")]) == 0
         assert "truncated" in capsys.readouterr().out
+        rrd_verify(tmp_path / f"cut{frac}.rrd")
 
 
 def test_a_killed_recorder_loses_at_most_the_last_chunk(tmp_path):

@@ -2,8 +2,10 @@
 messages (floats within tests.golden.regenerate.REL_TOL / ABS_TOL), and verify."""
 
 import pytest
+from mcap.reader import make_reader
+from mcap_protobuf.decoder import DecoderFactory
 
-from replay import read_recording, verify
+from replay import read_recording, scan, verify
 from tests.golden.regenerate import CASES, GOLDEN_DIR, compare, first_difference, record_case
 
 REGENERATE = ("If this behaviour change is intended, regenerate the golden logs on purpose with "
@@ -21,6 +23,15 @@ def test_golden_episode_is_reproduced(case, tmp_path):
     now = record_case(case, tmp_path)
     diff = compare(golden, now)
     assert diff is None, f"golden log {golden.name} differs: {diff}. {REGENERATE}"
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
+def test_golden_file_reads_with_the_independent_reader(case):
+    with open(GOLDEN_DIR / f"{case.name}.mcap", "rb") as f:
+        reader = make_reader(f, decoder_factories=[DecoderFactory()])
+        summary = reader.get_summary()
+        n = sum(1 for _ in reader.iter_decoded_messages())
+    assert n == summary.statistics.message_count == len(scan(GOLDEN_DIR / f"{case.name}.mcap").messages)
 
 
 @pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
