@@ -1,0 +1,157 @@
+"""MARL trainers learn on a tiny scenario; curriculum, rollout workers and the shipped policy."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import twin
+from agents import make_policy
+from agents.curriculum import Schedule
+from agents.marl_policy import MarlPolicy, build_actor, load_checkpoint
+from agents.trainer import evaluate
+from agents.vec import VecEnv
+from bordertwin.cli import main
+
+# 3 drones over an 800 m x 600 m corridor, 60 s episodes, no intruders, no redundancy penalty:
+# the only way to earn reward is to sweep new ground, so coverage and return move together
+# as soon as a policy learns to move (the untrained nets mostly hover or drift).
+TINY = {"map.length_m": 800.0, "map.depth_m": 600.0, "map.entry_points": [], "map.no_fly": [], "map.obstacles": [],
+        "coverage.revisit_window_s": 60.0, "coverage.redundant_window_s": 30.0, "reward.w_redundant": 0.0,
+        "intruders.rate_per_h": 0.0, "intruders.initial_count": 0}
+
+
+def tiny_scenario():
+    return twin.apply_overrides(twin.load_scenario("normal"), n_drones=3, max_steps=60, **TINY)
+
+
+def scores(policy, seeds=(0, 1)) -> tuple[float, float]:
+    ms = [evaluate(policy, tiny_scenario(), s) for s in seeds]
+    return float(np.mean([m["coverage_pct"] for m in ms])), float(np.mean([m["episode_reward"] for m in ms]))
+
+
+def learn(algo: str, tmp_path, **hp) -> tuple[tuple[float, float], tuple[float, float]]:
+    """Train ``algo`` briefly; return (coverage, return) of the trained and of the untrained actor."""
+    import importlib
+
+    mod = importlib.import_module(f"agents.{algo}")
+    cfg_cls = getattr(mod, {"mappo": "MAPPOConfig", "maddpg": "MADDPGConfig", "qmix": "QMIXConfig"}[algo])
+    cfg = cfg_cls(scenario="normal", n_drones=3, episode_steps=60, overrides=dict(TINY), n_envs=1, subprocess=False,
+                  eval_every=0, checkpoint_every=0, seed=0, **hp)
+    path = mod.train(cfg, tmp_path / algo, progress=False)
+    env = twin.make_env(tiny_scenario())
+    trained = load_checkpoint(path, env)
+    torch.manual_seed(cfg.seed)
+    untrained = MarlPolicy(algo, build_actor(algo, env.obs_dim, cfg.hidden))
+    return scores(trained), scores(untrained)
+
+
+def test_mappo_learns_to_cover(tmp_path):
+    (cov, _), (cov0, _) = learn("mappo", tmp_path, total_steps=6000, rollout_steps=30, minibatch_size=90, lr=1e-3)
+    assert cov > cov0 + 8.0, (cov, cov0)
+
+
+def test_maddpg_learns_to_cover(tmp_path):
+    (cov, _), (cov0, _) = learn("maddpg", tmp_path, total_steps=6000, learning_starts=100, batch_size=128,
+                                gradient_steps=1, train_every=2)
+    assert cov > cov0 + 8.0, (cov, cov0)
+
+
+def test_qmix_learns_a_better_return(tmp_path):
+    (_, ret), (_, ret0) = learn("qmix", tmp_path, total_steps=6000, learning_starts=100, batch_size=32,
+                                train_every=2, target_every=50)
+    assert ret > ret0 + 5.0, (ret, ret0)
+
+
+def test_qmix_rejects_a_curriculum_that_changes_swarm_size(tmp_path):
+    from agents.qmix import QMIXConfig, train
+
+    with pytest.raises(twin.ScenarioError, match="one swarm size"):
+        train(QMIXConfig(scenario="curriculum", total_steps=10), tmp_path, progress=False)
+
+
+def test_subprocess_rollouts_match_inline():
+    sc = tiny_scenario()
+    acts = np.random.default_rng(0).uniform(-1, 1, (15, 1, 3, 5)).astype(np.float32)
+    results = []
+    for sub in (False, True):
+        vec = VecEnv(sc, 1, seed=5, subprocess=sub)
+        try:
+            frames = [vec.reset()]
+            frames += [vec.step(a)[:5] for a in acts]
+        finally:
+            vec.close()
+        results.append(frames)
+    for fa, fb in zip(*results, strict=True):
+        for xa, xb in zip(fa, fb, strict=True):
+            np.testing.assert_array_equal(xa, xb)
+
+
+def test_vec_reports_episodes_and_masks_dead_drones():
+    sc = twin.apply_overrides(tiny_scenario(), max_steps=5)
+    vec = VecEnv(sc, 2, seed=0)
+    obs, alive, state = vec.reset()
+    assert obs.shape == (2, 3, 126) and alive.all() and state.shape[0] == 2
+    for _ in range(4):
+        *_, done, infos = vec.step(np.zeros((2, 3, 5), np.float32))
+        assert not done.any() and not any(infos)
+    *_, done, infos = vec.step(np.zeros((2, 3, 5), np.float32))
+    assert done.all()
+    assert all("episode" in i and i["episode"]["duration_s"] == 5.0 for i in infos)
+    assert set(infos[0]["reward_terms"]) == set(twin.REWARD_TERMS)
+
+
+def test_curriculum_promotes_on_metric_and_budget():
+    sched = Schedule.from_arg("curriculum", stage_budget=1000, max_stages=3)
+    assert [s.name for s in sched.stages] == ["coverage", "intrusions", "wind"]
+    st = sched.stage
+    assert st.promote_metric == "coverage_pct" and st.scenario.swarm.n_drones == 8
+    for _ in range(st.min_episodes - 1):
+        sched.record({"coverage_pct": st.threshold + 1})
+    assert sched.maybe_promote(10) is None
+    sched.record({"coverage_pct": st.threshold + 1})
+    assert sched.maybe_promote(20) == "metric" and sched.index == 1
+    sched.add_steps(999)
+    assert sched.maybe_promote(30) is None
+    sched.add_steps(1)
+    assert sched.maybe_promote(40) == "budget" and sched.stage.name == "wind"
+    sched.add_steps(10**6)
+    assert sched.maybe_promote(50) is None, "the last stage is kept"
+    copy = Schedule.from_arg("curriculum", stage_budget=1000, max_stages=3)
+    copy.load_state_dict(sched.state_dict())
+    assert copy.index == 2 and [h["reason"] for h in copy.history] == ["metric", "budget"]
+    single = Schedule.from_arg("normal", n_drones=4)
+    assert not single.is_curriculum and single.stage.scenario.swarm.n_drones == 4
+    single.record({"coverage_pct": 100.0})
+    assert single.maybe_promote(1) is None and math.isinf(single.stage.threshold)
+
+
+def test_shipped_policy_flies_any_swarm_size():
+    for n in (4, 7):
+        env = twin.make_env("normal", n_drones=n, max_steps=20)
+        pol = make_policy("marl", env)
+        assert pol.name == "marl" and pol.uses_global_state is False
+        obs, _ = env.reset(seed=1)
+        pol.reset(env, seed=1)
+        acts = pol.act(obs, env)
+        assert set(acts) == set(env.agents)
+        assert all(a.shape == (5,) and np.all(np.abs(a) <= 1) for a in acts.values())
+
+
+def test_train_cli_writes_policy_and_refuses_to_overwrite(tmp_path, capsys):
+    out = tmp_path / "cli"
+    args = ["train", "--algo", "mappo", "--scenario", "normal", "--drones", "3", "--episode-steps", "20",
+            "--steps", "120", "--inline", "--envs", "1", "--no-progress", "--out", str(out),
+            "--hp", "rollout_steps=20", "--hp", "minibatch_size=60", "--eval-every", "60", "--no-record"]
+    for kv in ("map.length_m=800.0", "map.entry_points=[]", "map.no_fly=[]", "map.obstacles=[]"):
+        args += ["--set", kv]
+    assert main(args) == 0
+    assert (out / "policy.pt").is_file() and (out / "checkpoints" / "last.pt").is_file()
+    assert [p.name for p in (out / "tb").iterdir()] == ["mappo_normal_s0"]
+    capsys.readouterr()
+    assert main(args) == 2
+    assert "already holds a run" in capsys.readouterr().err
+    assert main(["train", "--algo", "mappo", "--hp", "nonsense=1", "--out", str(tmp_path / "x")]) == 2
