@@ -2,7 +2,9 @@
 
     .venv/bin/python bench/camera.py [--steps 100] [--sizes 10,50] [--batch 50]
 
-One thread for torch and OpenCV (the target is for one core). Renders ``--batch``
+One thread for torch and OpenCV (the target is for one core). Rates are given per
+wall-clock second and per CPU second of this process (``time.process_time``),
+which is the fairer figure when other jobs share the machine. Renders ``--batch``
 frames per call at random poses over ``normal`` (people, vehicles, decoys in view)
 and times the renderer, the classical detector and the CNN detector on them. Then
 steps ``normal`` at each swarm size with every drone scanning (and flying at
@@ -37,14 +39,14 @@ def time_env(env, steps: int, seed: int = 0) -> float:
         a[:, 3] = 1.0  # every drone scanning
         pre.append({ag: a[i] for i, ag in enumerate(agents)})
     n = 0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for k in range(steps):
         if not env.agents:
             env.reset(seed=seed + k + 1)
         live = env.agents
         env.step({ag: pre[k][ag] for ag in live})
         n += len(live)
-    return n / (time.perf_counter() - t0)
+    return n / (time.perf_counter() - t0), n / (time.process_time() - c0)
 
 
 def main() -> None:
@@ -67,29 +69,31 @@ def main() -> None:
     zero = np.zeros(args.batch)
     objs_xy = data.intruder_xy
     objs = SceneObjects.from_world(np.arange(len(objs_xy)), objs_xy, (data.intruder_kind == VEHICLE).astype(int), data.decoy_xy)
-    t0 = time.perf_counter()
-    for _ in range(args.reps):
-        cam.render(fr.poses, speed, vis, zero, zero, objs, rng)
-    render_fps = args.reps * args.batch / (time.perf_counter() - t0)
-    rows = [("render (twin.camera)", render_fps)]
-    for det in (ClassicalDetector(cam), CNNDetector(cam)):
-        det.detect(fr)
-        t0 = time.perf_counter()
+    frames = args.reps * args.batch
+
+    def timed(fn):
+        fn()
+        t0, c0 = time.perf_counter(), time.process_time()
         for _ in range(args.reps):
-            det.detect(fr)
-        rows.append((f"detect {det.name}", args.reps * args.batch / (time.perf_counter() - t0)))
-    print(f"frames of {cam.res} x {cam.res} px, batches of {args.batch}, 1 thread")
-    print(f"{'stage':<24}{'frames/s':>12}{'ms per batch':>14}")
-    for name, fps in rows:
-        print(f"{name:<24}{fps:>12.0f}{1000 * args.batch / fps:>14.1f}")
-    print(f"\n{'sensor':<22}{'N':>5}{'agent-steps/s':>16}{'us/agent-step':>15}")
+            fn()
+        return frames / (time.perf_counter() - t0), frames / (time.process_time() - c0)
+
+    rows = [("render (twin.camera)", *timed(lambda: cam.render(fr.poses, speed, vis, zero, zero, objs, rng)))]
+    for det in (ClassicalDetector(cam), CNNDetector(cam)):
+        rows.append((f"detect {det.name}", *timed(lambda det=det: det.detect(fr, sc.sensor.threshold))))
+    print(f"frames of {cam.res} x {cam.res} px, batches of {args.batch}, 1 thread; "
+          "per wall second and per CPU second of this process")
+    print(f"{'stage':<24}{'frames/s':>12}{'frames/cpu-s':>14}{'cpu-ms/batch':>14}")
+    for name, fps, cps in rows:
+        print(f"{name:<24}{fps:>12.0f}{cps:>14.0f}{1000 * args.batch / cps:>14.1f}")
+    print(f"\n{'sensor':<22}{'N':>5}{'agent-steps/s':>16}{'per cpu-s':>12}{'cpu-us/agent-step':>19}")
     for n in (int(s) for s in args.sizes.split(",")):
         for label, over in (("camera + cnn", {"sensor.kind": "camera"}),
                             ("camera + classical", {"sensor.kind": "camera", "sensor.detector": "classical"}),
                             ("analytic", {"sensor.kind": "analytic"})):
             env = twin.make_env(sc, n_drones=n, max_steps=10**6, **over)
-            asps = time_env(env, args.steps)
-            print(f"{label:<22}{n:>5}{asps:>16.0f}{1e6 / asps:>15.1f}")
+            asps, cpu = time_env(env, args.steps)
+            print(f"{label:<22}{n:>5}{asps:>16.0f}{cpu:>12.0f}{1e6 / cpu:>19.1f}")
 
 
 if __name__ == "__main__":

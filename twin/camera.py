@@ -257,8 +257,8 @@ class Camera:
             cu, cv = int(np.floor(u)), int(np.floor(v))
             if cu + r + 2 <= 0 or cv + r + 2 <= 0 or cu - r >= res or cv - r >= res:
                 continue
-            vv, uu = np.mgrid[cv - r:cv + r + 2, cu - r:cu + r + 2]
-            du, dv = uu - u, vv - v
+            du = np.arange(cu - r, cu + r + 2)[None, :] - u
+            dv = np.arange(cv - r, cv + r + 2)[:, None] - v
             p = du * ou + dv * ov
             q = -du * ov + dv * ou
             blob = np.exp(-0.5 * (p * p / (s1 * s1) + q * q / (s2 * s2)))

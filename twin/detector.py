@@ -11,8 +11,8 @@ the residual divided by its standard deviation is a signal-to-noise map.
 
 * :class:`ClassicalDetector` (OpenCV): smooth the SNR map with a 3x3 Gaussian
   (matched filter for a point source), threshold it, take connected components
-  (``cv2.connectedComponentsWithStats``), drop blobs larger than a vehicle at
-  this ground sample distance, score = peak / (peak + snr_half).
+  (``cv2.connectedComponentsWithStats``), drop blobs larger than a vehicle (with
+  its blurred halo) at this ground sample distance, score = peak / (peak + snr_half).
 * :class:`CNNDetector` (torch): a four-layer fully convolutional net on
   [normalised image, SNR map] that outputs an objectness logit per 4 x 4 pixel
   cell; peaks (3 x 3 cell maxima) above threshold are refined to the brightest
@@ -98,19 +98,19 @@ class ClassicalDetector:
 
     name = "classical"
 
-    def __init__(self, camera: Camera, snr_thresh: float = 3.5, snr_half: float = 6.0):
+    def __init__(self, camera: Camera, snr_thresh: float = 3.5, snr_half: float = 14.0):
         self.camera = camera
         self.snr_thresh = snr_thresh  # smoothed-SNR level that starts a blob
-        self.snr_half = snr_half  # peak SNR that scores 0.5
+        self.snr_half = snr_half  # peak SNR that scores 0.5 (so 0.3, the default threshold, is at SNR 6)
 
-    def detect(self, frames: Frames, threshold: float = 0.5) -> Detections:
+    def detect(self, frames: Frames, threshold: float = 0.3) -> Detections:
         snr, _ = snr_maps(frames)
         sm = _smooth3(snr) * 1.6  # 3x3 binomial: noise std 0.375 -> 0.6 after the gain
         mask = sm > self.snr_thresh
         out_f, out_s, out_uv = [], [], []
         for f in np.nonzero(mask.reshape(len(mask), -1).any(1) & frames.valid)[0]:
             n, lab, stats, cent = cv2.connectedComponentsWithStats(mask[f].astype(np.uint8), connectivity=8)
-            max_area = 2.0 * np.pi * 2.2 * 0.9 / frames.gsd_m[f] ** 2 + 9.0
+            max_area = 4.0 * np.pi * 2.2 * 0.9 / frames.gsd_m[f] ** 2 + 16.0  # a vehicle and its halo
             ks = np.arange(1, n)
             ks = ks[stats[ks, cv2.CC_STAT_AREA] <= max_area]
             if len(ks) == 0:
@@ -157,8 +157,10 @@ def net_input(frames: Frames):
     import torch
 
     snr, norm = snr_maps(frames)
-    x = np.stack([np.clip(norm, -5.0, 5.0), snr / 5.0], axis=1)
-    return torch.from_numpy(np.ascontiguousarray(x)), snr
+    x = np.empty(snr.shape + (2,), np.float32)  # NHWC: torch's channels_last layout, ~25 % faster convs
+    np.clip(norm, -5.0, 5.0, out=x[..., 0])
+    np.multiply(snr, np.float32(0.2), out=x[..., 1])
+    return torch.from_numpy(x).permute(0, 3, 1, 2), snr
 
 
 def default_weights_path() -> Path:
@@ -182,7 +184,7 @@ class CNNDetector:
             net = build_net(int(blob["width"]))
             net.load_state_dict(blob["state_dict"])
             logit_offset = float(blob["logit_offset"])
-        self.net = net.eval()
+        self.net = net.eval().to(memory_format=torch.channels_last)
         self.logit_offset = logit_offset
 
     def probabilities(self, frames: Frames) -> tuple[np.ndarray, np.ndarray]:
@@ -196,7 +198,7 @@ class CNNDetector:
         p[~frames.valid] = 0.0
         return p, snr
 
-    def detect(self, frames: Frames, threshold: float = 0.5) -> Detections:
+    def detect(self, frames: Frames, threshold: float = 0.3) -> Detections:
         if len(frames.images) == 0 or not frames.valid.any():
             return Detections.empty()
         p, snr = self.probabilities(frames)

@@ -1,0 +1,144 @@
+"""Detectors: hand-built matching cases with decoys, confirmation, and the shipped CNN vs the classical one."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+import twin
+from twin.camera import VEHICLE, Camera, Frames, SceneObjects
+from twin.detector import (
+    AlertConfirmer,
+    ClassicalDetector,
+    CNNDetector,
+    Detections,
+    FrameSampler,
+    LabelledFrames,
+    default_weights_path,
+    evaluate,
+    match_frames,
+    sample_frames,
+)
+from twin.sensing import match_alerts
+from twin.terrain import OPEN, build_map
+
+SC = twin.load_scenario("normal")
+
+
+@pytest.fixture(scope="module")
+def camera():
+    return Camera(SC.sensor, SC.map)
+
+
+@pytest.fixture(scope="module")
+def border_map():
+    return build_map(SC.map)
+
+
+def test_match_alerts_counts_decoys_and_clutter_as_false_alarms():
+    intruder_xy = np.array([[100.0, 100.0], [500.0, 500.0]])
+    ids = np.array([7, 9])
+    alerts = np.array([
+        [110.0, 95.0],  # 11.2 m from intruder 7: true positive
+        [140.0, 100.0],  # 40 m from 7: still within 50 m
+        [300.0, 300.0],  # on a decoy, far from both: false alarm
+        [551.0, 500.0],  # 51 m from 9: false alarm
+        [480.0, 470.0],  # 36 m from 9
+    ])
+    np.testing.assert_array_equal(match_alerts(alerts, intruder_xy, ids, 50.0), [7, 7, -1, -1, 9])
+    assert (match_alerts(alerts, np.zeros((0, 2)), np.zeros(0, np.int64), 50.0) == -1).all()
+
+
+def _hand_frames(n_frames: int) -> LabelledFrames:
+    poses = np.tile([[1000.0, 900.0, 80.0, 0.0]], (n_frames, 1))
+    res = 128
+    frames = Frames(np.zeros((n_frames, res, res), np.uint8), np.zeros((n_frames, res, res), np.float32), poses,
+                    np.full(n_frames, 0.875), np.ones(n_frames, bool))
+    return LabelledFrames(
+        frames, np.full(n_frames, 1e4), np.zeros(n_frames), np.zeros(n_frames), np.full(n_frames, OPEN),
+        intruder_frame=np.array([0, 0, 1]), intruder_xy=np.array([[1000.0, 900.0], [1030.0, 900.0], [990.0, 880.0]]),
+        intruder_kind=np.zeros(3, np.int64), intruder_cover=np.full(3, OPEN),
+        decoy_frame=np.array([0, 1]), decoy_xy=np.array([[980.0, 920.0], [1010.0, 870.0]]))
+
+
+def test_frame_matching_hand_built_case_with_decoys():
+    data = _hand_frames(2)
+    det = Detections(
+        frame=np.array([0, 0, 0, 0, 1, 1]),
+        score=np.array([0.9, 0.8, 0.7, 0.6, 0.95, 0.55]),
+        uv_px=np.zeros((6, 2)),
+        xy_m=np.array([
+            [1001.0, 901.0],  # hit on intruder 0 (1.4 m)
+            [1000.5, 899.0],  # duplicate on intruder 0: neither hit nor false alarm
+            [981.0, 921.0],  # decoy: false alarm, counted as decoy
+            [1060.0, 950.0],  # nothing: false alarm
+            [1009.0, 871.0],  # frame 1 decoy: false alarm; intruder 2 at 990, 880 missed
+            [1030.0, 900.0],  # intruder 1 sits in frame 0, not frame 1: false alarm
+        ]),
+    )
+    m = match_frames(data, det)
+    np.testing.assert_array_equal(m.hit, [True, False, False])
+    np.testing.assert_array_equal(m.false_alarm, [False, False, True, True, True, True])
+    np.testing.assert_array_equal(m.decoy_alarm, [False, False, True, False, True, False])
+    o = evaluate(data, det)["overall"]
+    assert o["recall"] == pytest.approx(1 / 3)
+    assert o["precision"] == pytest.approx(1 / 5)
+    assert o["false_alarms_per_100_frames"] == pytest.approx(200.0)
+
+
+def test_alert_confirmation_needs_k_detections_in_window():
+    c = AlertConfirmer(k=2, window_s=10.0, radius_m=50.0)
+    assert not c.confirm(0.0, np.array([[0.0, 0.0]]))[0]
+    np.testing.assert_array_equal(c.confirm(5.0, np.array([[30.0, 0.0], [500.0, 0.0]])), [True, False])
+    assert not c.confirm(16.0, np.array([[500.0, 40.0]]))[0]  # the one at t=5 is 40 m away but 11 s old
+    assert c.confirm(17.0, np.array([[500.0, 0.0]]))[0]  # the one at t=16 is 1 s old and 40 m away
+    single = AlertConfirmer(k=1, window_s=10.0, radius_m=50.0)
+    assert single.confirm(0.0, np.array([[1.0, 2.0]])).all()
+
+
+def test_classical_detector_finds_a_vehicle_at_its_ground_position(camera):
+    pose = np.array([[2000.0, 700.0, 70.0, 1.0]])
+    xy = np.array([[2012.0, 690.0]])
+    fr = camera.render(pose, np.zeros(1), np.full(1, 1e4), np.zeros(1), np.zeros(1),
+                       SceneObjects(xy, np.array([VEHICLE]), np.zeros(1), np.array([40.0])), np.random.default_rng(0))
+    det = ClassicalDetector(camera).detect(fr, 0.5)
+    assert len(det.frame) >= 1
+    best = det.xy_m[np.argmax(det.score)]
+    assert np.hypot(*(best - xy[0])) < 2.0
+
+
+def test_shipped_weights_are_small_and_load_safely(camera):
+    path = default_weights_path()
+    assert path.is_file() and path.stat().st_size < 200_000
+    det = CNNDetector(camera)
+    assert sum(p.numel() for p in det.net.parameters()) < 10_000
+    assert det.logit_offset < 0  # undoes the positive weighting of training
+
+
+# Held-out frames from seeds the training never used (it draws from seed 0); numbers in
+# docs/detector.md. Measured here: F1 cnn 0.569 vs classical 0.502, precision 0.615 vs 0.487.
+def test_cnn_beats_classical_on_held_out_frames(camera, border_map):
+    data = sample_frames(camera, border_map, 400, np.random.default_rng(424242))
+    res = {d.name: evaluate(data, d.detect(data.frames, SC.sensor.threshold))["overall"]
+           for d in (ClassicalDetector(camera), CNNDetector(camera))}
+
+    def f1(r):
+        return 2 * r["precision"] * r["recall"] / (r["precision"] + r["recall"])
+
+    assert f1(res["cnn"]) > f1(res["classical"]) + 0.05
+    assert res["cnn"]["precision"] > res["classical"]["precision"]
+
+
+def test_cnn_recall_and_precision_at_default_altitude(camera, border_map):
+    agl = SC.drone.start_agl_m  # 80 m, where the swarm starts
+    clear = FrameSampler(agl_m=(agl - 5.0, agl + 5.0), visibility_m=(10_000.0,), rain_mm_per_h=(0.0,),
+                         jam_fraction=0.0)
+    data = sample_frames(camera, border_map, 300, np.random.default_rng(777), clear)
+    r = evaluate(data, CNNDetector(camera).detect(data.frames, SC.sensor.threshold))["overall"]
+    assert r["recall"] >= RECALL_AT_80M - 0.06
+    assert r["precision"] >= PRECISION_AT_80M - 0.05
+
+
+# measured on this set (300 clear frames at 75-85 m, seed 777, 419 intruders in view)
+RECALL_AT_80M = 0.785
+PRECISION_AT_80M = 0.544
