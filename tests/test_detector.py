@@ -14,6 +14,7 @@ from twin.detector import (
     Detections,
     FrameSampler,
     LabelledFrames,
+    average_precision,
     default_weights_path,
     evaluate,
     match_frames,
@@ -78,12 +79,16 @@ def test_frame_matching_hand_built_case_with_decoys():
     )
     m = match_frames(data, det)
     np.testing.assert_array_equal(m.hit, [True, False, False])
+    np.testing.assert_array_equal(m.true_positive, [True, False, False, False, False, False])
     np.testing.assert_array_equal(m.false_alarm, [False, False, True, True, True, True])
     np.testing.assert_array_equal(m.decoy_alarm, [False, False, True, False, True, False])
     o = evaluate(data, det)["overall"]
     assert o["recall"] == pytest.approx(1 / 3)
     assert o["precision"] == pytest.approx(1 / 5)
     assert o["false_alarms_per_100_frames"] == pytest.approx(200.0)
+    # best first, duplicate dropped: FA 0.95, TP 0.9, FA, FA, FA -> the one TP at precision 1/2
+    assert average_precision(data, det) == pytest.approx(0.5 / 3)
+    assert evaluate(data, det.above(0.85))["overall"]["precision"] == pytest.approx(0.5)
 
 
 def test_alert_confirmation_needs_k_detections_in_window():
@@ -115,17 +120,20 @@ def test_shipped_weights_are_small_and_load_safely(camera):
     assert det.logit_offset < 0  # undoes the positive weighting of training
 
 
-# Held-out frames from seeds the training never used (it draws from seed 0); numbers in
-# docs/detector.md. Measured here: F1 cnn 0.569 vs classical 0.502, precision 0.615 vs 0.487.
+# Held-out frames from a seed the training never used (it draws from seed 0); numbers in
+# docs/detector.md. Measured here: average precision cnn 0.589 vs classical 0.447; at the
+# default threshold recall 0.398 vs 0.304 and precision 0.802 vs 0.707.
 def test_cnn_beats_classical_on_held_out_frames(camera, border_map):
     data = sample_frames(camera, border_map, 400, np.random.default_rng(424242))
-    res = {d.name: evaluate(data, d.detect(data.frames, SC.sensor.threshold))["overall"]
-           for d in (ClassicalDetector(camera), CNNDetector(camera))}
-
-    def f1(r):
-        return 2 * r["precision"] * r["recall"] / (r["precision"] + r["recall"])
-
-    assert f1(res["cnn"]) > f1(res["classical"]) + 0.05
+    thr = SC.sensor.threshold
+    res, ap = {}, {}
+    for d in (ClassicalDetector(camera), CNNDetector(camera)):
+        every = d.detect(data.frames, 0.02)
+        res[d.name] = evaluate(data, every.above(thr))["overall"]
+        ap[d.name] = average_precision(data, every)
+    assert ap["cnn"] > ap["classical"] + 0.08
+    assert ap["cnn"] >= 0.55
+    assert res["cnn"]["recall"] > res["classical"]["recall"]
     assert res["cnn"]["precision"] > res["classical"]["precision"]
 
 
@@ -140,5 +148,5 @@ def test_cnn_recall_and_precision_at_default_altitude(camera, border_map):
 
 
 # measured on this set (300 clear frames at 75-85 m, seed 777, 419 intruders in view)
-RECALL_AT_80M = 0.785
-PRECISION_AT_80M = 0.544
+RECALL_AT_80M = 0.611
+PRECISION_AT_80M = 0.699

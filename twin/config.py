@@ -243,7 +243,7 @@ class SensorConfig:
     jam_drop_factor: float = _f(0.5, lo=0.0, hi=1.0, doc="P(frame dropped) / jamming level; others get noise bands")
     detector: str = _f("cnn", choices=("cnn", "classical"), doc="twin.detector implementation")
     weights: str = _f("", doc="CNN weights file; empty: the weights shipped in twin/weights")
-    threshold: float = _f(0.3, lo=0.0, hi=1.0, doc="detector score that makes a detection (both detectors: best F1 here)")
+    threshold: float = _f(0.5, lo=0.0, hi=1.0, doc="detector score that makes a detection (CNN: calibrated probability)")
     confirm_k: int = _f(1, lo=1, hi=100, doc="detections near one spot within the window to raise an alert")
     confirm_window_s: float = _f(10.0, lo=0.0, doc="confirmation window")
     obs_mode: str = _f("vector", choices=("vector", "pixels"), doc="pixels: add each drone's latest frame")

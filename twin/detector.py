@@ -29,7 +29,8 @@ visibility, rain, jamming, people, vehicles and decoys in view) from a seed;
 :func:`evaluate` matches detections to true intruders per frame (within
 ``max(5 m, 3 gsd)``; a duplicate detection of an intruder already matched is
 neither a hit nor a false alarm, as in the env) and bins precision, recall and
-false alarms per 100 frames by altitude, visibility and land cover.
+false alarms per 100 frames by altitude, visibility and land cover;
+:func:`average_precision` summarises a detector over all thresholds.
 
 :class:`AlertConfirmer`: a detection becomes an alert when at least ``k``
 detections (itself included) fell within ``radius_m`` of it in the last
@@ -64,6 +65,11 @@ class Detections:
     @staticmethod
     def empty() -> Detections:
         return Detections(np.zeros(0, np.int64), np.zeros(0), np.zeros((0, 2)), np.zeros((0, 2)))
+
+    def above(self, threshold: float) -> Detections:
+        """The detections scoring >= threshold (what detecting at that threshold returns)."""
+        k = self.score >= threshold
+        return Detections(self.frame[k], self.score[k], self.uv_px[k], self.xy_m[k])
 
 
 def snr_maps(frames: Frames) -> tuple[np.ndarray, np.ndarray]:
@@ -101,9 +107,9 @@ class ClassicalDetector:
     def __init__(self, camera: Camera, snr_thresh: float = 3.5, snr_half: float = 14.0):
         self.camera = camera
         self.snr_thresh = snr_thresh  # smoothed-SNR level that starts a blob
-        self.snr_half = snr_half  # peak SNR that scores 0.5 (so 0.3, the default threshold, is at SNR 6)
+        self.snr_half = snr_half  # peak SNR that scores 0.5 (its best F1 on training-like frames is at 0.3)
 
-    def detect(self, frames: Frames, threshold: float = 0.3) -> Detections:
+    def detect(self, frames: Frames, threshold: float = 0.5) -> Detections:
         snr, _ = snr_maps(frames)
         sm = _smooth3(snr) * 1.6  # 3x3 binomial: noise std 0.375 -> 0.6 after the gain
         mask = sm > self.snr_thresh
@@ -198,7 +204,7 @@ class CNNDetector:
         p[~frames.valid] = 0.0
         return p, snr
 
-    def detect(self, frames: Frames, threshold: float = 0.3) -> Detections:
+    def detect(self, frames: Frames, threshold: float = 0.5) -> Detections:
         if len(frames.images) == 0 or not frames.valid.any():
             return Detections.empty()
         p, snr = self.probabilities(frames)
@@ -351,12 +357,14 @@ class Matched:
     """Per-frame matching of detections to true intruders."""
 
     hit: np.ndarray  # (T,) bool per true intruder
+    true_positive: np.ndarray  # (K,) bool per detection: it claimed an intruder
     false_alarm: np.ndarray  # (K,) bool per detection
     decoy_alarm: np.ndarray  # (K,) bool: false alarm within the radius of a decoy
 
 
 def match_frames(data: LabelledFrames, det: Detections) -> Matched:
     hit = np.zeros(len(data.intruder_xy), dtype=bool)
+    tp = np.zeros(len(det.frame), dtype=bool)
     fa = np.zeros(len(det.frame), dtype=bool)
     decoy = np.zeros(len(det.frame), dtype=bool)
     radius = np.maximum(5.0, 3.0 * data.frames.gsd_m)
@@ -374,11 +382,28 @@ def match_frames(data: LabelledFrames, det: Detections) -> Matched:
                 free = near[~hit[near]]
                 if len(free):
                     hit[free[np.argmin(((data.intruder_xy[free] - p) ** 2).sum(1))]] = True
+                    tp[k] = True
                 continue
             fa[k] = True
             if len(di) and (((data.decoy_xy[di] - p) ** 2).sum(1) <= r2).any():
                 decoy[k] = True
-    return Matched(hit, fa, decoy)
+    return Matched(hit, tp, fa, decoy)
+
+
+def average_precision(data: LabelledFrames, det: Detections) -> float:
+    """Area under the precision-recall curve over the detections' scores (run the detector
+    at a low threshold). Detections are taken best first; duplicates count for neither."""
+    m = match_frames(data, det)
+    order = np.argsort(-det.score, kind="stable")
+    tp, fa = m.true_positive[order], m.false_alarm[order]
+    keep = tp | fa
+    tp, fa = tp[keep], fa[keep]
+    if not len(data.intruder_xy) or not tp.any():
+        return 0.0
+    ctp = np.cumsum(tp)
+    precision = ctp / np.arange(1, len(tp) + 1)
+    envelope = np.maximum.accumulate(precision[::-1])[::-1]  # interpolated precision (VOC style)
+    return float(envelope[tp].sum() / len(data.intruder_xy))
 
 
 def _prf(hit, fa_count, n_frames) -> dict:
@@ -488,7 +513,7 @@ def calibrate_analytic(camera: Camera, border_map: BorderMap, detector, rng: np.
     (least squares of p_max * a(agl)); forest and settlement factors are hits over the
     fitted prediction for intruders on that cover; decoy_confusion is decoy false alarms
     over the fitted P(detect) * (1.5 - a(agl)) summed over decoys in view; clutter_per_frame
-    is the other false alarms per frame."""
+    is false alarms per frame on frames with neither intruders nor decoys in view."""
     from scipy.optimize import curve_fit
 
     from twin.terrain import FOREST, OPEN, ROAD, SETTLEMENT
@@ -498,7 +523,7 @@ def calibrate_analytic(camera: Camera, border_map: BorderMap, detector, rng: np.
     for lo, hi in zip(edges[:-1], edges[1:], strict=True):
         spec = FrameSampler(agl_m=(lo, hi), visibility_m=(1e9,), rain_mm_per_h=(0.0,), jam_fraction=0.0)
         parts.append(sample_frames(camera, border_map, frames_per_bin, rng, spec))
-    agl_i, hit_i, cov_i, agl_d, dec_fa, agl_frames, clutter = [], [], [], [], 0, [], 0
+    agl_i, hit_i, cov_i, agl_d, dec_fa = [], [], [], [], 0
     for data in parts:
         det = detector.detect(data.frames, threshold)
         m = match_frames(data, det)
@@ -507,11 +532,13 @@ def calibrate_analytic(camera: Camera, border_map: BorderMap, detector, rng: np.
         cov_i.append(data.intruder_cover)
         agl_d.append(data.frames.poses[data.decoy_frame, 2])
         dec_fa += int(m.decoy_alarm.sum())
-        clutter += int((m.false_alarm & ~m.decoy_alarm).sum())
-        agl_frames.append(data.frames.poses[:, 2])
+    empty_spec = FrameSampler(agl_m=(30.0, 150.0), visibility_m=(1e9,), rain_mm_per_h=(0.0,), jam_fraction=0.0,
+                              intruders_per_frame=0.0, decoys_per_frame=0.0)
+    empty = sample_frames(camera, border_map, 4 * frames_per_bin, rng, empty_spec)
+    clutter = len(detector.detect(empty.frames, threshold).frame) / len(empty.frames.images)
     agl_i, hit_i, cov_i = np.concatenate(agl_i), np.concatenate(hit_i), np.concatenate(cov_i)
     agl_d = np.concatenate(agl_d)
-    n_frames = sum(len(a) for a in agl_frames)
+    n_frames = sum(len(p.frames.images) for p in parts) + len(empty.frames.images)
     clear = np.isin(cov_i, (OPEN, ROAD))
     mids = (edges[:-1] + edges[1:]) / 2
     b = np.digitize(agl_i, edges[1:-1])
@@ -533,7 +560,7 @@ def calibrate_analytic(camera: Camera, border_map: BorderMap, detector, rng: np.
         "p_max": float(p_max), "best_agl_m": float(best), "agl_scale_m": float(scale),
         "forest_factor": factor(FOREST), "settlement_factor": factor(SETTLEMENT),
         "decoy_confusion": float(np.clip(dec_fa / decoy_pred, 0.0, 1.0)) if decoy_pred > 0 else 0.0,
-        "clutter_per_frame": clutter / n_frames,
+        "clutter_per_frame": float(clutter),
         "measured_recall_by_altitude": {f"{m:.0f}": float(r) for m, r in zip(mids, rec, strict=True)},
         "frames": int(n_frames),
     }

@@ -20,6 +20,7 @@ import time
 from pathlib import Path
 
 HELDOUT_SEED_OFFSET = 1_000_003
+AP_FLOOR = 0.02  # detections down to this score feed the average precision
 
 
 def register(sub) -> None:
@@ -129,7 +130,8 @@ def print_tables(results: dict, frames: int, seed: int, threshold: float) -> Non
             print(f"  {key:<16}{rows[key]['frames']:>7}{rows[key]['intruders']:>7}{cells}")
     print("\nR recall, P precision, FA false alarms per 100 frames; truth: intruders in view")
     for n in names:
-        print(f"{n}: {100 * results[n]['decoy_false_alarm_fraction']:.0f}% of false alarms were on decoys")
+        print(f"{n}: average precision {results[n]['average_precision']:.3f} (all thresholds); "
+              f"{100 * results[n]['decoy_false_alarm_fraction']:.0f}% of false alarms were on decoys")
 
 
 def plot_recall(results: dict, path: str) -> None:
@@ -159,7 +161,13 @@ def run_eval(args) -> int:
     import numpy as np
 
     from bordertwin.cli import CliError
-    from twin.detector import ClassicalDetector, CNNDetector, evaluate, sample_frames
+    from twin.detector import (
+        ClassicalDetector,
+        CNNDetector,
+        average_precision,
+        evaluate,
+        sample_frames,
+    )
 
     if args.frames < 1:
         raise CliError("--frames must be >= 1")
@@ -176,7 +184,9 @@ def run_eval(args) -> int:
     data = sample_frames(camera, border_map, args.frames, np.random.default_rng(args.seed))
     results = {}
     for det in (ClassicalDetector(camera), cnn):
-        results[det.name] = evaluate(data, det.detect(data.frames, thr))
+        every = det.detect(data.frames, AP_FLOOR)
+        results[det.name] = evaluate(data, every.above(thr))
+        results[det.name]["average_precision"] = average_precision(data, every)
     if args.json:
         print(json.dumps({"frames": args.frames, "seed": args.seed, "threshold": thr, "results": results},
                          indent=2, allow_nan=True))
