@@ -57,6 +57,18 @@ class SyntheticFrames:
         self.inner.close()
 
 
+class Keep:
+    """Keeps the header and every step record (with the coverage grid, as EpisodeMetrics gets it)."""
+
+    wants_coverage_grid = True
+
+    def on_reset(self, header):
+        self.header, self.steps = header, []
+
+    def on_step(self, rec):
+        self.steps.append(rec)
+
+
 class _Proxy:
     def __init__(self, rec, frames):
         self._rec, self.camera_frames = rec, frames
@@ -113,6 +125,19 @@ def main() -> None:
         size = f"{files[name].stat().st_size / 2**20:.2f} MiB" if name in files else ""
         print(f"  {name:<18} {args.steps / wall[name]:8.1f} {1e3 * cpu[name] / args.steps:12.3f} "
               f"{100 * (cpu[name] / base_c - 1):+14.1f}% {100 * (wall[name] / base_w - 1):+15.1f}%  {size}")
+    records = Keep()
+    run(args, [EpisodeMetrics(), records])
+    alone = []
+    for k in range(args.repeats):
+        mcap = McapRecorder(out / f"alone{k}.mcap", images=False)
+        mcap.on_reset(records.header)
+        t = time.process_time()
+        for r in records.steps:
+            mcap.on_step(r)
+        mcap.close()
+        alone.append((time.process_time() - t) / len(records.steps))
+    print(f"  MCAP recorder alone (on_step + close over the recorded steps): {1e3 * min(alone):.3f} CPU ms/step "
+          f"= {100 * min(alone) / (base_c / args.steps):.1f}% of the metrics-only step")
     rec = read_recording(out / "noimg0.mcap")
     speeds = [replay_to_rerun(rec, out / f"replay{k}.rrd")["speedup"] for k in range(args.repeats)]
     t_read = time.perf_counter()

@@ -36,6 +36,7 @@ the next episode to ``<stem>-1.mcap``, ``<stem>-2.mcap``, ...
 
 from __future__ import annotations
 
+import importlib.metadata
 from pathlib import Path
 
 import cv2
@@ -89,6 +90,13 @@ def encode_jpeg(frame) -> bytes:
     return jpg.tobytes()
 
 
+def _version() -> str:
+    try:
+        return importlib.metadata.version("bordertwin")
+    except importlib.metadata.PackageNotFoundError:
+        return "unknown"
+
+
 def sim_ns(t_s: float) -> int:
     """Simulation time in ns since the fixed epoch."""
     return EPOCH_NS + int(round(t_s * 1e9))
@@ -128,11 +136,9 @@ class McapRecorder:
         self._file = open(path, "wb")  # noqa: SIM115 - closed in close()
         self._writer = w = Writer(self._file, chunk_size=self.chunk_size, compression=CompressionType.ZSTD)
         w.start(profile="", library="bordertwin")
-        from bordertwin import __version__
-
         meta = {"scenario_name": header.scenario_name, "scenario_text": header.scenario_text,
                 "scenario_path": header.scenario_path, "seed": str(header.seed),
-                "bordertwin_version": __version__, "epoch_ns": str(EPOCH_NS),
+                "bordertwin_version": _version(), "epoch_ns": str(EPOCH_NS),
                 "header": header_to_json(header), "policy": "", "checkpoint_hash": ""}
         meta.update({k: str(v) for k, v in self.metadata.items()})
         w.add_metadata(METADATA_NAME, meta)

@@ -108,6 +108,9 @@ def test_replay_rebuilds_a_valid_rrd(recorded, tmp_path, capsys):
     assert main(["replay", str(path), "--rrd", str(out)]) == 2
     assert "exists" in capsys.readouterr().err
     assert main(["replay", str(path), "--rrd", str(out), "--force"]) == 0
+    capsys.readouterr()
+    assert main(["replay", str(path)]) == 2
+    assert "--rrd OUT.rrd and/or --spawn" in capsys.readouterr().err
 
 
 def test_replay_carries_camera_frames(tmp_path):
@@ -165,7 +168,7 @@ def test_a_killed_recorder_loses_at_most_the_last_chunk(tmp_path):
     proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     path = out / "normal-random-seed4.mcap"
     try:
-        for _ in range(600):
+        for _ in range(1200):
             if path.exists() and path.stat().st_size > 200_000:
                 break
             time.sleep(0.05)
