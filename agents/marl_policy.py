@@ -5,9 +5,14 @@
 ``policy.pt`` or checkpoint written by ``bordertwin train``. Both return a
 decentralized :class:`MarlPolicy`: each drone runs the same actor on its own
 observation only (the agent index and swarm fraction in the observation are its
-role features), so a policy trained at one swarm size flies any other. Actions
-are deterministic (the Gaussian mean, the deterministic actor, or the greedy
-Q-value mapped through ``twin.wrappers.action_table``).
+role features), so a policy trained at one swarm size flies any other.
+
+Actions: a MAPPO actor samples its Gaussian, as it was trained (CleanRL's PPO
+evaluation does the same), from a torch generator seeded by ``reset(env, seed)``,
+so an episode is reproducible from its seed; ``sample=False`` flies the Gaussian
+mean instead (on the shipped policy it covers less: see docs/training.md). MADDPG
+flies its deterministic actor, QMIX the greedy Q-value mapped through
+``twin.wrappers.action_table``.
 """
 
 from __future__ import annotations
@@ -92,18 +97,23 @@ class MarlPolicy:
 
     uses_global_state = False
 
-    def __init__(self, algo: str, actor: nn.Module, name: str = "marl"):
+    def __init__(self, algo: str, actor: nn.Module, name: str = "marl", sample: bool | None = None):
         self.algo, self.actor, self.name = algo, actor.eval(), name
+        self.sample = (algo == "mappo") if sample is None else (sample and algo == "mappo")
         self.table = torch.from_numpy(action_table())
+        self.gen = torch.Generator().manual_seed(0)
 
     def reset(self, env, seed: int | None = None) -> None:
-        return None
+        self.gen = torch.Generator().manual_seed(0 if seed is None else int(seed))
 
     @torch.no_grad()
     def act_array(self, obs: np.ndarray) -> np.ndarray:
         x = torch.as_tensor(obs, dtype=torch.float32)
         if self.algo == "qmix":
             return self.table[self.actor(x).argmax(-1)].numpy()
+        if self.sample:
+            d = self.actor.dist(x)
+            return (d.mean + d.stddev * torch.randn(d.mean.shape, generator=self.gen)).clamp(-1.0, 1.0).numpy()
         return self.actor.deterministic(x).numpy()
 
     def act(self, obs: dict, env) -> dict:
@@ -114,7 +124,7 @@ class MarlPolicy:
         return {k: a[i] for i, k in enumerate(names)}
 
 
-def load_checkpoint(path: Path | str, env=None, name: str | None = None) -> MarlPolicy:
+def load_checkpoint(path: Path | str, env=None, name: str | None = None, sample: bool | None = None) -> MarlPolicy:
     from agents import checkpoint
 
     data = checkpoint.load(path)
@@ -122,7 +132,7 @@ def load_checkpoint(path: Path | str, env=None, name: str | None = None) -> Marl
         _check_obs(data, env, path)
     actor = build_actor(data["algo"], int(data["spec"]["obs_dim"]), int(data["config"]["hidden"]))
     actor.load_state_dict(data["models"]["actor"])
-    return MarlPolicy(data["algo"], actor, name or str(path))
+    return MarlPolicy(data["algo"], actor, name or str(path), sample)
 
 
 def _check_obs(data: dict, env, path) -> None:

@@ -1,0 +1,164 @@
+"""Training throughput of MAPPO, MADDPG and QMIX, and time-to-baseline of a training run.
+
+    .venv/bin/python bench/train.py                                # throughput, 20 and 50 drones
+    .venv/bin/python bench/train.py --run runs/mappo-ship --skip-throughput --plot docs/training_curves.png
+
+Throughput: each algorithm trains on ``normal`` for ``--steps`` agent-steps with
+2 env copies in subprocesses (the trainers' defaults otherwise), and the table
+gives agent-steps/s over the whole call (worker start-up included; with
+``--steps`` large enough it is a small share) at each swarm size.
+
+Time-to-baseline (``--run``): the best baseline's coverage on a full ``normal``
+episode (seeds ``--seeds``) against the run's training episodes on that
+scenario (TensorBoard ``train/coverage_pct`` of the stage named ``normal`` or
+``wind``, both plain ``normal``), with the wall-clock time since the run
+started at which the mean of the last 4 training episodes first exceeded it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ALGOS = {"mappo": "MAPPOConfig", "maddpg": "MADDPGConfig", "qmix": "QMIXConfig"}
+
+
+def throughput(algo: str, n: int, steps: int, seed: int = 0) -> float:
+    mod = importlib.import_module(f"agents.{algo}")
+    cfg = getattr(mod, ALGOS[algo])(scenario="normal", n_drones=n, total_steps=steps, seed=seed,
+                                     eval_every=0, checkpoint_every=0)
+    with tempfile.TemporaryDirectory() as tmp:
+        t0 = time.perf_counter()
+        mod.train(cfg, Path(tmp), progress=False)
+        wall = time.perf_counter() - t0
+    return steps / wall
+
+
+def baseline_coverage(names: list[str], seeds: list[int]) -> dict[str, float]:
+    import twin
+    from agents import PolicyError, make_policy
+    from bordertwin.runner import run_episode
+
+    out = {}
+    for name in names:
+        vals = []
+        for s in seeds:
+            env = twin.make_env("normal")
+            try:
+                pol = make_policy(name, env)
+            except PolicyError:
+                break
+            vals.append(run_episode(env, pol, seed=s)["coverage_pct"])
+        if vals:
+            out[name] = float(np.mean(vals))
+    return out
+
+
+def time_to_target(run_dir: Path, target: float) -> tuple[float | None, float, float]:
+    """(seconds to exceed target or None, best 4-episode mean, run wall seconds) from TensorBoard."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    tb = next((run_dir / "tb").iterdir())
+    ea = EventAccumulator(str(tb), size_guidance={"scalars": 0})
+    ea.Reload()
+    stage = {e.step: e.value for e in ea.Scalars("curriculum/stage")} if "curriculum/stage" in ea.Tags()["scalars"] else {}
+    cov = ea.Scalars("train/coverage_pct")
+    start = min(e.wall_time for e in ea.Scalars("charts/agent_steps_per_s"))
+    end = max(e.wall_time for e in ea.Scalars("charts/agent_steps_per_s"))
+    from agents import checkpoint
+
+    names = checkpoint.load(run_dir / "checkpoints" / "last.pt")["extra"]["schedule"]["stage_names"]
+    keep = [i for i, s in enumerate(names) if s in ("normal", "wind")]
+    steps = sorted(stage)
+
+    def stage_at(step):
+        if not steps:
+            return keep[0] if keep else 0
+        i = np.searchsorted(steps, step, side="right") - 1
+        return int(stage[steps[max(i, 0)]])
+
+    eps = [e for e in cov if stage_at(e.step) in keep]
+    best, hit = -np.inf, None
+    for i in range(3, len(eps)):
+        m = float(np.mean([e.value for e in eps[i - 3 : i + 1]]))
+        best = max(best, m)
+        if hit is None and m > target:
+            hit = eps[i].wall_time - start
+    return hit, best, end - start
+
+
+def plot_run(run_dir: Path, png: Path, baselines: dict[str, float] | None = None) -> None:
+    """Training curves of a run (coverage, reward per drone, stage) against agent-steps, to a PNG."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    tb = next((run_dir / "tb").iterdir())
+    ea = EventAccumulator(str(tb), size_guidance={"scalars": 0})
+    ea.Reload()
+    tags = ea.Tags()["scalars"]
+    fig, axes = plt.subplots(3, 1, figsize=(8, 9), sharex=True)
+    for ax, tag, label in ((axes[0], "train/coverage_pct", "coverage % (training episodes)"),
+                           (axes[1], "train/episode_reward_per_drone", "episode reward per drone"),
+                           (axes[2], "curriculum/stage", "curriculum stage")):
+        if tag in tags:
+            ev = ea.Scalars(tag)
+            ax.plot([e.step for e in ev], [e.value for e in ev], ".-" if "stage" not in tag else "-", ms=3, lw=0.8)
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    if "eval/coverage_pct" in tags:
+        ev = ea.Scalars("eval/coverage_pct")
+        axes[0].plot([e.step for e in ev], [e.value for e in ev], "o", label="eval (deterministic)")
+    for name, v in (baselines or {}).items():
+        axes[0].axhline(v, ls="--", lw=0.8, color="gray")
+        axes[0].text(0, v, f" {name} on normal", va="bottom", fontsize=8, color="gray")
+    axes[0].legend(loc="lower right", fontsize=8)
+    axes[2].set_xlabel("agent-steps")
+    fig.suptitle(f"{tb.name}")
+    fig.tight_layout()
+    png.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(png, dpi=110)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--algos", default="mappo,maddpg,qmix")
+    ap.add_argument("--drones", default="20,50")
+    ap.add_argument("--steps", type=int, default=40_000, help="agent-steps per throughput measurement")
+    ap.add_argument("--run", type=Path, default=None, help="a training run folder for time-to-baseline")
+    ap.add_argument("--baselines", default="rule,central,idleness")
+    ap.add_argument("--seeds", default="0")
+    ap.add_argument("--skip-throughput", action="store_true")
+    ap.add_argument("--plot", type=Path, default=None, help="with --run: write its training curves to this PNG")
+    args = ap.parse_args()
+    if not args.skip_throughput:
+        print("| algo | N | agent-steps/s |")
+        print("| --- | ---: | ---: |")
+        for algo in args.algos.split(","):
+            for n in (int(x) for x in args.drones.split(",")):
+                print(f"| {algo} | {n} | {throughput(algo, n, args.steps):,.0f} |", flush=True)
+    if args.run is not None:
+        seeds = [int(s) for s in args.seeds.split(",")]
+        base = baseline_coverage(args.baselines.split(","), seeds)
+        for k, v in base.items():
+            print(f"baseline {k}: coverage {v:.1f} % on normal (1200 steps, seeds {seeds})")
+        if args.plot:
+            plot_run(args.run, args.plot, base)
+        best = max(base, key=base.get)
+        hit, got, wall = time_to_target(args.run, base[best])
+        if hit is None:
+            print(f"{args.run}: best 4-episode mean training coverage on normal {got:.1f} %; "
+                  f"never exceeded {best}'s {base[best]:.1f} % in {wall / 60:.1f} min of training")
+        else:
+            print(f"{args.run}: exceeded {best}'s {base[best]:.1f} % after {hit / 60:.1f} min (best {got:.1f} %)")
+
+
+if __name__ == "__main__":
+    main()
