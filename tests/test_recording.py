@@ -19,6 +19,7 @@ from bordertwin.recording import attach_recorders, close_recorders
 from bordertwin.runner import run_episode
 from recorders import EPOCH_NS, McapRecorder
 from recorders.schema import decode_step, header_from_json, header_to_json
+from replay import verify
 from replay.reader import read_recording
 
 RERUN = Path(sys.executable).parent / "rerun"
@@ -231,3 +232,23 @@ def test_seen_cell_runs_round_trip():
         assert np.array_equal(cells_of(runs), idx)
         assert len(runs) <= 2 * len(idx)
     assert runs_of(np.array([3, 4, 5, 9, 10, 20])).tolist() == [3, 3, 9, 2, 20, 1]
+
+
+def test_the_twin_camera_frames_are_recorded_and_replayed(tmp_path):
+    env = twin.make_env("normal", n_drones=4, max_steps=12, **{"sensor.kind": "camera"})
+    recs = attach_recorders(env, tmp_path, "cam", policy_name="random")
+    col = Collect()
+    env.add_listener(col)
+    run_episode(env, make_policy("random", env), seed=0)
+    close_recorders(env, recs)
+    n_frames = sum(len(r.camera_frames or {}) for r in col.records)
+    rec = read_recording(tmp_path / "cam.mcap")
+    assert n_frames > 0 and sum(n for t, n in rec.topics.items() if t.endswith("/image")) == n_frames
+    assert verify(rec).ok
+    assert main(["replay", str(tmp_path / "cam.mcap"), "--rrd", str(tmp_path / "cam.rrd")]) == 0
+    rrd_verify(tmp_path / "cam.rrd")
+    env = twin.make_env("normal", n_drones=4, max_steps=5, **{"sensor.kind": "camera"})
+    recs = attach_recorders(env, tmp_path, "noimg", images=False)
+    run_episode(env, make_policy("random", env), seed=0)
+    close_recorders(env, recs)
+    assert not any(t.endswith("/image") for t in read_recording(tmp_path / "noimg.mcap").topics)
