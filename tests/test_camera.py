@@ -156,6 +156,6 @@ def test_pixel_observations():
     assert obs["drone_0"]["pixels"].max() > 0  # scanned this step
     assert obs["drone_1"]["pixels"].max() == 0  # never scanned
     with pytest.raises(twin.ScenarioError, match="pixels"):
-        twin.make_env("normal", n_drones=2, **{"sensor.obs_mode": "pixels"})
+        twin.make_env("normal", n_drones=2, **{"sensor.kind": "analytic", "sensor.obs_mode": "pixels"})
     vector = twin.make_env("normal", n_drones=2)
     assert vector.observation_space("drone_0").shape == (vector.obs_dim,)

@@ -225,7 +225,11 @@ class CommsConfig:
 
 @dataclass(frozen=True)
 class SensorConfig:
-    """Analytic detection model (the default until the camera detector lands).
+    """Detection: ``kind = "camera"`` renders frames and runs a detector (twin.camera,
+    twin.detector; fields from resolution_px to obs_mode); ``kind = "analytic"`` (the
+    default) is the fast Bernoulli model below. ``bordertwin detector calibrate`` fits
+    its parameters to the CNN (docs/detector.md lists the fitted values; the defaults
+    here are unchanged).
 
     P(detect per frame) = p_max * a(agl) * cover[land cover] * exp(-agl / visibility)
     * 1/(1 + rain/10), with a(agl) = exp(-((agl - best_agl)/agl_scale)^2) above best_agl,

@@ -534,7 +534,7 @@ def calibrate_analytic(camera: Camera, border_map: BorderMap, detector, rng: np.
         dec_fa += int(m.decoy_alarm.sum())
     empty_spec = FrameSampler(agl_m=(30.0, 150.0), visibility_m=(1e9,), rain_mm_per_h=(0.0,), jam_fraction=0.0,
                               intruders_per_frame=0.0, decoys_per_frame=0.0)
-    empty = sample_frames(camera, border_map, 4 * frames_per_bin, rng, empty_spec)
+    empty = sample_frames(camera, border_map, 8 * frames_per_bin, rng, empty_spec)
     clutter = len(detector.detect(empty.frames, threshold).frame) / len(empty.frames.images)
     agl_i, hit_i, cov_i = np.concatenate(agl_i), np.concatenate(hit_i), np.concatenate(cov_i)
     agl_d = np.concatenate(agl_d)
