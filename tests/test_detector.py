@@ -150,3 +150,20 @@ def test_cnn_recall_and_precision_at_default_altitude(camera, border_map):
 # measured on this set (300 clear frames at 75-85 m, seed 777, 419 intruders in view)
 RECALL_AT_80M = 0.611
 PRECISION_AT_80M = 0.699
+
+
+def test_detector_cli_trains_evaluates_and_rejects_bad_input(tmp_path, capsys):
+    from bordertwin.cli import main
+
+    out = tmp_path / "w.pt"
+    assert main(["detector", "train", "--steps", "3", "--batch", "4", "--heldout", "16", "--out", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert out.is_file() and "held-out (16 frames" in text and "3657 parameters" in text
+    assert main(["detector", "eval", "--frames", "24", "--weights", str(out), "--json"]) == 0
+    import json
+
+    res = json.loads(capsys.readouterr().out)["results"]
+    assert set(res) == {"classical", "cnn"} and res["cnn"]["overall"]["frames"] == 24
+    assert set(res["cnn"]["by_altitude"]) == {"30-50 m", "50-70 m", "70-90 m", "90-110 m", "110-130 m", "130-150 m"}
+    assert main(["detector", "eval", "--weights", str(tmp_path / "missing.pt")]) == 2
+    assert "no such weights file" in capsys.readouterr().err

@@ -484,7 +484,7 @@ def train_cnn(camera: Camera, border_map: BorderMap, cfg: TrainConfig, progress=
         sched.step()
         losses.append(loss.item())
         if progress is not None:
-            progress(float(loss))
+            progress(losses[-1])
     return net.eval(), losses
 
 
