@@ -453,7 +453,7 @@ def evaluate(data: LabelledFrames, det: Detections) -> dict:
 @dataclass(frozen=True)
 class TrainConfig:
     seed: int = 0  # generator seed for frames and the net's initial weights
-    steps: int = 1500  # optimiser steps
+    steps: int = 2500  # optimiser steps (the shipped weights)
     batch: int = 32  # frames per step, freshly rendered each step
     lr: float = 3e-3  # Adam learning rate (cosine-decayed to 5 %)
     width: int = 8  # channels of the first conv layer

@@ -1,6 +1,6 @@
 """``bordertwin detector``: train the camera CNN detector, and evaluate it against the classical one.
 
-    bordertwin detector train --steps 1500 --seed 0 --out twin/weights/detector_cnn.pt
+    bordertwin detector train --steps 2500 --seed 0 --out twin/weights/detector_cnn.pt
     bordertwin detector eval --frames 3000 --seed 2026 --plot docs/detector_recall_vs_altitude.png
     bordertwin detector calibrate --frames-per-bin 150 --seed 31337
 
@@ -29,7 +29,7 @@ def register(sub) -> None:
     dsub = p.add_subparsers(dest="detector_command", metavar="ACTION", required=True)
     t = dsub.add_parser("train", help="train the CNN on freshly rendered, exactly labelled frames")
     t.add_argument("--scenario", default="normal", help="whose map and camera settings (default: normal)")
-    t.add_argument("--steps", type=int, default=1500, help="optimiser steps (default: 1500)")
+    t.add_argument("--steps", type=int, default=2500, help="optimiser steps (default: 2500, as shipped)")
     t.add_argument("--batch", type=int, default=32, help="frames per step (default: 32)")
     t.add_argument("--seed", type=int, default=0)
     t.add_argument("--heldout", type=int, default=1000, help="held-out frames scored after training")
