@@ -141,6 +141,12 @@ class World:
 
         Rows are matched by exact position, because the batch API's body ids are not
         reliable in pymunk 7.4 and its rows also include the static body."""
+        taken = set()
+        for b in self.bodies:  # two drones pinned in the same geofence corner share a position
+            while b is not None and tuple(b.position) in taken:
+                b.position = (b.position.x - 1e-6, b.position.y - 1e-6)
+            if b is not None:
+                taken.add(tuple(b.position))
         buf = pb.Buffer()
         pb.get_space_bodies(self.space, pb.BodyFields.POSITION, buf)
         rows = np.frombuffer(memoryview(buf.float_buf()), dtype=np.float64).reshape(-1, 2)
