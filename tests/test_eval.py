@@ -150,3 +150,11 @@ def test_ray_backend_matches_process_backend(tmp_path):
     for a, b in zip(local, ray_recs, strict=True):
         assert a["coverage_pct"] == b["coverage_pct"] and a["episode_reward"] == b["episode_reward"]
         assert math.isclose(a["energy_wh_per_drone"], b["energy_wh_per_drone"])
+
+
+def test_record_writes_one_mcap_per_episode(tmp_path):
+    pytest.importorskip("bordertwin.recording")
+    out = tmp_path / "ev"
+    assert cli("--policies", "rule", "--seeds", "2", "--jobs", "1", "--out", str(out), "--record", "--steps", "10",
+               "--scenarios", "normal", "--drones", "3", "--no-progress") == 0
+    assert sorted(p.name for p in (out / "recordings").iterdir()) == ["rule-normal-n3-s0.mcap", "rule-normal-n3-s1.mcap"]

@@ -109,6 +109,14 @@ def test_resilience_windows():
     assert s["drones_lost"] == 3.0
 
 
+def test_resilience_nan_when_loss_comes_before_steady_state():
+    h = header(n=2, tau=3.0, max_steps=20)
+    steps = [step(t, cov=0.5, events=[Event(5.0, "crash", drone=0)] if t == 5 else ()) for t in range(1, 21)]
+    s = run(h, steps)
+    assert s["loss_time_s"] == 5.0  # before window [2, 5) would start inside the first tau = 3 s
+    assert math.isnan(s["resilience_coverage_pct"])
+
+
 def test_resilience_nan_when_after_window_does_not_fit():
     h = header(n=2, tau=3.0, max_steps=8)
     steps = [step(t, cov=0.5, events=[Event(6.0, "failure", drone=0)] if t == 6 else ()) for t in range(1, 9)]

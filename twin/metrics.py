@@ -27,7 +27,8 @@ Definitions (names are the keys of :meth:`EpisodeMetrics.summary`, units in the 
   inside the episode count. This is the geometric (camera footprint) probability;
   the sensor's per-frame detection probability is not applied. Needs the coverage
   grid in the records (``wants_coverage_grid``), NaN without it.
-* resilience (NaN when no drone is lost, or the windows do not fit the episode): the
+* resilience (NaN when no drone is lost, or the windows do not fit the episode, or the
+  before window would reach into the first tau, where coverage is still building up): the
   loss time t_f is the step in which most drones were lost (earliest on ties);
   ``*_before_loss`` averages over [t_f - tau, t_f), ``*_after_loss`` over
   [t_f + tau, t_f + 2 tau) (tau after the loss, once the cells the lost drones kept
@@ -164,7 +165,7 @@ class EpisodeMetrics:
         before = (t >= t_f - tau) & (t < t_f)
         after = (t >= t_f + tau) & (t < t_f + 2 * tau)
         out["loss_time_s"] = t_f
-        if not before.any() or not after.any():
+        if t_f - tau < tau or not before.any() or not after.any():
             return out
         cb, ca = 100.0 * c[before].mean(), 100.0 * c[after].mean()
         ib, ia = idle[before].mean(), idle[after].mean()

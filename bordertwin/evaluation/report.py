@@ -100,7 +100,7 @@ def _table(cond: dict[str, list], policies: list[str], columns, notes: list[str]
             text = _fmt(*means[p])
             if p == best and len(defined) > 1:
                 text = f"**{text}**"
-            elif best is not None and p in defined:
+            elif best is not None and p in defined and p != best:
                 pv, n = paired_p(cond[best], cond[p], metric)
                 if not math.isnan(pv) and pv >= ALPHA:
                     text += " †"
