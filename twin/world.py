@@ -37,6 +37,8 @@ from twin.wind import WindField
 ACTIVE, FAILED, BATTERY_EMPTY, CRASHED = 0, 1, 2, 3
 DRONE_CT, OBSTACLE_CT = 1, 2
 DOCK_AGL_M = 0.5
+_PV_LAYOUT = pb.get_body_layout(pb.BodyFields.POSITION | pb.BodyFields.VELOCITY)
+_AP_LAYOUT = pb.get_body_layout(pb.BodyFields.ANGLE | pb.BodyFields.POSITION)
 
 
 class World:
@@ -58,6 +60,9 @@ class World:
         self.alerts_xy = np.zeros((0, 2))
         self.alerts_t = np.zeros(0)
         self.alerts_known = np.zeros((self.n, 0), dtype=bool)
+        self._pos_col = _PV_LAYOUT[pb.BodyFields.POSITION][0]
+        self._vel_col = _PV_LAYOUT[pb.BodyFields.VELOCITY][0]
+        self._angle_col = _AP_LAYOUT[pb.BodyFields.ANGLE][0]
 
     def reset(self, rng: np.random.Generator) -> list[Event]:
         sc, n, m = self.sc, self.n, self.map
@@ -111,6 +116,7 @@ class World:
         for i in range(self.n):
             body = pymunk.Body(d.mass_kg, float("inf"))
             body.position = tuple(self.pos[i])
+            body.angle = float(i + 1)  # identifies the body's row in batch reads (see _refresh_order)
             shape = pymunk.Circle(body, d.radius_m)
             shape.collision_type = DRONE_CT
             shape.elasticity = 0.3
@@ -137,25 +143,18 @@ class World:
         self._refresh_order()
 
     def _refresh_order(self) -> None:
-        """Map pymunk's native body order (what the batch API reads and writes) to drone indices.
+        """Map pymunk's native body order (what the batch API reads and writes) to drones.
 
-        Rows are matched by exact position, because the batch API's body ids are not
-        reliable in pymunk 7.4 and its rows also include the static body."""
-        taken = set()
-        for b in self.bodies:  # two drones pinned in the same geofence corner share a position
-            while b is not None and tuple(b.position) in taken:
-                b.position = (b.position.x - 1e-6, b.position.y - 1e-6)
-            if b is not None:
-                taken.add(tuple(b.position))
+        Each drone body carries angle = index + 1 (its moment is infinite, so the angle
+        never changes); the static body reads angle 0. The batch API's body ids are not
+        usable in pymunk 7.4, and its rows include the static body."""
         buf = pb.Buffer()
-        pb.get_space_bodies(self.space, pb.BodyFields.POSITION, buf)
-        rows = np.frombuffer(memoryview(buf.float_buf()), dtype=np.float64).reshape(-1, 2)
-        by_pos = {tuple(b.position): i for i, b in enumerate(self.bodies) if b is not None}
-        order = np.array([by_pos.get((float(x), float(y)), -1) for x, y in rows], dtype=np.int64)
-        if np.count_nonzero(order >= 0) != len(by_pos):
-            raise RuntimeError("pymunk body order could not be matched to drones")
-        self._rows = np.nonzero(order >= 0)[0]
-        self._order = order[self._rows]
+        pb.get_space_bodies(self.space, pb.BodyFields.ANGLE | pb.BodyFields.POSITION, buf)
+        stride = _AP_LAYOUT.float_stride
+        rows = np.frombuffer(memoryview(buf.float_buf()), dtype=np.float64).reshape(-1, stride)
+        angle = np.rint(rows[:, self._angle_col]).astype(np.int64)
+        self._rows = np.nonzero(angle >= 1)[0]
+        self._order = angle[self._rows] - 1
         self._n_rows = len(rows)
         self._state_buf = pb.Buffer()
 
@@ -185,8 +184,8 @@ class World:
         buf.clear()
         pb.get_space_bodies(self.space, pb.BodyFields.POSITION | pb.BodyFields.VELOCITY, buf)
         arr = np.frombuffer(memoryview(buf.float_buf()), dtype=np.float64).reshape(-1, 4)[self._rows]
-        self.pos[self._order] = arr[:, 0:2]
-        self.vel[self._order] = arr[:, 2:4]
+        self.pos[self._order] = arr[:, self._pos_col : self._pos_col + 2]
+        self.vel[self._order] = arr[:, self._vel_col : self._vel_col + 2]
 
     def _set_forces(self, force: np.ndarray) -> None:
         rows = np.zeros((self._n_rows, 2))
