@@ -7,12 +7,11 @@ decentralized :class:`MarlPolicy`: each drone runs the same actor on its own
 observation only (the agent index and swarm fraction in the observation are its
 role features), so a policy trained at one swarm size flies any other.
 
-Actions: a MAPPO actor samples its Gaussian, as it was trained (CleanRL's PPO
-evaluation does the same), from a torch generator seeded by ``reset(env, seed)``,
-so an episode is reproducible from its seed; ``sample=False`` flies the Gaussian
-mean instead (on the shipped policy it covers less: see docs/training.md). MADDPG
-flies its deterministic actor, QMIX the greedy Q-value mapped through
-``twin.wrappers.action_table``.
+Actions are deterministic: the MAPPO Gaussian's mean, the MADDPG actor, or
+QMIX's greedy Q-value mapped through ``twin.wrappers.action_table``.
+``sample=True`` makes a MAPPO policy sample its Gaussian instead, from a torch
+generator seeded by ``reset(env, seed)`` (reproducible per seed); on the shipped
+weights that covers less (docs/training.md).
 """
 
 from __future__ import annotations
@@ -97,9 +96,9 @@ class MarlPolicy:
 
     uses_global_state = False
 
-    def __init__(self, algo: str, actor: nn.Module, name: str = "marl", sample: bool | None = None):
+    def __init__(self, algo: str, actor: nn.Module, name: str = "marl", sample: bool = False):
         self.algo, self.actor, self.name = algo, actor.eval(), name
-        self.sample = (algo == "mappo") if sample is None else (sample and algo == "mappo")
+        self.sample = bool(sample) and algo == "mappo"
         self.table = torch.from_numpy(action_table())
         self.gen = torch.Generator().manual_seed(0)
 
@@ -124,7 +123,7 @@ class MarlPolicy:
         return {k: a[i] for i, k in enumerate(names)}
 
 
-def load_checkpoint(path: Path | str, env=None, name: str | None = None, sample: bool | None = None) -> MarlPolicy:
+def load_checkpoint(path: Path | str, env=None, name: str | None = None, sample: bool = False) -> MarlPolicy:
     from agents import checkpoint
 
     data = checkpoint.load(path)
