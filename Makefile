@@ -24,6 +24,8 @@ test: $(STAMP)
 
 bench: $(STAMP)
 	$(BIN)/python bench/env_step.py
+	$(BIN)/python bench/record.py
+	$(BIN)/python bench/camera.py --steps 100
 
 golden: $(STAMP)
 	$(BIN)/python -m tests.golden.regenerate
