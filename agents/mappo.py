@@ -252,6 +252,8 @@ def train(cfg: MAPPOConfig, out_dir: Path | str, resume: bool = False, progress:
                 perm = torch.randperm(n)
                 for s in range(0, n, cfg.minibatch_size):
                     idx = perm[s : s + cfg.minibatch_size]
+                    if len(idx) < 2:  # a 1-sample remainder has no advantage std (NaN)
+                        continue
                     dist = actor.dist(f_obs[idx])
                     new_logp = dist.log_prob(f_act[idx]).sum(-1)
                     ratio = (new_logp - f_logp[idx]).exp()
