@@ -33,9 +33,9 @@ def test_scenario_check_ok_and_bad(tmp_path, capsys):
     assert "wind.mean_speed_mps" in err and str(bad) in err and len(err.strip().splitlines()) == 1
 
 
-def test_simulate_json_metrics(capsys):
+def test_simulate_json_metrics(capsys, tmp_path):
     assert main(["simulate", "--scenario", "normal", "--policy", "random", "--drones", "4",
-                 "--steps", "80", "--seed", "3", "--json"]) == 0
+                 "--steps", "80", "--seed", "3", "--json", "--out", str(tmp_path)]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["n_drones"] == 4 and out["seed"] == 3
     m = out["metrics"]
@@ -44,7 +44,7 @@ def test_simulate_json_metrics(capsys):
 
 
 def test_simulate_unknown_policy_exits_2(capsys):
-    assert main(["simulate", "--policy", "nosuch", "--steps", "5"]) == 2
+    assert main(["simulate", "--policy", "nosuch", "--steps", "5", "--no-record"]) == 2
     assert "nosuch" in capsys.readouterr().err
 
 
