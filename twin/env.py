@@ -136,8 +136,8 @@ class BorderEnv(ParallelEnv):
         self.state_space = spaces.Box(-1.0, 1.0, (self.state_dim,), np.float32)
         self._listeners: list = []
         self._build_summaries()
-        self._speeds = np.linspace(0, sc.drone.max_speed_mps, 200)
-        self.cruise_speed_mps = float(self._speeds[np.argmin(self.world.power.battery_power_w(self._speeds))])
+        speeds = np.linspace(0, sc.drone.max_speed_mps, 200)
+        self.cruise_speed_mps = float(speeds[np.argmin(self.world.power.battery_power_w(speeds))])
         self.seed_used: int | None = None
         self._seed_rng: np.random.Generator | None = None
         self.rng: np.random.Generator | None = None
@@ -188,7 +188,6 @@ class BorderEnv(ParallelEnv):
         self.rng = np.random.default_rng(self.seed_used)
         events = self.world.reset(self.rng)
         self.agents = list(self.possible_agents)
-        self._last_actions = np.zeros((self.world.n, ACTION_DIM), dtype=np.float32)
         if self.pixels:
             r = self.scenario.sensor.resolution_px
             self._latest_frames = np.zeros((self.world.n, r, r), dtype=np.uint8)
@@ -228,7 +227,6 @@ class BorderEnv(ParallelEnv):
                 "status": DRONE_STATUS[w.status[i]],
             }
         self.agents = [] if trunc else [a for a in self.agents if not lost[self.agent_index[a]]]
-        self._last_actions = out["actions"]
         if self._listeners:
             rec = self._record(out, rewards, terms)
             for lis in self._listeners:
