@@ -31,7 +31,7 @@ from torch import nn
 from agents import checkpoint
 from agents.curriculum import Schedule
 from agents.marl_policy import DeterministicActor, MarlPolicy, mlp
-from agents.trainer import Run, maybe_evaluate
+from agents.trainer import Run, maybe_evaluate, scenario_overrides
 from agents.vec import VecEnv
 from twin import make_env
 
@@ -151,22 +151,13 @@ class Replay:
         return pick[:, 0], pick[:, 1], pick[:, 2]
 
 
-def _overrides(cfg) -> dict:
-    o = dict(cfg.overrides)
-    if cfg.n_drones is not None:
-        o["n_drones"] = cfg.n_drones
-    if cfg.episode_steps is not None:
-        o["max_steps"] = cfg.episode_steps
-    return o
-
-
 def train(cfg: MADDPGConfig, out_dir: Path | str, resume: bool = False, progress: bool = True,
           eval_recorder=None) -> Path:
     """Train; write checkpoints, TensorBoard logs and ``policy.pt`` under ``out_dir``; return policy.pt."""
     torch.set_num_threads(1)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    schedule = Schedule.from_arg(cfg.scenario, cfg.stage_budget, cfg.curriculum_stages, **_overrides(cfg))
+    schedule = Schedule.from_arg(cfg.scenario, cfg.stage_budget, cfg.curriculum_stages, **scenario_overrides(cfg))
     sc0 = schedule.stage.scenario
     map_cells = sc0.observation.state_rows * sc0.observation.state_cols
     obs_dim = make_env(sc0).obs_dim

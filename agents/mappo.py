@@ -35,7 +35,7 @@ from torch import nn
 from agents import checkpoint
 from agents.curriculum import Schedule
 from agents.marl_policy import GaussianActor, MarlPolicy, mlp
-from agents.trainer import Run, maybe_evaluate
+from agents.trainer import Run, maybe_evaluate, scenario_overrides
 from agents.vec import VecEnv
 from twin import make_env
 
@@ -136,21 +136,12 @@ def critic_input(obs: torch.Tensor, state: torch.Tensor, map_cells: int) -> torc
     return torch.cat([obs, glob[:, None, :].expand(-1, obs.shape[1], -1)], dim=-1)
 
 
-def _overrides(cfg) -> dict:
-    o = dict(cfg.overrides)
-    if cfg.n_drones is not None:
-        o["n_drones"] = cfg.n_drones
-    if cfg.episode_steps is not None:
-        o["max_steps"] = cfg.episode_steps
-    return o
-
-
 def train(cfg: MAPPOConfig, out_dir: Path | str, resume: bool = False, progress: bool = True,
           eval_recorder=None) -> Path:
     """Train; write checkpoints, TensorBoard logs and ``policy.pt`` under ``out_dir``; return policy.pt."""
     torch.set_num_threads(1)
     torch.manual_seed(cfg.seed)
-    schedule = Schedule.from_arg(cfg.scenario, cfg.stage_budget, cfg.curriculum_stages, **_overrides(cfg))
+    schedule = Schedule.from_arg(cfg.scenario, cfg.stage_budget, cfg.curriculum_stages, **scenario_overrides(cfg))
     sc0 = schedule.stage.scenario
     obs_cfg = sc0.observation
     map_cells = obs_cfg.state_rows * obs_cfg.state_cols

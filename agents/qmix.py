@@ -34,7 +34,7 @@ from torch import nn
 from agents import checkpoint
 from agents.curriculum import Schedule
 from agents.marl_policy import MarlPolicy, QNetwork
-from agents.trainer import Run, maybe_evaluate
+from agents.trainer import Run, maybe_evaluate, scenario_overrides
 from agents.vec import VecEnv
 from twin import ScenarioError, make_env
 from twin.wrappers import action_table
@@ -111,22 +111,13 @@ class Mixer(nn.Module):
         return (hidden * w2).sum(-1) + self.v(state).squeeze(-1)
 
 
-def _overrides(cfg) -> dict:
-    o = dict(cfg.overrides)
-    if cfg.n_drones is not None:
-        o["n_drones"] = cfg.n_drones
-    if cfg.episode_steps is not None:
-        o["max_steps"] = cfg.episode_steps
-    return o
-
-
 def train(cfg: QMIXConfig, out_dir: Path | str, resume: bool = False, progress: bool = True,
           eval_recorder=None) -> Path:
     """Train; write checkpoints, TensorBoard logs and ``policy.pt`` under ``out_dir``; return policy.pt."""
     torch.set_num_threads(1)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng(cfg.seed)
-    schedule = Schedule.from_arg(cfg.scenario, cfg.stage_budget, cfg.curriculum_stages, **_overrides(cfg))
+    schedule = Schedule.from_arg(cfg.scenario, cfg.stage_budget, cfg.curriculum_stages, **scenario_overrides(cfg))
     sizes = {s.scenario.swarm.n_drones for s in schedule.stages}
     if len(sizes) > 1:
         raise ScenarioError(f"QMIX keeps one swarm size per run, but the stages use {sorted(sizes)} drones "

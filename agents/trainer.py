@@ -73,6 +73,16 @@ class Run:
         self.writer.close()
 
 
+def scenario_overrides(cfg) -> dict:
+    """A trainer config's dotted scenario overrides plus its swarm-size and episode-length fields."""
+    o = dict(cfg.overrides)
+    if cfg.n_drones is not None:
+        o["n_drones"] = cfg.n_drones
+    if cfg.episode_steps is not None:
+        o["max_steps"] = cfg.episode_steps
+    return o
+
+
 def evaluate(policy, scenario, seed: int, recorder=None) -> dict:
     """One deterministic episode of ``policy`` on ``scenario``; the metrics summary plus reward.
     ``recorder(env)``, if given, attaches recorders and returns a function that finishes them."""
