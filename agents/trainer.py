@@ -73,9 +73,15 @@ class Run:
         self.writer.close()
 
 
+TRAIN_SENSOR = "analytic"
+"""Trainers fly the calibrated analytic sensor (8-9x cheaper than the camera per
+agent-step) unless the config's overrides set ``sensor.kind``."""
+
+
 def scenario_overrides(cfg) -> dict:
-    """A trainer config's dotted scenario overrides plus its swarm-size and episode-length fields."""
-    o = dict(cfg.overrides)
+    """A trainer config's dotted scenario overrides plus its swarm-size and episode-length
+    fields, on the analytic sensor unless the overrides choose ``sensor.kind``."""
+    o = {"sensor.kind": TRAIN_SENSOR, **cfg.overrides}
     if cfg.n_drones is not None:
         o["n_drones"] = cfg.n_drones
     if cfg.episode_steps is not None:

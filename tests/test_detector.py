@@ -20,7 +20,7 @@ from twin.detector import (
     match_frames,
     sample_frames,
 )
-from twin.sensing import match_alerts
+from twin.sensing import match_alerts, repeat_alerts
 from twin.terrain import OPEN, build_map
 
 SC = twin.load_scenario("normal")
@@ -48,6 +48,54 @@ def test_match_alerts_counts_decoys_and_clutter_as_false_alarms():
     ])
     np.testing.assert_array_equal(match_alerts(alerts, intruder_xy, ids, 50.0), [7, 7, -1, -1, 9])
     assert (match_alerts(alerts, np.zeros((0, 2)), np.zeros(0, np.int64), 50.0) == -1).all()
+
+
+def test_repeat_alerts_merge_within_radius_of_recent_or_earlier_alerts():
+    recent = np.array([[0.0, 0.0]])
+    alerts = np.array([
+        [30.0, 40.0],  # 50 m from the recent alert: a repeat
+        [200.0, 0.0],  # new
+        [240.0, 0.0],  # 40 m from the previous new one: a repeat
+        [300.0, 0.0],  # 60 m from that (the repeat at 240 does not extend it): new
+    ])
+    np.testing.assert_array_equal(repeat_alerts(alerts, recent, 50.0), [True, False, True, False])
+    assert not repeat_alerts(alerts[:1], np.zeros((0, 2)), 50.0).any()
+
+
+class FalseAlarms:
+    """Env listener keeping (time, position) of every false alert."""
+
+    def __init__(self):
+        self.kept = []
+
+    def on_reset(self, header):
+        pass
+
+    def on_step(self, rec):
+        self.kept.extend((rec.t_s, xy) for xy in rec.alert_xy[rec.alert_intruder < 0])
+
+
+def test_env_counts_a_spot_seen_in_consecutive_frames_as_one_false_alarm():
+    """Clutter on every frame of a drone hovering high: with merging, every false alarm
+    kept is more than match_radius_m from every alert of the previous alert_merge_s."""
+    counts = {}
+    for merge_s in (0.0, 60.0):
+        env = twin.make_env("normal", n_drones=1, max_steps=40, **{
+            "sensor.kind": "analytic", "sensor.clutter_per_frame": 1.0, "sensor.alert_merge_s": merge_s,
+            "drone.start_agl_m": 150.0, "intruders.rate_per_h": 0.0, "intruders.initial_count": 0,
+            "decoys.count": 0, "decoys.emitters": 0})
+        listener = FalseAlarms()
+        env.add_listener(listener)
+        env.reset(seed=3)
+        while env.agents:
+            env.step({a: np.array([0, 0, 0, 1, 0], np.float32) for a in env.agents})
+        kept = listener.kept
+        counts[merge_s] = len(kept)
+        if merge_s:
+            for k, (t, xy) in enumerate(kept):
+                for t2, xy2 in kept[:k]:
+                    assert t - t2 >= merge_s or np.hypot(*(xy - xy2)) > env.scenario.sensor.match_radius_m
+    assert counts[0.0] >= 30 and counts[60.0] <= 0.5 * counts[0.0], counts  # measured 41 and 8
 
 
 def _hand_frames(n_frames: int) -> LabelledFrames:

@@ -16,12 +16,14 @@ from agents.trainer import evaluate
 from agents.vec import VecEnv
 from bordertwin.cli import main
 
-# 3 drones over an 800 m x 600 m corridor, 60 s episodes, no intruders, no redundancy penalty:
-# the only way to earn reward is to sweep new ground, so coverage and return move together
-# as soon as a policy learns to move (the untrained nets mostly hover or drift).
+# 3 drones over an 800 m x 600 m corridor, 60 s episodes, no intruders, no redundancy penalty,
+# no clutter alerts, altitude nearly fixed (climb limited to 0.1 m/s), on the analytic sensor
+# the trainers use: the only way to earn reward is to sweep new ground, so coverage and return
+# move together. The random walk covers 25.0 % of it.
 TINY = {"map.length_m": 800.0, "map.depth_m": 600.0, "map.entry_points": [], "map.no_fly": [], "map.obstacles": [],
         "coverage.revisit_window_s": 60.0, "coverage.redundant_window_s": 30.0, "reward.w_redundant": 0.0,
-        "intruders.rate_per_h": 0.0, "intruders.initial_count": 0}
+        "reward.w_energy": 0.2, "intruders.rate_per_h": 0.0, "intruders.initial_count": 0,
+        "sensor.kind": "analytic", "sensor.clutter_per_frame": 0.0, "drone.max_climb_mps": 0.1}
 
 
 def tiny_scenario():
@@ -49,21 +51,31 @@ def learn(algo: str, tmp_path, **hp) -> tuple[tuple[float, float], tuple[float, 
     return scores(trained), scores(untrained)
 
 
-def test_mappo_learns_to_cover(tmp_path):
-    (cov, _), (cov0, _) = learn("mappo", tmp_path, total_steps=6000, rollout_steps=30, minibatch_size=90, lr=1e-3)
-    assert cov > cov0 + 8.0, (cov, cov0)
+@pytest.fixture(scope="module")
+def random_walk() -> tuple[float, float]:
+    return scores(make_policy("random"))
 
 
-def test_maddpg_learns_to_cover(tmp_path):
-    (cov, _), (cov0, _) = learn("maddpg", tmp_path, total_steps=6000, learning_starts=100, batch_size=128,
-                                gradient_steps=1, train_every=2)
-    assert cov > cov0 + 8.0, (cov, cov0)
+def test_mappo_learns_to_cover_better_than_random(tmp_path, random_walk):
+    # measured: 61.8 % after 15,000 agent-steps (random 25.0 %, untrained 5.0 %)
+    (cov, _), (cov0, _) = learn("mappo", tmp_path, total_steps=15_000, rollout_steps=30, minibatch_size=90, lr=1e-3)
+    assert cov > random_walk[0] + 25.0 and cov > cov0 + 25.0, (cov, random_walk, cov0)
+
+
+def test_maddpg_learns_to_cover_better_than_random(tmp_path, random_walk):
+    # measured: 69.6 % after 15,000 agent-steps (random 25.0 %, untrained 5.0 %); with the
+    # default exploration noise (0.3) it stays near the random walk at this budget
+    (cov, _), (cov0, _) = learn("maddpg", tmp_path, total_steps=15_000, learning_starts=100, batch_size=128,
+                                gradient_steps=1, train_every=2, noise_std=0.5)
+    assert cov > random_walk[0] + 25.0 and cov > cov0 + 25.0, (cov, random_walk, cov0)
 
 
 def test_qmix_learns_a_better_return(tmp_path):
-    (_, ret), (_, ret0) = learn("qmix", tmp_path, total_steps=6000, learning_starts=100, batch_size=32,
-                                train_every=2, target_every=50)
-    assert ret > ret0 + 5.0, (ret, ret0)
+    # measured: coverage 23.4 %, return 27.8 after 15,000 agent-steps (untrained 10.5 %, 12.4; random 25.0 %);
+    # at this budget QMIX does not beat the random walk (it does after 60,000: docs/training.md)
+    (cov, ret), (cov0, ret0) = learn("qmix", tmp_path, total_steps=15_000, learning_starts=100, batch_size=32,
+                                     train_every=2, target_every=50)
+    assert ret > ret0 + 8.0 and cov > cov0 + 6.0, (cov, ret, cov0, ret0)
 
 
 def test_qmix_rejects_a_curriculum_that_changes_swarm_size(tmp_path):

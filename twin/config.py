@@ -225,18 +225,19 @@ class CommsConfig:
 
 @dataclass(frozen=True)
 class SensorConfig:
-    """Detection: ``kind = "camera"`` renders frames and runs a detector (twin.camera,
-    twin.detector; fields from resolution_px to obs_mode); ``kind = "analytic"`` (the
-    default) is the fast Bernoulli model below. ``bordertwin detector calibrate`` fits
-    its parameters to the CNN (docs/detector.md lists the fitted values; the defaults
-    here are unchanged).
+    """Detection: ``kind = "camera"`` (the default) renders frames and runs a detector
+    (twin.camera, twin.detector; fields from resolution_px to obs_mode); ``kind =
+    "analytic"`` is the fast Bernoulli model below (8-9x cheaper per agent-step; what the
+    trainers use unless told otherwise), calibrated to the CNN (docs/detector.md).
 
-    P(detect per frame) = p_max * a(agl) * cover[land cover] * exp(-agl / visibility)
-    * 1/(1 + rain/10), with a(agl) = exp(-((agl - best_agl)/agl_scale)^2) above best_agl,
-    1 below. A decoy in view is reported with P(detect) * decoy_confusion * (1.5 - a(agl)):
-    the higher the drone, the more a decoy looks like an intruder."""
+    P(detect per frame) = p_max * a(agl) * cover[land cover] * exp(-fog_extinction * agl /
+    visibility) * 1/(1 + rain/10), with a(agl) = exp(-((agl - best_agl)/agl_scale)^2) above
+    best_agl, 1 below. A decoy in view is reported with P(detect) * decoy_confusion *
+    (1.5 - a(agl)): the higher the drone, the more a decoy looks like an intruder. Clutter
+    alerts per frame: Poisson(clutter_per_frame * (1 - a(agl))), likewise worst high up.
+    The defaults are the values ``bordertwin detector calibrate`` fitted to the shipped CNN."""
 
-    kind: str = _f("analytic", choices=("camera", "analytic"),
+    kind: str = _f("camera", choices=("camera", "analytic"),
                    doc="camera: rendered frames + detector (twin.camera, twin.detector); analytic: this model")
     fov_deg: float = _f(70.0, lo=1.0, hi=170.0, doc="square nadir field of view")
     resolution_px: int = _f(128, lo=16, hi=1024, doc="camera frame side (a gimbal camera downscaled)")
@@ -251,15 +252,18 @@ class SensorConfig:
     confirm_k: int = _f(1, lo=1, hi=100, doc="detections near one spot within the window to raise an alert")
     confirm_window_s: float = _f(10.0, lo=0.0, doc="confirmation window")
     obs_mode: str = _f("vector", choices=("vector", "pixels"), doc="pixels: add each drone's latest frame")
-    p_max: float = _f(0.3, lo=0.0, hi=1.0, doc="per-frame detection probability at best_agl")
-    best_agl_m: float = _f(40.0, lo=1.0)
-    agl_scale_m: float = _f(60.0, lo=1.0)
-    forest_factor: float = _f(0.35, lo=0.0, hi=1.0)
-    settlement_factor: float = _f(0.6, lo=0.0, hi=1.0)
-    decoy_confusion: float = _f(0.5, lo=0.0, hi=1.0, doc="decoy alert prob. / intruder det. prob. at low AGL")
-    clutter_per_frame: float = _f(2e-4, lo=0.0, hi=1.0, doc="spurious alerts per scanned frame")
+    p_max: float = _f(0.974, lo=0.0, hi=1.0, doc="per-frame detection probability at best_agl")
+    best_agl_m: float = _f(46.8, lo=1.0)
+    agl_scale_m: float = _f(72.5, lo=1.0)
+    forest_factor: float = _f(0.668, lo=0.0, hi=1.0)
+    settlement_factor: float = _f(0.994, lo=0.0, hi=1.0)
+    decoy_confusion: float = _f(0.451, lo=0.0, hi=1.0, doc="decoy alert prob. / intruder det. prob. at low AGL")
+    clutter_per_frame: float = _f(0.0692, lo=0.0, hi=1.0, doc="spurious alerts per scanned frame, x (1 - a(agl))")
+    fog_extinction: float = _f(3.96, lo=0.0, hi=20.0, doc="k in exp(-k agl / visibility)")
     position_noise_m: float = _f(8.0, lo=0.0, doc="std of alert ground position error")
     match_radius_m: float = _f(50.0, lo=1.0, doc="an alert this close to an intruder is a TP")
+    alert_merge_s: float = _f(60.0, lo=0.0, doc="a detection within match_radius_m of an alert this recent "
+                              "updates it (no new alert, no new false alarm); 0: every detection alerts")
 
 
 @dataclass(frozen=True)

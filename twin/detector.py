@@ -513,8 +513,11 @@ def calibrate_analytic(camera: Camera, border_map: BorderMap, detector, rng: np.
     (least squares of p_max * a(agl)); forest and settlement factors are hits over the
     fitted prediction for intruders on that cover; decoy_confusion is decoy false alarms
     over the fitted P(detect) * (1.5 - a(agl)) summed over decoys in view; clutter_per_frame
-    is false alarms per frame on frames with neither intruders nor decoys in view."""
-    from scipy.optimize import curve_fit
+    is false alarms on frames with neither intruders nor decoys in view over the summed
+    (1 - a(agl)) of those frames; fog_extinction k solves, for intruders on unoccluded
+    ground in frames at 1.2 and 0.6 km visibility, sum of p_max a(agl) exp(-k agl / vis)
+    = hits."""
+    from scipy.optimize import brentq, curve_fit
 
     from twin.terrain import FOREST, OPEN, ROAD, SETTLEMENT
 
@@ -535,10 +538,16 @@ def calibrate_analytic(camera: Camera, border_map: BorderMap, detector, rng: np.
     empty_spec = FrameSampler(agl_m=(30.0, 150.0), visibility_m=(1e9,), rain_mm_per_h=(0.0,), jam_fraction=0.0,
                               intruders_per_frame=0.0, decoys_per_frame=0.0)
     empty = sample_frames(camera, border_map, 8 * frames_per_bin, rng, empty_spec)
-    clutter = len(detector.detect(empty.frames, threshold).frame) / len(empty.frames.images)
+    empty_fa = len(detector.detect(empty.frames, threshold).frame)
+    fog_spec = FrameSampler(agl_m=(30.0, 150.0), visibility_m=(1200.0, 600.0), rain_mm_per_h=(0.0,), jam_fraction=0.0)
+    fog = sample_frames(camera, border_map, 4 * frames_per_bin, rng, fog_spec)
+    fog_hit = match_frames(fog, detector.detect(fog.frames, threshold)).hit
+    fog_agl = fog.frames.poses[fog.intruder_frame, 2]
+    fog_vis = fog.visibility_m[fog.intruder_frame]
+    fog_sel = np.isin(fog.intruder_cover, (OPEN, ROAD))
     agl_i, hit_i, cov_i = np.concatenate(agl_i), np.concatenate(hit_i), np.concatenate(cov_i)
     agl_d = np.concatenate(agl_d)
-    n_frames = sum(len(p.frames.images) for p in parts) + len(empty.frames.images)
+    n_frames = sum(len(p.frames.images) for p in parts) + len(empty.frames.images) + len(fog.frames.images)
     clear = np.isin(cov_i, (OPEN, ROAD))
     mids = (edges[:-1] + edges[1:]) / 2
     b = np.digitize(agl_i, edges[1:-1])
@@ -556,11 +565,20 @@ def calibrate_analytic(camera: Camera, border_map: BorderMap, detector, rng: np.
         return float(np.clip(hit_i[sel].sum() / pred, 0.0, 1.0)) if pred > 0 else 1.0
 
     decoy_pred = (model(agl_d, p_max, best, scale) * (1.5 - _altitude_factor(agl_d, best, scale))).sum()
+    clutter_pred = (1.0 - _altitude_factor(empty.frames.poses[:, 2], best, scale)).sum()
+    fog_clear = model(fog_agl[fog_sel], p_max, best, scale)
+    fog_ratio = fog_agl[fog_sel] / fog_vis[fog_sel]
+
+    def fog_gap(k):
+        return (fog_clear * np.exp(-k * fog_ratio)).sum() - fog_hit[fog_sel].sum()
+
+    fog_k = float(brentq(fog_gap, 0.0, 20.0)) if fog_gap(0.0) > 0 > fog_gap(20.0) else (0.0 if fog_gap(0.0) <= 0 else 20.0)
     return {
         "p_max": float(p_max), "best_agl_m": float(best), "agl_scale_m": float(scale),
         "forest_factor": factor(FOREST), "settlement_factor": factor(SETTLEMENT),
         "decoy_confusion": float(np.clip(dec_fa / decoy_pred, 0.0, 1.0)) if decoy_pred > 0 else 0.0,
-        "clutter_per_frame": float(clutter),
+        "clutter_per_frame": float(empty_fa / clutter_pred) if clutter_pred > 0 else 0.0,
+        "fog_extinction": fog_k,
         "measured_recall_by_altitude": {f"{m:.0f}": float(r) for m, r in zip(mids, rec, strict=True)},
         "frames": int(n_frames),
     }

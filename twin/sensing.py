@@ -16,7 +16,10 @@ Detection (``sensor.kind = "analytic"``) draws a Bernoulli per (frame, object in
 footprint) with the probability in :class:`twin.config.SensorConfig`; decoys,
 emitters and clutter make false alerts. An alert within ``match_radius_m`` of an
 intruder in the corridor is a true positive; the first one on an intruder is its
-detection. All draws come from the episode generator.
+detection. A detection within ``match_radius_m`` of an alert raised in the last
+``sensor.alert_merge_s`` updates that alert rather than raising a new one (the world
+does this for either sensor), so a decoy or warm spot seen in ten consecutive
+frames is one false alarm, not ten. All draws come from the episode generator.
 
 Detection with ``sensor.kind = "camera"`` (:class:`CameraSensor`) renders a frame
 per scanning drone (:mod:`twin.camera`) and runs the detector on the batch
@@ -127,7 +130,7 @@ class AnalyticSensor:
         c, w = self.cfg, self.weather
         cover = self._cover_factor[self.map.land_cover_at(obj_xy)]  # (M,)
         a = self.altitude_factor(agl_m)[:, None]
-        vis = np.exp(-np.maximum(agl_m, 0.0) / w.visibility_m)[:, None]
+        vis = np.exp(-c.fog_extinction * np.maximum(agl_m, 0.0) / w.visibility_m)[:, None]
         return c.p_max * a * cover[None, :] * vis / (1.0 + w.rain_mm_per_h / 10.0)
 
     def _in_view(self, xy, half, obj_xy):
@@ -158,7 +161,7 @@ class AnalyticSensor:
             di, oi = np.nonzero(hit)
             drones.append(idx[di])
             points.append(objs[oi] + rng.normal(0.0, 1.0, (len(di), 2)) * noise_std[di, None])
-        n_clutter = rng.poisson(c.clutter_per_frame, len(idx))
+        n_clutter = rng.poisson(c.clutter_per_frame * (1.0 - self.altitude_factor(sagl)))
         if n_clutter.any():
             di = np.repeat(np.arange(len(idx)), n_clutter)
             off = rng.uniform(-1.0, 1.0, (len(di), 2)) * shalf[di, None]
@@ -188,6 +191,17 @@ def match_alerts(alert_xy: np.ndarray, intruder_xy: np.ndarray, intruder_ids: np
     j = d2.argmin(1)
     ok = d2[np.arange(len(alert_xy)), j] <= radius_m**2
     out[ok] = intruder_ids[j[ok]]
+    return out
+
+
+def repeat_alerts(alert_xy: np.ndarray, recent_xy: np.ndarray, radius_m: float) -> np.ndarray:
+    """Which alerts repeat one within ``radius_m`` of a recent alert or of an earlier,
+    non-repeat alert in this batch (in order): those update it instead of raising a new one."""
+    out = np.zeros(len(alert_xy), dtype=bool)
+    r2 = radius_m**2
+    for k in range(len(alert_xy)):
+        prior = np.concatenate([recent_xy, alert_xy[:k][~out[:k]]])
+        out[k] = bool((((prior - alert_xy[k]) ** 2).sum(1) <= r2).any())
     return out
 
 

@@ -30,7 +30,7 @@ from twin.config import Scenario
 from twin.energy import GRAVITY_MPS2, RotorPowerModel
 from twin.intruders import Decoys, Intruders
 from twin.records import Event
-from twin.sensing import Coverage, make_sensor, match_alerts
+from twin.sensing import Coverage, make_sensor, match_alerts, repeat_alerts
 from twin.terrain import BorderMap, build_map
 from twin.wind import WindField
 
@@ -67,6 +67,10 @@ class World:
     def reset(self, rng: np.random.Generator) -> list[Event]:
         sc, n, m = self.sc, self.n, self.map
         self.rng = rng
+        # one child stream per subsystem, all from the episode generator: a policy or a
+        # sensor that draws more or fewer numbers leaves the wind, intruders and failures
+        # of a seed unchanged, so episodes on one seed stay paired across policies and sensors
+        self.rng_wind, self.rng_failures, self.rng_intruders, self.rng_sensor, self.rng_comms = rng.spawn(5)
         self.t_s = 0.0
         self.step_count = 0
         base_i = np.arange(n) % len(m.base_xy)
@@ -95,10 +99,10 @@ class World:
         self.command_ok = np.ones(n, dtype=bool)
         self.energy_used_wh = np.zeros(n)
         self.total_energy_wh = np.zeros(n)
-        self.wind.reset(n, rng)
+        self.wind.reset(n, self.rng_wind)
         self.coverage.reset(n)
-        self.decoys.reset(rng)
-        spawned = self.intruders.reset(rng)
+        self.decoys.reset(self.rng_intruders)
+        spawned = self.intruders.reset(self.rng_intruders)
         self.alerts_xy = np.zeros((0, 2))
         self.alerts_t = np.zeros(0)
         self.alerts_known = np.zeros((n, 0), dtype=bool)
@@ -225,7 +229,6 @@ class World:
     def step(self, actions: np.ndarray) -> dict:
         """Advance one control step. ``actions``: (N, 5) in [-1, 1]; rows of lost drones ignored."""
         sc, m, d = self.sc, self.map, self.sc.drone
-        rng = self.rng
         alive0 = self.alive.copy()
         a = np.clip(np.nan_to_num(actions, nan=0.0), -1.0, 1.0)
         a[~alive0] = 0.0
@@ -265,7 +268,7 @@ class World:
             self._get_bodies()
             self._geofence()
             self._swept_contacts(p_prev, alive0)
-            self.wind.step(h, rng)
+            self.wind.step(h, self.rng_wind)
             self.alt_msl = self.alt_msl + self.vz * h
             p_air = self.power.battery_power_w(air_speed, self.vz, self.scanning, self.broadcasting)
             p = np.where(grounded, self.power.avionics_w, p_air) * alive0
@@ -303,10 +306,10 @@ class World:
                 cand = np.nonzero(alive0 & (lost_reason < 0))[0]
                 n_fail = int(round(ev.fraction * np.count_nonzero(alive0)))
                 if n_fail and len(cand):
-                    fail[rng.choice(cand, size=min(n_fail, len(cand)), replace=False)] = True
+                    fail[self.rng_failures.choice(cand, size=min(n_fail, len(cand)), replace=False)] = True
         if sc.failures.random_rate_per_h > 0:
             p_fail = 1.0 - np.exp(-sc.failures.random_rate_per_h * self.dt_s / 3600.0)
-            fail |= alive0 & (rng.random(self.n) < p_fail) & (lost_reason < 0)
+            fail |= alive0 & (self.rng_failures.random(self.n) < p_fail) & (lost_reason < 0)
         lost_reason[fail & (lost_reason < 0)] = FAILED
         lost = lost_reason >= 0
         kinds = {CRASHED: "crash", BATTERY_EMPTY: "battery_empty", FAILED: "failure"}
@@ -336,7 +339,7 @@ class World:
         self.in_no_fly = nf
 
         # intruders move; sensing; alerts
-        spawned, exited = self.intruders.step(t, self.dt_s, self.pos[alive], rng)
+        spawned, exited = self.intruders.step(t, self.dt_s, self.pos[alive], self.rng_intruders)
         for i in spawned:
             events.append(Event(t, "spawn", intruder=i, x_m=float(self.intruders.xy[i, 0]), y_m=float(self.intruders.xy[i, 1])))
         for i in exited:
@@ -345,16 +348,21 @@ class World:
         half = self.coverage.half_width_m(self.agl)
         act = np.nonzero(self.intruders.active)[0]
         a_drone, a_xy = self.sensor.detect(self.pos, self.agl, half, self.scanning, self.intruders.xy[act],
-                                           self.decoys.xy, self.decoys.emitter_xy, rng, vel_mps=self.vel,
+                                           self.decoys.xy, self.decoys.emitter_xy, self.rng_sensor, vel_mps=self.vel,
                                            jam=self.jam, intruder_ids=act, intruder_kind=self.intruders.kind[act],
                                            t_s=t)
         a_match = match_alerts(a_xy, self.intruders.xy[act], act, sc.sensor.match_radius_m)
         a_first = np.zeros(len(a_xy), dtype=bool)
+        merge_s = sc.sensor.alert_merge_s
+        recent = self.alerts_xy[self.alerts_t > t - merge_s] if merge_s > 0 else np.zeros((0, 2))
+        merged = repeat_alerts(a_xy, recent, sc.sensor.match_radius_m) if merge_s > 0 else np.zeros(len(a_xy), bool)
         detections = np.zeros(self.n)
         false_alarms = np.zeros(self.n)
         for k in range(len(a_xy)):
             j, i = int(a_match[k]), int(a_drone[k])
             if j < 0:
+                if merged[k]:
+                    continue
                 false_alarms[i] += 1
                 events.append(Event(t, "false_alarm", drone=i, x_m=float(a_xy[k, 0]), y_m=float(a_xy[k, 1])))
             elif not self.intruders.detected[j]:
@@ -364,10 +372,12 @@ class World:
                 detections[i] += 1
                 events.append(Event(t, "detection", drone=i, intruder=j, x_m=float(a_xy[k, 0]), y_m=float(a_xy[k, 1]),
                                     text=f"time to detect {t - self.intruders.spawn_t[j]:.0f} s"))
+        keep = ~merged | a_first
+        a_xy, a_drone, a_match, a_first = a_xy[keep], a_drone[keep], a_match[keep], a_first[keep]
         self._add_alerts(t, a_xy, a_drone)
 
         # comms: links, knowledge and alert sharing, orders from bases
-        self.nbr, in_range = self.comms.links(self.pos, alive, self.broadcasting, self.jam, rng)
+        self.nbr, in_range = self.comms.links(self.pos, alive, self.broadcasting, self.jam, self.rng_comms)
         heard = (self.nbr >= 0).any(1)
         for i in np.nonzero(alive & self.broadcasting & in_range & ~heard & self.had_links)[0]:
             events.append(Event(t, "comms_loss", drone=int(i)))
@@ -375,7 +385,7 @@ class World:
         self.coverage.knowledge = self.comms.merge(self.coverage.knowledge, self.nbr)
         if self.alerts_known.shape[1]:
             self.alerts_known = self.comms.merge(self.alerts_known, self.nbr, op=np.logical_or)
-        self.command_ok = self.comms.command_link(self.pos, alive, self.jam, rng)
+        self.command_ok = self.comms.command_link(self.pos, alive, self.jam, self.rng_comms)
 
         return {
             "alive_before": alive0,

@@ -218,6 +218,6 @@ def run_calibrate(args) -> int:
     print(f"CNN per-frame recall on open ground, clear weather ({fit['frames']} frames, seed {args.seed}): {curve}")
     print("[sensor]")
     for k in ("p_max", "best_agl_m", "agl_scale_m", "forest_factor", "settlement_factor", "decoy_confusion",
-              "clutter_per_frame"):
+              "clutter_per_frame", "fog_extinction"):
         print(f"{k} = {fit[k]:.4g}")
     return 0

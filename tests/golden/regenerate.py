@@ -47,10 +47,11 @@ class GoldenCase:
     overrides: dict = field(default_factory=dict)  # dotted-key scenario overrides
 
 
-CASES = (
+CASES = (  # normal flies the default camera + CNN sensor; the other two the analytic one
     GoldenCase("normal", "normal", 0),
-    GoldenCase("adversarial", "adversarial", 1),
-    GoldenCase("agent_loss", "agent_loss", 2, {"failures.scheduled": [{"time_s": 30.0, "fraction": 0.25}]}),
+    GoldenCase("adversarial", "adversarial", 1, {"sensor.kind": "analytic"}),
+    GoldenCase("agent_loss", "agent_loss", 2, {"sensor.kind": "analytic",
+                                               "failures.scheduled": [{"time_s": 30.0, "fraction": 0.25}]}),
 )
 
 
