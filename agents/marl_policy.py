@@ -26,6 +26,7 @@ from torch import nn
 from twin.wrappers import action_table
 
 SHIPPED = "marl_mappo.pt"
+SEPARATION_ALT_M = 10.0  # peers further apart vertically than this are not a collision risk
 
 
 def mlp(n_in: int, hidden: int, n_out: int, out_gain: float = 1.0) -> nn.Sequential:
@@ -92,18 +93,50 @@ def build_actor(algo: str, obs_dim: int, hidden: int) -> nn.Module:
 
 
 class MarlPolicy:
-    """A trained actor flying every drone from its own observation."""
+    """A trained actor flying every drone from its own observation, behind a separation
+    shield (``separation_m``; 0 turns it off): a drone with a peer it hears closer than
+    ``separation_m`` horizontally and within ``SEPARATION_ALT_M`` vertically gets a
+    velocity command away from it, scaled by how close it is, and a climb (peer below)
+    or descent (peer above). It reads only the drone's own neighbour observation, so
+    the policy stays decentralized; it acts on the trained actor's output at flight
+    time (training runs the raw actor)."""
 
     uses_global_state = False
 
-    def __init__(self, algo: str, actor: nn.Module, name: str = "marl", sample: bool = False):
+    def __init__(self, algo: str, actor: nn.Module, name: str = "marl", sample: bool = False,
+                 separation_m: float = 15.0):
         self.algo, self.actor, self.name = algo, actor.eval(), name
         self.sample = bool(sample) and algo == "mappo"
+        self.separation_m = float(separation_m)
         self.table = torch.from_numpy(action_table())
         self.gen = torch.Generator().manual_seed(0)
+        self._nbr, self._radio_m = None, 0.0
 
     def reset(self, env, seed: int | None = None) -> None:
         self.gen = torch.Generator().manual_seed(0 if seed is None else int(seed))
+        base = getattr(env, "unwrapped", env)
+        self._nbr = base.obs_slices["neighbors"]
+        self._radio_m = base.scenario.comms.radio_range_m
+
+    def separate(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
+        """The shield: ``act`` (N, 5) nudged away from peers closer than ``separation_m``."""
+        if self.separation_m <= 0 or self._nbr is None:
+            return act
+        nb = obs[:, self._nbr].reshape(len(obs), -1, 5)
+        dxy = nb[..., 0:2] * self._radio_m
+        dalt = nb[..., 2] * 100.0
+        d = np.hypot(dxy[..., 0], dxy[..., 1])
+        close = (nb[..., 4] > 0.5) & (d < self.separation_m) & (np.abs(dalt) < SEPARATION_ALT_M)
+        if not close.any():
+            return act
+        w = np.where(close, 1.0 - d / self.separation_m, 0.0)
+        ang = np.arange(nb.shape[1]) * 2.39996 + obs[:, -3:-2] * 7.0  # coincident peers: a per-drone direction
+        unit = np.where((d > 1e-3)[..., None], dxy / np.maximum(d, 1e-3)[..., None],
+                        np.stack([np.cos(ang), np.sin(ang)], -1))
+        out = act.copy()
+        out[:, 0:2] -= 2.0 * (w[..., None] * unit).sum(1)
+        out[:, 2] -= (w * np.sign(dalt)).sum(1)
+        return np.clip(out, -1.0, 1.0)
 
     @torch.no_grad()
     def act_array(self, obs: np.ndarray) -> np.ndarray:
@@ -119,7 +152,8 @@ class MarlPolicy:
         if not obs:
             return {}
         names = list(obs)
-        a = self.act_array(np.stack([obs[k] for k in names]))
+        x = np.stack([obs[k] for k in names])
+        a = self.separate(x, self.act_array(x))
         return {k: a[i] for i, k in enumerate(names)}
 
 

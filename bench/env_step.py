@@ -5,7 +5,9 @@
 Prints env steps/s and agent-steps/s per swarm size on ``normal``, and the same for
 MPE ``simple_spread`` (mpe2 package) at N = 10 and 50 measured in the same run, then
 the ratio at 50 and the cost-per-agent-step growth from 50 to the largest size.
-Actions are pre-drawn so the sampling cost is not timed. Single process.
+Actions are pre-drawn so the sampling cost is not timed. Single process. The env
+flies the analytic sensor unless ``--sensor camera`` (bench/camera.py measures the
+camera path against it).
 """
 
 from __future__ import annotations
@@ -43,12 +45,15 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--sizes", default="10,50,200,500")
     ap.add_argument("--scenario", default="normal")
+    ap.add_argument("--sensor", choices=("analytic", "camera"), default="analytic",
+                    help="sensor.kind (default analytic: the physics, comms and bookkeeping cost; "
+                         "bench/camera.py measures the camera)")
     args = ap.parse_args()
     sizes = [int(s) for s in args.sizes.split(",")]
     rows = []
     for n in sizes:
-        env = twin.make_env(args.scenario, n_drones=n, max_steps=10**6)
-        rows.append(("bordertwin " + args.scenario, n, *time_env(env, args.steps)))
+        env = twin.make_env(args.scenario, n_drones=n, max_steps=10**6, **{"sensor.kind": args.sensor})
+        rows.append((f"bordertwin {args.scenario}", n, *time_env(env, args.steps)))
     try:
         from mpe2 import simple_spread_v3
 

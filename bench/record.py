@@ -10,8 +10,9 @@ process CPU time (``time.process_time``), which load from other processes on a s
 machine disturbs far less than wall time; both are printed.
 "MCAP with images" feeds synthetic ``--image-px`` square grey frames (a crop of a
 fixed, smoothed noise texture that moves with the drone) for every scanning drone,
-because the default analytic sensor renders none; it measures the recorder's JPEG + write
-cost, not the camera's rendering. The overheads are relative to the metrics-only
+because the episode flies the analytic sensor, which renders none (the camera's own
+cost is bench/camera.py's; with it the env is 8-9x slower and the recorders' share
+smaller); it measures the recorder's JPEG + write cost, not the camera's rendering. The overheads are relative to the metrics-only
 run (what ``simulate`` always attaches: ``EpisodeMetrics``, which also makes the env
 build step records and the coverage grid).
 """
@@ -80,7 +81,7 @@ class _Proxy:
 def run(args, listeners) -> tuple[float, float]:
     """(CPU, wall) seconds of one episode with ``listeners`` attached: reset, every step
     (policy included, the same in every configuration) and closing the recorders."""
-    env = make_env("normal", n_drones=args.drones, max_steps=args.steps)
+    env = make_env("normal", n_drones=args.drones, max_steps=args.steps, **{"sensor.kind": "analytic"})
     for lis in listeners:
         env.add_listener(lis)
     policy = make_policy("random", env)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import pkgutil
 import sys
 
@@ -14,6 +15,25 @@ import bordertwin.commands
 
 class CliError(Exception):
     """A user error: printed as one line, exit status 2."""
+
+
+def key_values(items: list[str], what: str = "--set") -> dict:
+    """``["a.b=1", "c=[1, 2]"]`` -> ``{"a.b": 1, "c": [1, 2]}``: values are JSON, else strings."""
+    out = {}
+    for item in items:
+        if "=" not in item:
+            raise CliError(f"{what} expects KEY=VALUE, got {item!r}")
+        k, v = item.split("=", 1)
+        try:
+            out[k.strip()] = json.loads(v.strip())
+        except json.JSONDecodeError:
+            out[k.strip()] = v.strip()
+    return out
+
+
+def add_set_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="dotted scenario override, repeatable (e.g. sensor.kind=analytic)")
 
 
 def build_parser() -> argparse.ArgumentParser:

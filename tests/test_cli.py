@@ -43,6 +43,16 @@ def test_simulate_json_metrics(capsys, tmp_path):
     assert 0.0 <= m["coverage_pct"] <= 100.0 and m["energy_wh_per_drone"] > 0
 
 
+def test_simulate_set_overrides_scenario_keys_and_rejects_unknown_ones(capsys):
+    args = ["simulate", "--policy", "random", "--steps", "10", "--no-record", "--json"]
+    assert main(args + ["--set", "swarm.n_drones=3", "--set", "sensor.kind=analytic"]) == 0
+    assert json.loads(capsys.readouterr().out)["n_drones"] == 3
+    assert main(args + ["--set", "sensor.kinds=analytic"]) == 2
+    assert "unknown key 'sensor.kinds'" in capsys.readouterr().err
+    assert main(args + ["--set", "sensor.kind"]) == 2
+    assert "KEY=VALUE" in capsys.readouterr().err
+
+
 def test_simulate_unknown_policy_exits_2(capsys):
     assert main(["simulate", "--policy", "nosuch", "--steps", "5", "--no-record"]) == 2
     assert "nosuch" in capsys.readouterr().err

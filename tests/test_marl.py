@@ -78,6 +78,23 @@ def test_qmix_learns_a_better_return(tmp_path):
     assert ret > ret0 + 8.0 and cov > cov0 + 6.0, (cov, ret, cov0, ret0)
 
 
+def test_separation_shield_pushes_close_peers_apart_and_ignores_far_or_stacked_ones():
+    env = twin.make_env("normal", n_drones=4)
+    env.reset(seed=0)
+    pol = MarlPolicy("mappo", build_actor("mappo", env.obs_dim, 32))
+    pol.reset(env, seed=0)
+    radio, nb = env.scenario.comms.radio_range_m, env.obs_slices["neighbors"]
+    obs = np.zeros((4, env.obs_dim), np.float32)
+    for row, (dx_m, dalt_m) in enumerate([(5.0, 0.0), (-5.0, 0.0), (40.0, 0.0), (5.0, 30.0)]):
+        obs[row, nb.start:nb.start + 5] = [dx_m / radio, 0.0, dalt_m / 100.0, 0.0, 1.0]
+    act = np.zeros((4, 5), np.float32)
+    out = pol.separate(obs, act)
+    assert out[0, 0] < -0.5 and out[1, 0] > 0.5  # peer 5 m east: go west, and vice versa
+    np.testing.assert_array_equal(out[2:], act[2:])  # 40 m away, or 30 m above: no change
+    pol.separation_m = 0.0
+    np.testing.assert_array_equal(pol.separate(obs, act), act)
+
+
 def test_qmix_rejects_a_curriculum_that_changes_swarm_size(tmp_path):
     from agents.qmix import QMIXConfig, train
 

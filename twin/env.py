@@ -32,6 +32,9 @@ Observation (Box [-1, 1], float32), in this order:
   (/ alert TTL), present flag;
 * meta (3): agent index (-1 .. 1), fraction of the swarm alive, episode time.
 
+``env.obs_slices`` maps each block's name (own, patch, summary, neighbors,
+threats, meta) to its slice of the vector.
+
 With ``sensor.obs_mode = "pixels"`` (needs ``sensor.kind = "camera"``) each
 observation is a dict: ``vector`` (the above) and ``pixels``, the drone's latest
 camera frame ((H, W) uint8; zeros until it first scans).
@@ -123,7 +126,11 @@ class BorderEnv(ParallelEnv):
         self.agents: list[str] = []
         o = sc.observation
         self._p = o.patch_cells
-        self.obs_dim = 12 + o.patch_cells**2 + o.summary_rows * o.summary_cols + 5 * o.n_neighbors + 4 * o.n_threats + 3
+        sizes = {"own": 12, "patch": o.patch_cells**2, "summary": o.summary_rows * o.summary_cols,
+                 "neighbors": 5 * o.n_neighbors, "threats": 4 * o.n_threats, "meta": 3}
+        ends = np.cumsum(list(sizes.values()))
+        self.obs_slices = {k: slice(int(e - n), int(e)) for (k, n), e in zip(sizes.items(), ends, strict=True)}
+        self.obs_dim = int(ends[-1])
         self.state_dim = o.state_rows * o.state_cols + 7 * n + 2
         self._obs_space = spaces.Box(-1.0, 1.0, (self.obs_dim,), np.float32)
         self.pixels = sc.sensor.obs_mode == "pixels"

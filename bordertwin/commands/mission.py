@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 
 from agents.registry import PolicyError, make_policy
+from bordertwin.cli import add_set_option, key_values
 from bordertwin.runner import run_episode
 from twin.env import make_env
 
@@ -39,6 +40,7 @@ def register(sub) -> None:
     p.add_argument("--policy", default="marl", help="the policy to fly and record (default: the shipped marl)")
     p.add_argument("--steps", type=int, default=600, help="episode length in control steps (default 600)")
     p.add_argument("--drones", type=int, default=None, help="override the scenario's swarm size")
+    add_set_option(p)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--baselines", default="random,rule,central,idleness",
                    help="comma-separated policies to compare against (default: random,rule,central,idleness)")
@@ -52,7 +54,7 @@ def _env(args):
     overrides = {"max_steps": args.steps}
     if args.drones is not None:
         overrides["n_drones"] = args.drones
-    return make_env(args.scenario, **overrides)
+    return make_env(args.scenario, **{**key_values(args.set), **overrides})
 
 
 def _fmt(v: float, spec: str) -> str:

@@ -13,7 +13,7 @@ import json
 from pathlib import Path
 
 from agents.registry import make_policy, policy_names
-from bordertwin.cli import CliError
+from bordertwin.cli import CliError, add_set_option, key_values
 from bordertwin.recording import attach_recorders, close_recorders, new_run_dir
 from bordertwin.runner import run_episode
 from twin.env import make_env
@@ -26,6 +26,7 @@ def register(sub) -> None:
     p.add_argument("--scenario", default="normal", help="built-in name or .toml path (default: normal)")
     p.add_argument("--policy", default="random", help=f"one of {', '.join(policy_names())}, or a .pt checkpoint")
     p.add_argument("--drones", type=int, default=None, help="override the scenario's swarm size")
+    add_set_option(p)
     p.add_argument("--steps", type=int, default=None, help="override the episode length in control steps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
@@ -45,7 +46,7 @@ def build_env(args):
         overrides["n_drones"] = args.drones
     if args.steps is not None:
         overrides["max_steps"] = args.steps
-    return make_env(args.scenario, **overrides)
+    return make_env(args.scenario, **{**key_values(args.set), **overrides})
 
 
 def print_table(title: str, metrics: dict[str, float]) -> None:

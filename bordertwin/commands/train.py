@@ -19,10 +19,9 @@ from __future__ import annotations
 
 import dataclasses
 import importlib
-import json
 from pathlib import Path
 
-from bordertwin.cli import CliError
+from bordertwin.cli import CliError, key_values
 
 ALGOS = {
     "mappo": ("agents.mappo", "MAPPOConfig"),
@@ -56,23 +55,6 @@ def register(sub) -> None:
     p.set_defaults(func=run)
 
 
-def _value(text: str):
-    try:
-        return json.loads(text)
-    except json.JSONDecodeError:
-        return text
-
-
-def _pairs(items: list[str], what: str) -> dict:
-    out = {}
-    for item in items:
-        if "=" not in item:
-            raise CliError(f"{what} expects KEY=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        out[k.strip()] = _value(v.strip())
-    return out
-
-
 def build_config(args):
     module, cls_name = ALGOS[args.algo]
     try:
@@ -82,14 +64,14 @@ def build_config(args):
     cls = getattr(mod, cls_name)
     names = {f.name for f in dataclasses.fields(cls)}
     values = {"scenario": args.scenario, "seed": args.seed, "n_drones": args.drones,
-              "episode_steps": args.episode_steps, "overrides": _pairs(args.set, "--set")}
+              "episode_steps": args.episode_steps, "overrides": key_values(args.set, "--set")}
     for key, val in (("total_steps", args.steps), ("n_envs", args.envs), ("stage_budget", args.stage_budget),
                      ("eval_every", args.eval_every), ("checkpoint_every", args.checkpoint_every)):
         if val is not None:
             values[key] = val
     if args.inline:
         values["subprocess"] = False
-    for k, v in _pairs(args.hp, "--hp").items():
+    for k, v in key_values(args.hp, "--hp").items():
         if k not in names:
             raise CliError(f"--hp {k}: not a {cls_name} field (one of: {', '.join(sorted(names))})")
         values[k] = v
