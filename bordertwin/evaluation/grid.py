@@ -145,7 +145,12 @@ def run_one_safe(key: EpisodeKey, record_dir: str = "") -> dict:
 
 
 def run_one(key: EpisodeKey, record_dir: str = "") -> dict:
-    """Fly one episode and return its record: the key's fields, every metric, the coverage curve."""
+    """Fly one episode and return its record: the key's fields, every metric, the coverage curve.
+    Torch (camera CNN, learned policies) gets one thread: the grid runs one episode per
+    CPU, and several multi-threaded workers on the same cores run 5x slower."""
+    import torch
+
+    torch.set_num_threads(1)
     ck = (key.scenario, key.n_drones, key.sweep, key.steps)
     if ck not in _ENV_CACHE:
         _ENV_CACHE.clear()
