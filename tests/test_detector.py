@@ -215,3 +215,24 @@ def test_detector_cli_trains_evaluates_and_rejects_bad_input(tmp_path, capsys):
     assert set(res["cnn"]["by_altitude"]) == {"30-50 m", "50-70 m", "70-90 m", "90-110 m", "110-130 m", "130-150 m"}
     assert main(["detector", "eval", "--weights", str(tmp_path / "missing.pt")]) == 2
     assert "no such weights file" in capsys.readouterr().err
+
+
+def test_analytic_defaults_are_the_calibration_of_the_shipped_cnn(camera, border_map):
+    """``bordertwin detector calibrate --frames-per-bin 150 --seed 31337`` gave the
+    SensorConfig defaults; retraining the CNN without recalibrating fails here."""
+    from twin.config import SensorConfig
+    from twin.detector import calibrate_analytic
+
+    fit = calibrate_analytic(camera, border_map, CNNDetector(camera), np.random.default_rng(31337), 150, 0.5)
+    d = SensorConfig()
+    for key in ("p_max", "best_agl_m", "agl_scale_m", "forest_factor", "settlement_factor", "decoy_confusion",
+                "clutter_per_frame", "fog_extinction"):
+        assert fit[key] == pytest.approx(getattr(d, key), rel=0.02), key
+    assert fit["measured_recall_by_altitude"]["35"] > 0.9 > 0.3 > fit["measured_recall_by_altitude"]["145"]
+
+
+def test_calibrate_cli_rejects_too_few_frames(capsys):
+    from bordertwin.cli import main
+
+    assert main(["detector", "calibrate", "--frames-per-bin", "5"]) == 2
+    assert "--frames-per-bin" in capsys.readouterr().err
