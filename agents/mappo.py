@@ -84,6 +84,9 @@ class MAPPOConfig:
     """units in each of the two hidden layers (actor and critic)"""
     init_log_std: float = -0.5
     """initial log standard deviation of the action Gaussian"""
+    init_actor: str = ""
+    """warm start: a MAPPO ``policy.pt`` or checkpoint whose actor (and its std) this run
+    starts from; the critic starts fresh. Empty: a fresh actor"""
     stage_budget: int = 0
     """curriculum: agent-steps after which a stage is promoted anyway (0: only by its metric)"""
     curriculum_stages: int = 0
@@ -155,6 +158,12 @@ def train(cfg: MAPPOConfig, out_dir: Path | str, resume: bool = False, progress:
     global_step, update = 0, 0
     out_dir = Path(out_dir)
     ckpt_path = out_dir / "checkpoints" / "last.pt"
+    if cfg.init_actor and not resume:
+        warm = checkpoint.load(cfg.init_actor)
+        if warm["algo"] != "mappo" or int(warm["spec"]["obs_dim"]) != obs_dim:
+            raise checkpoint.CheckpointError(f"{cfg.init_actor}: a {warm['algo']} actor for obs_dim="
+                                             f"{warm['spec']['obs_dim']}, not a mappo actor for obs_dim={obs_dim}")
+        actor.load_state_dict(warm["models"]["actor"])
     if resume:
         data = checkpoint.load(ckpt_path)
         if data["algo"] != "mappo":

@@ -114,3 +114,15 @@ def test_loading_refuses_pickled_objects_and_foreign_files(tmp_path):
         make_policy(str(other), tiny_env())
     with pytest.raises(PolicyError, match="no such checkpoint"):
         make_policy(str(tmp_path / "missing.pt"), tiny_env())
+
+
+def test_warm_start_begins_from_the_given_actor_and_refuses_another_shape(trained, tmp_path):
+    src = trained / "policy.pt"
+    out = train(tiny_cfg(total_steps=0, init_actor=str(src), seed=11), tmp_path / "warm", progress=False)
+    a, b = checkpoint.load(src)["models"]["actor"], checkpoint.load(out)["models"]["actor"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+    fresh = checkpoint.load(train(tiny_cfg(total_steps=0, seed=11), tmp_path / "fresh", progress=False))
+    assert not torch.equal(fresh["models"]["actor"]["mean.0.weight"], a["mean.0.weight"])
+    with pytest.raises(checkpoint.CheckpointError, match="obs_dim"):
+        train(tiny_cfg(total_steps=0, init_actor=str(src), overrides={**TINY, "observation.n_neighbors": 2}),
+              tmp_path / "bad", progress=False)
