@@ -29,6 +29,8 @@ def main() -> None:
     ap.add_argument("--scenarios", type=int, default=5, help="scenarios in the extrapolated grid")
     ap.add_argument("--seeds", type=int, default=10, help="seeds in the extrapolated grid")
     ap.add_argument("--cores", type=int, default=2)
+    ap.add_argument("--sweep", default="", help="one sweep setting for every episode, e.g. sensor.kind=analytic "
+                                                "(default: the scenario as is, camera sensor)")
     args = ap.parse_args()
     policies = args.policies.split(",")
     sizes = [int(s) for s in args.sizes.split(",")]
@@ -37,8 +39,8 @@ def main() -> None:
     per_size: dict[int, float] = {}
     for n in sizes:
         for p in policies:
-            key = EpisodeKey(p, args.scenario, n, 0, "", args.steps)
-            run_one(EpisodeKey(p, args.scenario, n, 1, "", 5))  # build and cache the env outside the timing
+            key = EpisodeKey(p, args.scenario, n, 0, args.sweep, args.steps)
+            run_one(EpisodeKey(p, args.scenario, n, 1, args.sweep, 5))  # build and cache the env outside the timing
             c0, w0 = time.process_time(), time.perf_counter()
             run_one(key)
             cpu, wall = time.process_time() - c0, time.perf_counter() - w0

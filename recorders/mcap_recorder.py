@@ -39,7 +39,6 @@ from __future__ import annotations
 import importlib.metadata
 from pathlib import Path
 
-import cv2
 import numpy as np
 from foxglove_schemas_protobuf.Color_pb2 import Color
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
@@ -58,6 +57,7 @@ from recorders.schema import (
     STATE_TOPIC,
     Metrics,
     StepState,
+    encode_jpeg,
     encode_step,
     event_text,
     header_to_json,
@@ -75,21 +75,6 @@ LEVELS = {"failure": Log.ERROR, "crash": Log.ERROR, "battery_empty": Log.ERROR, 
           "detection": Log.INFO, "spawn": Log.INFO}
 DRONE_SIZE_M = 25.0  # drawn size, far larger than a real drone so it shows on a 5 km map
 INTRUDER_SIZE_M = 20.0
-JPEG_QUALITY = 85
-
-
-def encode_jpeg(frame) -> bytes:
-    """JPEG bytes of a camera frame: H x W grey or H x W x 3 RGB uint8 (bytes pass through)."""
-    if isinstance(frame, bytes | bytearray):
-        return bytes(frame)
-    a = np.ascontiguousarray(frame)
-    ok, jpg = cv2.imencode(".jpg", a if a.ndim == 2 else cv2.cvtColor(a, cv2.COLOR_RGB2BGR),
-                           [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
-    if not ok:
-        raise ValueError(f"camera frame of shape {a.shape} could not be JPEG-encoded")
-    return jpg.tobytes()
-
-
 def _version() -> str:
     try:
         return importlib.metadata.version("bordertwin")

@@ -35,7 +35,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from recorders.schema import event_text
+from recorders.schema import encode_jpeg, event_text
 from twin.records import EpisodeHeader, StepRecord
 
 STATE_COLORS = {"cruise": (50, 100, 255), "scan": (30, 200, 60), "dock": (128, 128, 128), "lost": (230, 30, 30)}
@@ -147,12 +147,9 @@ class RerunRecorder:
         if (self.images and frames) or heat or rec.events:
             self._set_time(rec)
             if self.images and frames:
-                for i, img in frames.items():
-                    ent = f"world/drones/drone_{i}/camera"
-                    if isinstance(img, bytes | bytearray):
-                        self.stream.log(ent, rr.EncodedImage(contents=bytes(img), media_type="image/jpeg"))
-                    else:
-                        self.stream.log(ent, rr.Image(img))
+                for i, img in frames.items():  # JPEG, as in the MCAP: raw frames made .rrd files 9x larger
+                    self.stream.log(f"world/drones/drone_{i}/camera",
+                                    rr.EncodedImage(contents=encode_jpeg(img), media_type="image/jpeg"))
             if heat:
                 self._log_heatmap(rec)
             for ev in rec.events:

@@ -23,6 +23,7 @@ from __future__ import annotations
 import dataclasses
 import json
 
+import cv2
 import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
@@ -228,3 +229,18 @@ def event_text(ev: Event) -> str:
     if ev.text:
         parts.append(ev.text)
     return " ".join(parts)
+
+
+JPEG_QUALITY = 85
+
+
+def encode_jpeg(frame) -> bytes:
+    """JPEG bytes of a camera frame: H x W grey or H x W x 3 RGB uint8 (bytes pass through)."""
+    if isinstance(frame, bytes | bytearray):
+        return bytes(frame)
+    a = np.ascontiguousarray(frame)
+    ok, jpg = cv2.imencode(".jpg", a if a.ndim == 2 else cv2.cvtColor(a, cv2.COLOR_RGB2BGR),
+                           [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+    if not ok:
+        raise ValueError(f"camera frame of shape {a.shape} could not be JPEG-encoded")
+    return jpg.tobytes()

@@ -234,7 +234,8 @@ class SensorConfig:
     visibility) * 1/(1 + rain/10), with a(agl) = exp(-((agl - best_agl)/agl_scale)^2) above
     best_agl, 1 below. A decoy in view is reported with P(detect) * decoy_confusion *
     (1.5 - a(agl)): the higher the drone, the more a decoy looks like an intruder. Clutter
-    alerts per frame: Poisson(clutter_per_frame * (1 - a(agl))), likewise worst high up.
+    alerts per frame: Poisson(clutter_per_frame * (1 - a(agl)) * the same fog and rain
+    factors), likewise worst high up, and hidden by fog as people are.
     The defaults are the values ``bordertwin detector calibrate`` fitted to the shipped CNN."""
 
     kind: str = _f("camera", choices=("camera", "analytic"),

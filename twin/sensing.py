@@ -125,13 +125,16 @@ class AnalyticSensor:
         over = np.maximum(agl_m - c.best_agl_m, 0.0) / c.agl_scale_m
         return np.exp(-(over**2))
 
+    def weather_factor(self, agl_m: np.ndarray) -> np.ndarray:
+        """Contrast left by fog over the slant range, and the rain penalty, per drone."""
+        c, w = self.cfg, self.weather
+        return np.exp(-c.fog_extinction * np.maximum(agl_m, 0.0) / w.visibility_m) / (1.0 + w.rain_mm_per_h / 10.0)
+
     def p_detect(self, agl_m: np.ndarray, obj_xy: np.ndarray) -> np.ndarray:
         """Per-frame detection probability for each (drone, object) pair."""
-        c, w = self.cfg, self.weather
         cover = self._cover_factor[self.map.land_cover_at(obj_xy)]  # (M,)
         a = self.altitude_factor(agl_m)[:, None]
-        vis = np.exp(-c.fog_extinction * np.maximum(agl_m, 0.0) / w.visibility_m)[:, None]
-        return c.p_max * a * cover[None, :] * vis / (1.0 + w.rain_mm_per_h / 10.0)
+        return self.cfg.p_max * a * cover[None, :] * self.weather_factor(agl_m)[:, None]
 
     def _in_view(self, xy, half, obj_xy):
         d = np.abs(obj_xy[None, :, :] - xy[:, None, :])
@@ -161,7 +164,7 @@ class AnalyticSensor:
             di, oi = np.nonzero(hit)
             drones.append(idx[di])
             points.append(objs[oi] + rng.normal(0.0, 1.0, (len(di), 2)) * noise_std[di, None])
-        n_clutter = rng.poisson(c.clutter_per_frame * (1.0 - self.altitude_factor(sagl)))
+        n_clutter = rng.poisson(c.clutter_per_frame * (1.0 - self.altitude_factor(sagl)) * self.weather_factor(sagl))
         if n_clutter.any():
             di = np.repeat(np.arange(len(idx)), n_clutter)
             off = rng.uniform(-1.0, 1.0, (len(di), 2)) * shalf[di, None]
