@@ -147,7 +147,7 @@ class RerunRecorder:
         if (self.images and frames) or heat or rec.events:
             self._set_time(rec)
             if self.images and frames:
-                for i, img in frames.items():  # JPEG, as in the MCAP: raw frames made .rrd files 9x larger
+                for i, img in frames.items():  # JPEG, as in the MCAP: raw frames made the .rrd 4.6x larger
                     self.stream.log(f"world/drones/drone_{i}/camera",
                                     rr.EncodedImage(contents=encode_jpeg(img), media_type="image/jpeg"))
             if heat:
