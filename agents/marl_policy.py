@@ -110,12 +110,13 @@ class MarlPolicy:
         self.separation_m = float(separation_m)
         self.table = torch.from_numpy(action_table())
         self.gen = torch.Generator().manual_seed(0)
-        self._nbr, self._radio_m = None, 0.0
+        self._nbr, self._index, self._radio_m = None, None, 0.0
 
     def reset(self, env, seed: int | None = None) -> None:
         self.gen = torch.Generator().manual_seed(0 if seed is None else int(seed))
         base = getattr(env, "unwrapped", env)
         self._nbr = base.obs_slices["neighbors"]
+        self._index = base.obs_slices["meta"].start  # the agent-index feature
         self._radio_m = base.scenario.comms.radio_range_m
 
     def separate(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
@@ -130,7 +131,7 @@ class MarlPolicy:
         if not close.any():
             return act
         w = np.where(close, 1.0 - d / self.separation_m, 0.0)
-        ang = np.arange(nb.shape[1]) * 2.39996 + obs[:, -3:-2] * 7.0  # coincident peers: a per-drone direction
+        ang = np.arange(nb.shape[1]) * 2.39996 + obs[:, self._index, None] * 7.0  # coincident peers: per-drone direction
         unit = np.where((d > 1e-3)[..., None], dxy / np.maximum(d, 1e-3)[..., None],
                         np.stack([np.cos(ang), np.sin(ang)], -1))
         out = act.copy()

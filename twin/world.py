@@ -353,9 +353,10 @@ class World:
                                            t_s=t)
         a_match = match_alerts(a_xy, self.intruders.xy[act], act, sc.sensor.match_radius_m)
         a_first = np.zeros(len(a_xy), dtype=bool)
-        merge_s = sc.sensor.alert_merge_s
-        recent = self.alerts_xy[self.alerts_t > t - merge_s] if merge_s > 0 else np.zeros((0, 2))
-        merged = repeat_alerts(a_xy, recent, sc.sensor.match_radius_m) if merge_s > 0 else np.zeros(len(a_xy), bool)
+        merged = np.zeros(len(a_xy), dtype=bool)
+        if sc.sensor.alert_merge_s > 0:
+            recent = self.alerts_xy[self.alerts_t > t - sc.sensor.alert_merge_s]
+            merged = repeat_alerts(a_xy, recent, sc.sensor.match_radius_m)
         detections = np.zeros(self.n)
         false_alarms = np.zeros(self.n)
         for k in range(len(a_xy)):
