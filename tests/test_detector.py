@@ -221,12 +221,11 @@ def test_analytic_defaults_are_the_calibration_of_the_shipped_cnn(camera, border
     """``bordertwin detector calibrate --frames-per-bin 150 --seed 31337`` gave the
     SensorConfig defaults; retraining the CNN without recalibrating fails here."""
     from twin.config import SensorConfig
-    from twin.detector import calibrate_analytic
+    from twin.detector import CALIBRATED_KEYS, calibrate_analytic
 
     fit = calibrate_analytic(camera, border_map, CNNDetector(camera), np.random.default_rng(31337), 150, 0.5)
     d = SensorConfig()
-    for key in ("p_max", "best_agl_m", "agl_scale_m", "forest_factor", "settlement_factor", "decoy_confusion",
-                "clutter_per_frame", "fog_extinction"):
+    for key in CALIBRATED_KEYS:
         assert fit[key] == pytest.approx(getattr(d, key), rel=0.02), key
     assert fit["measured_recall_by_altitude"]["35"] > 0.9 > 0.3 > fit["measured_recall_by_altitude"]["145"]
 

@@ -504,6 +504,11 @@ def _altitude_factor(agl, best_agl_m, agl_scale_m):
     return np.exp(-(over**2))
 
 
+CALIBRATED_KEYS = ("p_max", "best_agl_m", "agl_scale_m", "forest_factor", "settlement_factor", "decoy_confusion",
+                   "clutter_per_frame", "fog_extinction")
+"""The ``[sensor]`` keys :func:`calibrate_analytic` fits (its result holds each)."""
+
+
 def calibrate_analytic(camera: Camera, border_map: BorderMap, detector, rng: np.random.Generator,
                        frames_per_bin: int = 150, threshold: float = 0.5) -> dict:
     """Fit the analytic sensor's parameters to ``detector``'s measured per-frame behaviour.

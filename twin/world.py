@@ -66,7 +66,6 @@ class World:
 
     def reset(self, rng: np.random.Generator) -> list[Event]:
         sc, n, m = self.sc, self.n, self.map
-        self.rng = rng
         # one child stream per subsystem, all from the episode generator: a policy or a
         # sensor that draws more or fewer numbers leaves the wind, intruders and failures
         # of a seed unchanged, so episodes on one seed stay paired across policies and sensors

@@ -203,7 +203,7 @@ def run_calibrate(args) -> int:
     import numpy as np
 
     from bordertwin.cli import CliError
-    from twin.detector import CNNDetector, calibrate_analytic
+    from twin.detector import CALIBRATED_KEYS, CNNDetector, calibrate_analytic
 
     if args.frames_per_bin < 10:
         raise CliError("--frames-per-bin must be >= 10")
@@ -217,7 +217,6 @@ def run_calibrate(args) -> int:
     curve = ", ".join(f"{k} m {100 * v:.0f}%" for k, v in fit["measured_recall_by_altitude"].items())
     print(f"CNN per-frame recall on open ground, clear weather ({fit['frames']} frames, seed {args.seed}): {curve}")
     print("[sensor]")
-    for k in ("p_max", "best_agl_m", "agl_scale_m", "forest_factor", "settlement_factor", "decoy_confusion",
-              "clutter_per_frame", "fog_extinction"):
+    for k in CALIBRATED_KEYS:
         print(f"{k} = {fit[k]:.4g}")
     return 0
