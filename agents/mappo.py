@@ -87,6 +87,13 @@ class MAPPOConfig:
     init_actor: str = ""
     """warm start: a MAPPO ``policy.pt`` or checkpoint whose actor (and its std) this run
     starts from; the critic starts fresh. Empty: a fresh actor"""
+    shield: bool = False
+    """roll out behind the flight shields of ``MarlPolicy`` (separation and geofence): the
+    env executes the shielded action, the learner keeps the sampled one (the shield is
+    part of the environment it learns in, as it is when the policy flies)"""
+    critic_warmup_steps: int = 0
+    """agent-steps at the start of a run in which only the critic learns (the actor is held):
+    a warm-started actor is not pushed around by a fresh critic's advantages"""
     stage_budget: int = 0
     """curriculum: agent-steps after which a stage is promoted anyway (0: only by its metric)"""
     curriculum_stages: int = 0
@@ -194,6 +201,11 @@ def train(cfg: MAPPOConfig, out_dir: Path | str, resume: bool = False, progress:
                 vec = VecEnv(schedule.stage.scenario, cfg.n_envs, seed=cfg.seed * 1_000_003 + update,
                              subprocess=cfg.subprocess)
                 obs_np, alive_np, state_np = vec.reset()
+                shield = None
+                if cfg.shield:
+                    shield = MarlPolicy("mappo", actor, "shield")
+                    shield.reset(make_env(schedule.stage.scenario, seed=0))  # reads the static map
+                    actor.train()
                 E, N, T = vec.n_envs, vec.n_agents, cfg.rollout_steps
                 b_obs = torch.zeros(T, E, N, obs_dim)
                 b_cin = torch.zeros(T, E, N, obs_dim + map_cells + 2)
@@ -218,7 +230,10 @@ def train(cfg: MAPPOConfig, out_dir: Path | str, resume: bool = False, progress:
                 b_logp[t], b_val[t] = logp.reshape(E, N), val
                 b_mask[t] = torch.from_numpy(alive_np.astype(np.float32))
                 n_new += int(alive_np.sum())
-                obs_np, alive_np, state_np, rew, done, infos = vec.step(act.clamp(-1, 1).reshape(E, N, 5).numpy())
+                env_act = act.clamp(-1, 1).reshape(E, N, 5).numpy()
+                if shield is not None:
+                    env_act = np.stack([shield.shield(obs_np[e], env_act[e]) for e in range(E)])
+                obs_np, alive_np, state_np, rew, done, infos = vec.step(env_act)
                 b_rew[t] = torch.from_numpy(rew)
                 b_done[t] = torch.from_numpy(done.astype(np.float32))
                 for info in infos:
@@ -262,7 +277,9 @@ def train(cfg: MAPPOConfig, out_dir: Path | str, resume: bool = False, progress:
                     pg_loss = torch.max(-a * ratio, -a * ratio.clamp(1 - cfg.clip_coef, 1 + cfg.clip_coef)).mean()
                     v_loss = 0.5 * ((critic(f_cin[idx]) - f_ret_n[idx]) ** 2).mean()
                     entropy = dist.entropy().sum(-1).mean()
-                    loss = pg_loss + cfg.vf_coef * v_loss - cfg.ent_coef * entropy
+                    loss = cfg.vf_coef * v_loss
+                    if global_step > cfg.critic_warmup_steps:
+                        loss = loss + pg_loss - cfg.ent_coef * entropy
                     opt.zero_grad()
                     loss.backward()
                     nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)

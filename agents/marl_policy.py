@@ -27,6 +27,7 @@ from twin.wrappers import action_table
 
 SHIPPED = "marl_mappo.pt"
 SEPARATION_ALT_M = 10.0  # peers further apart vertically than this are not a collision risk
+GEOFENCE_LOOKAHEAD_S = 3.0  # how far ahead a command is checked against the no-fly boxes
 
 
 def mlp(n_in: int, hidden: int, n_out: int, out_gain: float = 1.0) -> nn.Sequential:
@@ -93,24 +94,32 @@ def build_actor(algo: str, obs_dim: int, hidden: int) -> nn.Module:
 
 
 class MarlPolicy:
-    """A trained actor flying every drone from its own observation, behind a separation
-    shield (``separation_m``; 0 turns it off): a drone with a peer it hears closer than
-    ``separation_m`` horizontally and within ``SEPARATION_ALT_M`` vertically gets a
-    velocity command away from it, scaled by how close it is, and a climb (peer below)
-    or descent (peer above). It reads only the drone's own neighbour observation, so
-    the policy stays decentralized; it acts on the trained actor's output at flight
-    time (training runs the raw actor)."""
+    """A trained actor flying every drone from its own observation, behind two shields
+    that act on the actor's output at flight time (training runs the raw actor):
+
+    * separation (``separation_m``; 0 turns it off): a drone with a peer it hears closer
+      than ``separation_m`` horizontally and within ``SEPARATION_ALT_M`` vertically gets
+      a velocity command away from it, scaled by how close it is, and a climb (peer
+      below) or descent (peer above); from its own neighbour observation only.
+    * geofence (``geofence_m``; 0 turns it off): the published no-fly polygons (static
+      map data, read once at reset from ``env.oracle().map``), as boxes grown by
+      ``geofence_m``. A drone whose command would carry it into a box within
+      ``GEOFENCE_LOOKAHEAD_S`` loses the velocity component that points into it (it
+      slides along the edge); a drone inside a box is sent out through the nearest
+      edge. Its own position comes from its observation."""
 
     uses_global_state = False
 
     def __init__(self, algo: str, actor: nn.Module, name: str = "marl", sample: bool = False,
-                 separation_m: float = 15.0):
+                 separation_m: float = 15.0, geofence_m: float = 30.0):
         self.algo, self.actor, self.name = algo, actor.eval(), name
         self.sample = bool(sample) and algo == "mappo"
         self.separation_m = float(separation_m)
+        self.geofence_m = float(geofence_m)
         self.table = torch.from_numpy(action_table())
         self.gen = torch.Generator().manual_seed(0)
         self._nbr, self._index, self._radio_m = None, None, 0.0
+        self._polygons, self._bounds, self._own, self._max_speed = (), None, None, 0.0
 
     def reset(self, env, seed: int | None = None) -> None:
         self.gen = torch.Generator().manual_seed(0 if seed is None else int(seed))
@@ -118,6 +127,33 @@ class MarlPolicy:
         self._nbr = base.obs_slices["neighbors"]
         self._index = base.obs_slices["meta"].start  # the agent-index feature
         self._radio_m = base.scenario.comms.radio_range_m
+        self._own = base.obs_slices["own"].start
+        self._max_speed = base.scenario.drone.max_speed_mps
+        m = base.oracle().map
+        self._polygons, self._bounds = tuple(m.no_fly_polygons), np.asarray(m.bounds, dtype=float)
+
+    def geofence(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
+        """The geofence: ``act`` (N, 5) with commands into a no-fly box (grown by geofence_m) removed."""
+        if self.geofence_m <= 0 or not self._polygons:
+            return act
+        x0, y0, x1, y1 = self._bounds
+        xy = np.stack([(obs[:, self._own] + 1) / 2 * (x1 - x0) + x0, (obs[:, self._own + 1] + 1) / 2 * (y1 - y0) + y0], -1)
+        v = act[:, 0:2] * self._max_speed
+        out = act.copy()
+        for poly in self._polygons:
+            lo, hi = poly.min(0) - self.geofence_m, poly.max(0) + self.geofence_m
+            inside = np.all((xy > lo) & (xy < hi), axis=1)
+            ahead = xy + v * GEOFENCE_LOOKAHEAD_S
+            entering = ~inside & np.all((ahead > lo) & (ahead < hi), axis=1)
+            for i in np.nonzero(entering)[0]:
+                into = ((xy[i] <= lo) & (v[i] > 0)) | ((xy[i] >= hi) & (v[i] < 0))  # axes it crosses the box on
+                out[i, 0:2] = np.where(into, 0.0, out[i, 0:2])
+            for i in np.nonzero(inside)[0]:
+                gaps = np.concatenate([xy[i] - lo, hi - xy[i]])  # to the west, south, east, north edges
+                k = int(np.argmin(gaps))
+                out[i, 0:2] = 0.0
+                out[i, k % 2] = -1.0 if k < 2 else 1.0
+        return out
 
     def separate(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
         """The shield: ``act`` (N, 5) nudged away from peers closer than ``separation_m``."""
@@ -139,6 +175,10 @@ class MarlPolicy:
         out[:, 2] -= (w * np.sign(dalt)).sum(1)
         return np.clip(out, -1.0, 1.0)
 
+    def shield(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
+        """Both shields on the actions (N, 5) of drones with observations (N, obs_dim)."""
+        return self.separate(obs, self.geofence(obs, act))
+
     @torch.no_grad()
     def act_array(self, obs: np.ndarray) -> np.ndarray:
         x = torch.as_tensor(obs, dtype=torch.float32)
@@ -154,7 +194,7 @@ class MarlPolicy:
             return {}
         names = list(obs)
         x = np.stack([obs[k] for k in names])
-        a = self.separate(x, self.act_array(x))
+        a = self.shield(x, self.act_array(x))
         return {k: a[i] for i, k in enumerate(names)}
 
 

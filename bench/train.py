@@ -153,7 +153,10 @@ def main() -> None:
             plot_run(args.run, args.plot, base)
         best = max(base, key=base.get)
         hit, got, wall = time_to_target(args.run, base[best])
-        if hit is None:
+        if not np.isfinite(got):
+            print(f"{args.run}: fewer than 4 training episodes on a 'normal' or 'wind' stage (a curriculum "
+                  f"run spends its time in its last stage); no time-to-baseline from its curves")
+        elif hit is None:
             print(f"{args.run}: best 4-episode mean training coverage on normal {got:.1f} %; "
                   f"never exceeded {best}'s {base[best]:.1f} % in {wall / 60:.1f} min of training")
         else:

@@ -100,3 +100,36 @@ def test_reward_terms_reported_and_team_share_mixes():
     env.reset(seed=3)
     _, rew, *_ = env.step(random_actions(env, rng))
     assert len(set(np.round(list(rew.values()), 9))) == 1
+
+
+def test_coverage_credit_detect_weighs_refresh_by_detectability():
+    from twin.sensing import detectability
+
+    class Agl:
+        def __init__(self):
+            self.agl = []
+
+        def on_reset(self, header):
+            pass
+
+        def on_step(self, rec):
+            self.agl.append(rec.agl_m.copy())
+
+    terms, agls = {}, None
+    for credit in ("refresh", "detect"):
+        env = twin.make_env("normal", n_drones=4, max_steps=30, **{"sensor.kind": "analytic",
+                                                                    "reward.coverage_credit": credit})
+        lis = Agl()
+        env.add_listener(lis)
+        env.reset(seed=3)
+        rng = np.random.default_rng(3)
+        got = []
+        for _ in range(20):
+            _, _, _, _, infos = env.step(random_actions(env, rng))
+            got.append([infos[a]["reward_terms"]["coverage"] for a in env.possible_agents])
+        terms[credit], agls = np.array(got), np.array(lis.agl)
+    assert terms["refresh"].sum() > 0
+    np.testing.assert_allclose(terms["detect"], terms["refresh"] * detectability(env.scenario, agls), rtol=1e-9)
+    h = np.linspace(30.0, 150.0, 1201)
+    clear, storm = (h[np.argmax(h * detectability(twin.load_scenario(s), h))] for s in ("normal", "storm"))
+    assert 77.0 < clear < 81.0 and storm < clear - 5.0  # the documented optimum of agl x a(agl)

@@ -158,3 +158,29 @@ def test_record_writes_one_mcap_per_episode(tmp_path):
     assert cli("--policies", "rule", "--seeds", "2", "--jobs", "1", "--out", str(out), "--record", "--steps", "10",
                "--scenarios", "normal", "--drones", "3", "--no-progress") == 0
     assert sorted(p.name for p in (out / "recordings").iterdir()) == ["rule-normal-n3-s0.mcap", "rule-normal-n3-s1.mcap"]
+
+
+def test_sigterm_stops_the_pool_workers_too(tmp_path):
+    import os
+    import subprocess
+    import sys
+    import time
+
+    def children(pid):
+        out = subprocess.run(["ps", "-o", "pid=", "--ppid", str(pid)], capture_output=True, text=True).stdout
+        return [int(p) for p in out.split()]
+
+    proc = subprocess.Popen([sys.executable, "-m", "bordertwin.cli", "eval", "--policies", "rule", "--seeds", "40",
+                             "--jobs", "2", "--out", str(tmp_path / "ev"), "--scenarios", "normal", "--drones", "3",
+                             "--steps", "300", "--no-progress"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while not (tmp_path / "ev" / "episodes.jsonl").exists() and time.time() < deadline:
+        time.sleep(0.2)
+    workers = children(proc.pid)
+    assert workers, "no pool workers seen"
+    proc.send_signal(15)
+    assert proc.wait(timeout=60) == 130
+    time.sleep(1.0)
+    alive = [w for w in workers if os.path.exists(f"/proc/{w}") and "Z" not in open(f"/proc/{w}/stat").read().split()[2]]
+    assert not alive, f"pool workers still running after SIGTERM: {alive}"
+    assert len(read_csv(tmp_path / "ev" / "results.csv")) >= 1

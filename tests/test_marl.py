@@ -95,6 +95,29 @@ def test_separation_shield_pushes_close_peers_apart_and_ignores_far_or_stacked_o
     np.testing.assert_array_equal(pol.separate(obs, act), act)
 
 
+def test_geofence_stops_commands_into_no_fly_boxes_and_leads_out():
+    env = twin.make_env("normal", n_drones=4)
+    env.reset(seed=0)
+    pol = MarlPolicy("mappo", build_actor("mappo", env.obs_dim, 32))
+    pol.reset(env, seed=0)
+    poly = env.oracle().map.no_fly_polygons[0]
+    (x_lo, y_lo), (_, y_hi) = poly.min(0), poly.max(0)
+    x0, y0, x1, y1 = env.oracle().map.bounds
+    own = env.obs_slices["own"].start
+    yc = (y_lo + y_hi) / 2
+    at = [(x_lo - 40.0, yc), (x_lo - 40.0, yc), (x_lo - 200.0, yc), (x_lo + 5.0, yc)]  # 40 m west, again, 200 m, inside
+    obs = np.zeros((4, env.obs_dim), np.float32)
+    for row, (x, y) in enumerate(at):
+        obs[row, own:own + 2] = [(x - x0) / (x1 - x0) * 2 - 1, (y - y0) / (y1 - y0) * 2 - 1]
+    act = np.array([[0.8, 0.3, 0, 1, 1], [-0.8, 0.3, 0, 1, 1], [0.8, 0.0, 0, 1, 1], [0.5, 0.5, 0, 1, 1]], np.float32)
+    out = pol.geofence(obs, act)
+    np.testing.assert_allclose(out[0], [0.0, 0.3, 0, 1, 1], atol=1e-6)  # eastward part removed, slides north
+    np.testing.assert_array_equal(out[1:3], act[1:3])  # flying away, or too far to reach it in 3 s
+    np.testing.assert_allclose(out[3, :2], [-1.0, 0.0])  # inside, 35 m from the west edge: out that way
+    pol.geofence_m = 0.0
+    np.testing.assert_array_equal(pol.geofence(obs, act), act)
+
+
 def test_qmix_rejects_a_curriculum_that_changes_swarm_size(tmp_path):
     from agents.qmix import QMIXConfig, train
 
@@ -170,6 +193,23 @@ def test_shipped_policy_flies_any_swarm_size():
         assert all(a.shape == (5,) and np.all(np.abs(a) <= 1) for a in acts.values())
 
 
+@pytest.mark.slow
+def test_shipped_policy_patrols_like_the_strong_baseline():
+    # measured (analytic sensor, normal, 500 s, seed 7): see the assertion message; on the
+    # camera over 10 seeds it covers more than idleness (docs/results.md)
+    from bordertwin.runner import run_episode
+
+    got = {}
+    for name in ("marl", "idleness"):
+        env = twin.make_env("normal", max_steps=500, **{"sensor.kind": "analytic"})
+        got[name] = run_episode(env, make_policy(name, env), seed=7)
+    m, ref = got["marl"], got["idleness"]
+    summary = {k: (round(m[k], 1), round(ref[k], 1)) for k in ("coverage_pct", "agl_mean_m", "drones_lost",
+                                                                  "no_fly_entries", "false_alarms_per_h")}
+    assert m["coverage_pct"] > ref["coverage_pct"] - 3.0, summary
+    assert 60.0 < m["agl_mean_m"] < 85.0 and m["drones_lost"] == 0 and m["no_fly_entries"] == 0, summary
+
+
 def test_train_cli_writes_policy_and_refuses_to_overwrite(tmp_path, capsys):
     out = tmp_path / "cli"
     args = ["train", "--algo", "mappo", "--scenario", "normal", "--drones", "3", "--episode-steps", "20",
@@ -184,3 +224,35 @@ def test_train_cli_writes_policy_and_refuses_to_overwrite(tmp_path, capsys):
     assert main(args) == 2
     assert "already holds a run" in capsys.readouterr().err
     assert main(["train", "--algo", "mappo", "--hp", "nonsense=1", "--out", str(tmp_path / "x")]) == 2
+
+
+def test_bc_student_flies_close_to_its_teacher(tmp_path, random_walk):
+    # measured: student 43.2 %, rule patrol 45.1 %, random walk 25.0 % (18,000 samples, no DAgger);
+    # from the idleness patroller 44.7 vs 45.4 % (36,000); one DAgger round made that 33.5 %
+    from agents.bc import BCConfig, train
+
+    cfg = BCConfig(scenario="normal", n_drones=3, episode_steps=60, overrides=dict(TINY), teacher="rule",
+                   total_steps=18_000, dagger_rounds=0, epochs=30, minibatch_size=256, subprocess=False, seed=0)
+    path = train(cfg, tmp_path / "bc", progress=False)
+    student, _ = scores(load_checkpoint(path, twin.make_env(tiny_scenario())))
+    teacher, _ = scores(make_policy("rule"))
+    assert student > teacher - 6.0 and student > random_walk[0] + 12.0, (student, teacher, random_walk)
+
+
+def test_mappo_critic_warmup_holds_a_warm_started_actor(tmp_path):
+    from agents.bc import BCConfig
+    from agents.bc import train as bc_train
+    from agents.checkpoint import load
+    from agents.mappo import MAPPOConfig
+    from agents.mappo import train as mappo_train
+
+    common = dict(scenario="normal", n_drones=3, episode_steps=60, overrides=dict(TINY), subprocess=False, seed=0)
+    warm = bc_train(BCConfig(total_steps=360, dagger_rounds=0, epochs=1, **common), tmp_path / "bc", progress=False)
+    held = mappo_train(MAPPOConfig(total_steps=360, rollout_steps=30, minibatch_size=90, n_envs=1, eval_every=0,
+                                   checkpoint_every=0, init_actor=str(warm), critic_warmup_steps=10_000, **common),
+                       tmp_path / "held", progress=False)
+    moved = mappo_train(MAPPOConfig(total_steps=360, rollout_steps=30, minibatch_size=90, n_envs=1, eval_every=0,
+                                    checkpoint_every=0, init_actor=str(warm), **common), tmp_path / "moved", progress=False)
+    w0, w1, w2 = (load(p)["models"]["actor"] for p in (warm, held, moved))
+    assert all(torch.equal(w0[k], w1[k]) for k in w0)
+    assert not all(torch.equal(w0[k], w2[k]) for k in w0)

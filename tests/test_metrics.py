@@ -165,3 +165,32 @@ def test_live_episode_matches_records(small_env):
     assert s["energy_wh_per_drone"] == pytest.approx(small_env.world.total_energy_wh.sum() / 4)
     assert s["duration_s"] == 100.0
     assert 0.0 < s["coverage_pct"] < 100.0
+
+
+def test_no_fly_entries_count_enter_events():
+    h = header()
+    s = run(h, [step(1, events=[Event(1.0, "no_fly_enter", drone=0)]), step(2),
+                step(3, events=[Event(3.0, "no_fly_enter", drone=0), Event(3.0, "no_fly_enter", drone=1)])])
+    assert s["no_fly_entries"] == 3.0
+
+
+def test_refresh_credit_pays_the_used_share_of_the_revisit_window():
+    import twin
+    from twin.sensing import Coverage
+    from twin.terrain import build_map
+
+    sc = twin.load_scenario("normal")
+    cov = Coverage(sc, build_map(sc.map))
+    cov.reset(2)
+    tau = cov.tau_s
+    g = cov.map.grid
+    r, c = np.argwhere(cov.corridor)[len(np.argwhere(cov.corridor)) // 2]
+    xy = np.array([[g.x0_m + (c + 0.5) * g.cell_m, g.y0_m + (r + 0.5) * g.cell_m]] * 2)
+    agl = np.array([1.0, 1.0])  # a footprint of one cell
+    one, both = np.array([True, False]), np.array([True, True])
+    new, red, ref = cov.scan(0.0, xy, agl, one)
+    assert (new[0], ref[0]) == (1, 1.0)  # never seen: the whole window
+    new, red, ref = cov.scan(0.6 * tau, xy, agl, one)  # past the redundant window (0.5 tau)
+    assert (new[0], red[0]) == (0, 0) and ref[0] == pytest.approx(0.6)  # neither new nor redundant: 0.6 paid
+    new, red, ref = cov.scan(4 * tau, xy, agl, both)
+    assert ref[0] == pytest.approx(1.0) and ref[1] == 0.0 and red[1] == 1  # capped at 1; the second looker gets 0

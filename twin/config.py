@@ -280,7 +280,11 @@ class CoverageConfig:
 class RewardConfig:
     """Paper terms (+1 new cell, +5 detection, -1 redundant cell, -2 excessive energy) plus safety."""
 
-    w_coverage: float = _f(1.0, doc="per newly covered cell")
+    w_coverage: float = _f(1.0, doc="per newly covered cell (coverage_credit = new) or per unit of refresh")
+    coverage_credit: str = _f("new", choices=("new", "refresh", "detect"),
+                              doc="new: per cell not seen for tau (the paper's); refresh: per cell seen, "
+                              "min(age / tau, 1), which pays most for keeping every cell covered; detect: "
+                              "refresh x the look's detectability (twin.sensing)")
     w_detection: float = _f(5.0, doc="per intrusion detected (first alert on it)")
     w_redundant: float = _f(1.0, doc="per redundant cell (subtracted)")
     w_energy: float = _f(2.0, doc="per step at double the hover power (subtracted, linear)")

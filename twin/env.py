@@ -44,7 +44,9 @@ staleness (state_rows x state_cols), then per drone (x, y, vx, vy, AGL,
 battery, alive), then time and alive fraction.
 
 Reward per drone, weights from ``[reward]``: +w_coverage * scale per newly
-covered cell, +w_detection per intrusion detected, -w_redundant * scale per
+covered cell (or, with ``coverage_credit = "refresh"``, per unit of refresh: each
+cell seen pays min(age / tau, 1); with ``"detect"``, refresh times the look's
+detectability, :func:`twin.sensing.detectability`), +w_detection per intrusion detected, -w_redundant * scale per
 redundant cell, -w_energy * max(0, E / E_hover - 1) for energy above hover,
 -w_false_alarm per false alert, -w_crash once on loss by crash or empty battery,
 -w_no_fly per step in a no-fly zone. The final reward mixes the individual sum
@@ -240,13 +242,21 @@ class BorderEnv(ParallelEnv):
                 lis.on_step(rec)
         return obs, rew, term, truncd, infos
 
+    def _coverage_credit(self, out) -> np.ndarray:
+        kind = self.scenario.reward.coverage_credit
+        if kind == "new":
+            return out["new_cells"]
+        if kind == "refresh":
+            return out["refresh_cells"]
+        return out["refresh_cells"] * out["detectability"]
+
     def _rewards(self, out):
         r, w = self.scenario.reward, self.world
         alive0 = out["alive_before"]
         e_hover = w.power.hover_power_w * w.dt_s / 3600.0
         lost_bad = out["lost"] & np.isin(w.status, (CRASHED, BATTERY_EMPTY))
         terms = {
-            "coverage": r.w_coverage * r.coverage_scale * out["new_cells"],
+            "coverage": r.w_coverage * r.coverage_scale * self._coverage_credit(out),
             "redundant": -r.w_redundant * r.coverage_scale * out["redundant_cells"],
             "energy": -r.w_energy * np.maximum(0.0, w.energy_used_wh / e_hover - 1.0) * alive0,
             "detection": r.w_detection * out["detections"],

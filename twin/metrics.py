@@ -38,6 +38,7 @@ Definitions (names are the keys of :meth:`EpisodeMetrics.summary`, units in the 
   Detection before/after counts intruders by the window their entry falls in.
 * ``agl_mean_m``: mean AGL of airborne (alive, not docked) drones over drone-steps.
 * ``drones_lost``: drones that failed, crashed or ran flat.
+* ``no_fly_entries``: times a flying drone entered a no-fly zone (``no_fly_enter`` events).
 """
 
 from __future__ import annotations
@@ -73,6 +74,7 @@ class EpisodeMetrics:
         self.alerts_true = 0
         self.alerts_false = 0
         self.lost = 0
+        self.no_fly_entries = 0
         self.lost_per_step: list[int] = []
         self.agl_sum = 0.0
         self.agl_count = 0
@@ -119,6 +121,8 @@ class EpisodeMetrics:
                 self.spawn_t[ev.intruder] = ev.t_s
             elif ev.kind == "detection":
                 self.detect_t.setdefault(ev.intruder, ev.t_s)
+            elif ev.kind == "no_fly_enter":
+                self.no_fly_entries += 1
             elif ev.kind in ("failure", "crash", "battery_empty"):
                 self.lost += 1
                 lost_now += 1
@@ -206,5 +210,6 @@ class EpisodeMetrics:
             "agl_mean_m": self.agl_sum / self.agl_count if self.agl_count else math.nan,
             "intrusions": float(n_int),
             "drones_lost": float(self.lost),
+            "no_fly_entries": float(self.no_fly_entries),
             "duration_s": self.t_s,
         }

@@ -7,7 +7,14 @@ corridor cell whose centre is inside is seen now. Per drone and step:
 * new cells: not covered before (last seen longer ago than the revisit window tau);
 * redundant cells: seen again although still fresher than ``redundant_window_s``,
   except cells seen in the previous step (a sweep's own overlap is not redundancy);
-  a cell another drone already saw in this same step is redundant.
+  a cell another drone already saw in this same step is redundant;
+* refresh: the sum over the footprint's cells of min(age / tau, 1), the share of the
+  revisit window each cell had used up (0 for a cell another drone saw this step).
+  Paid per visit, it is earned at the same rate (1 / tau per cell) by any revisit
+  period up to tau and less by a longer one, so it is highest when every cell is
+  kept covered: the time-averaged coverage the metrics report. "New cells" pays only
+  for cells that have already lapsed, so it rewards letting them lapse.
+  :func:`detectability` weighs a look by how likely it is to find a person there.
 
 Each drone also keeps its own coverage *knowledge* on a coarser grid
 (``comms.knowledge_cell_m``): what it saw itself plus what peers told it.
@@ -32,7 +39,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from twin.config import Scenario
+from twin.config import Scenario, SensorConfig, WeatherConfig
 from twin.terrain import FOREST, SETTLEMENT, BorderMap, Grid
 
 NEVER_S = -1e9
@@ -64,10 +71,11 @@ class Coverage:
         return np.maximum(agl_m, 0.0) * self.tan_half_fov
 
     def scan(self, t_s: float, xy: np.ndarray, agl_m: np.ndarray, scanning: np.ndarray):
-        """Mark footprints; return per-drone (new, redundant) cell counts."""
+        """Mark footprints; return per-drone new and redundant cell counts and refresh."""
         n = len(xy)
         new = np.zeros(n, dtype=np.int64)
         red = np.zeros(n, dtype=np.int64)
+        refresh = np.zeros(n)
         g, kg = self.map.grid, self.kgrid
         half = self.half_width_m(agl_m)
         stale_before = t_s - self.tau_s
@@ -86,6 +94,7 @@ class Coverage:
                 red[i] = np.count_nonzero(
                     inside & (ls >= fresh_after) & ((ls < prev_step - 1e-9) | (ls >= t_s))
                 )
+                refresh[i] = float(np.minimum((t_s - ls[inside]) / self.tau_s, 1.0).sum())
                 ls[inside] = t_s
             kc0 = max(0, int(np.ceil((x - h - kg.x0_m) / kg.cell_m - 0.5)))
             kc1 = min(kg.n_cols, int(np.floor((x + h - kg.x0_m) / kg.cell_m - 0.5)) + 1)
@@ -97,7 +106,7 @@ class Coverage:
             else:
                 r, c = kg.index(xy[i])
                 know[r, c] = t_s
-        return new, red
+        return new, red, refresh
 
     def covered_fraction(self, t_s: float) -> float:
         return float(np.count_nonzero(self.corridor & (self.last_seen >= t_s - self.tau_s))) / max(self.n_cells, 1)
@@ -106,6 +115,26 @@ class Coverage:
         """Mean and max time since last seen over corridor cells (never seen: since t = 0)."""
         idle = t_s - np.maximum(self.last_seen[self.corridor], 0.0)
         return float(idle.mean()), float(idle.max())
+
+
+def altitude_factor(cfg: SensorConfig, agl_m: np.ndarray) -> np.ndarray:
+    """a(agl) of the analytic model: 1 up to best_agl_m, then exp(-((agl - best) / scale)^2)."""
+    over = np.maximum(agl_m - cfg.best_agl_m, 0.0) / cfg.agl_scale_m
+    return np.exp(-(over**2))
+
+
+def weather_factor(cfg: SensorConfig, weather: WeatherConfig, agl_m: np.ndarray) -> np.ndarray:
+    """Contrast left by fog over the slant range, and the rain penalty, per drone."""
+    return np.exp(-cfg.fog_extinction * np.maximum(agl_m, 0.0) / weather.visibility_m) / (1.0 + weather.rain_mm_per_h / 10.0)
+
+
+def detectability(scenario: Scenario, agl_m: np.ndarray) -> np.ndarray:
+    """Per-frame detection probability of a person on open ground at ``agl_m``, relative to
+    the best (p_max): a(agl) x the weather factor of the analytic model, the calibration
+    of the shipped CNN whichever sensor flies. Swath width grows with agl, so a drone's
+    rate of detection-weighted ground, agl x a(agl), peaks where agl (agl - best_agl) =
+    agl_scale^2 / 2: 79.8 m with the calibrated defaults in clear air, lower in fog."""
+    return altitude_factor(scenario.sensor, agl_m) * weather_factor(scenario.sensor, scenario.weather, agl_m)
 
 
 class AnalyticSensor:
@@ -121,14 +150,10 @@ class AnalyticSensor:
         self._cover_factor = cover
 
     def altitude_factor(self, agl_m: np.ndarray) -> np.ndarray:
-        c = self.cfg
-        over = np.maximum(agl_m - c.best_agl_m, 0.0) / c.agl_scale_m
-        return np.exp(-(over**2))
+        return altitude_factor(self.cfg, agl_m)
 
     def weather_factor(self, agl_m: np.ndarray) -> np.ndarray:
-        """Contrast left by fog over the slant range, and the rain penalty, per drone."""
-        c, w = self.cfg, self.weather
-        return np.exp(-c.fog_extinction * np.maximum(agl_m, 0.0) / w.visibility_m) / (1.0 + w.rain_mm_per_h / 10.0)
+        return weather_factor(self.cfg, self.weather, agl_m)
 
     def p_detect(self, agl_m: np.ndarray, obj_xy: np.ndarray) -> np.ndarray:
         """Per-frame detection probability for each (drone, object) pair."""

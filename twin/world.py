@@ -30,7 +30,7 @@ from twin.config import Scenario
 from twin.energy import GRAVITY_MPS2, RotorPowerModel
 from twin.intruders import Decoys, Intruders
 from twin.records import Event
-from twin.sensing import Coverage, make_sensor, match_alerts, repeat_alerts
+from twin.sensing import Coverage, detectability, make_sensor, match_alerts, repeat_alerts
 from twin.terrain import BorderMap, build_map
 from twin.wind import WindField
 
@@ -343,7 +343,7 @@ class World:
             events.append(Event(t, "spawn", intruder=i, x_m=float(self.intruders.xy[i, 0]), y_m=float(self.intruders.xy[i, 1])))
         for i in exited:
             events.append(Event(t, "exit", intruder=i, text="detected" if self.intruders.detected[i] else "missed"))
-        new, red = self.coverage.scan(t, self.pos, self.agl, self.scanning)
+        new, red, refresh = self.coverage.scan(t, self.pos, self.agl, self.scanning)
         half = self.coverage.half_width_m(self.agl)
         act = np.nonzero(self.intruders.active)[0]
         a_drone, a_xy = self.sensor.detect(self.pos, self.agl, half, self.scanning, self.intruders.xy[act],
@@ -392,6 +392,8 @@ class World:
             "lost": lost,
             "new_cells": new,
             "redundant_cells": red,
+            "refresh_cells": refresh,
+            "detectability": detectability(self.sc, self.agl),
             "detections": detections,
             "false_alarms": false_alarms,
             "alerts": (a_xy, a_drone, a_match, a_first),

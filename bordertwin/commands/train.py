@@ -12,7 +12,9 @@ logs (``tb/<algo>_<scenario>_s<seed>``), ``checkpoints/last.pt`` every
 (weights, optimizer, normalizer, RNG, step counter, curriculum stage) and
 continues the same run up to ``--steps``; episodes in flight at the checkpoint
 are restarted. ``--set KEY=VALUE`` applies dotted scenario overrides to every
-stage (e.g. ``--set reward.w_redundant=0.1``).
+stage (e.g. ``--set reward.w_redundant=0.1``). ``--algo bc`` distils a baseline
+into the MAPPO actor by behaviour cloning with DAgger (``agents/bc.py``;
+``--hp teacher=idleness``), a warm start for ``--algo mappo --hp init_actor=...``.
 """
 
 from __future__ import annotations
@@ -27,11 +29,12 @@ ALGOS = {
     "mappo": ("agents.mappo", "MAPPOConfig"),
     "maddpg": ("agents.maddpg", "MADDPGConfig"),
     "qmix": ("agents.qmix", "QMIXConfig"),
+    "bc": ("agents.bc", "BCConfig"),
 }
 
 
 def register(sub) -> None:
-    p = sub.add_parser("train", help="train a MARL policy (MAPPO, MADDPG, QMIX)",
+    p = sub.add_parser("train", help="train a MARL policy (MAPPO, MADDPG, QMIX; bc: imitate a baseline)",
                        description="Train a MARL policy with TensorBoard logs, checkpoints, recorded evaluations and a final policy.pt.")
     p.add_argument("--algo", choices=list(ALGOS), default="mappo")
     p.add_argument("--scenario", default="curriculum", help="built-in name, .toml path, or 'curriculum' (default)")

@@ -80,8 +80,11 @@ def atomic_write(path: Path, data: str | bytes) -> None:
 
 
 def _pool_run(todo, jobs, record_dir, on_done):
+    """Run ``todo`` on a pool of ``jobs`` worker processes. Interrupted (Ctrl-C, the eval
+    command's SIGTERM, an error), the workers are killed, not left to fly on orphaned."""
     ctx = multiprocessing.get_context("spawn")
     pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx)
+    finished_all = False
     try:
         pending = {pool.submit(run_one_safe, k, record_dir): k for k in todo}
         while pending:
@@ -89,10 +92,14 @@ def _pool_run(todo, jobs, record_dir, on_done):
             for fut in finished:
                 pending.pop(fut)
                 on_done(fut.result())
+        finished_all = True
     except BrokenProcessPool as e:
         raise WorkerLost(str(e) or "a worker process died") from None
     finally:
-        pool.shutdown(wait=False, cancel_futures=True)
+        if not finished_all:
+            for proc in list((pool._processes or {}).values()):  # no public kill before Python 3.14
+                proc.terminate()
+        pool.shutdown(wait=finished_all, cancel_futures=True)
 
 
 def _ray_run(todo, jobs, record_dir, on_done, address):

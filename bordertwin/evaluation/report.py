@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 from scipy import stats
 
-# (metric, column title, higher is better)
+# (metric, column title, higher is better; None: neither, no best is marked)
 TABLE2 = (
     ("coverage_pct", "Coverage (%)", True),
     ("energy_wh_per_drone", "Energy (Wh/drone)", False),
@@ -29,6 +29,11 @@ PATROL = (
     ("idleness_mean_s", "Idleness mean (s)", False),
     ("crossing_detect_weakest_pct", "Weakest-segment look (%)", True),
     ("energy_wh_per_km2", "Wh per km2 covered", False),
+)
+SAFETY = (
+    ("drones_lost", "Drones lost", False),
+    ("no_fly_entries", "No-fly entries", False),
+    ("agl_mean_m", "Mean AGL (m)", None),
 )
 RESILIENCE = (
     ("coverage_before_loss_pct", "Coverage before loss (%)", True),
@@ -92,7 +97,7 @@ def _table(cond: dict[str, list], policies: list[str], columns, notes: list[str]
     for metric, title, higher in columns:
         means = {p: mean_ci(values(cond[p], metric)) for p in policies if p in cond}
         defined = {p: m for p, (m, _) in means.items() if not math.isnan(m)}
-        best = (max if higher else min)(defined, key=defined.get) if defined else None
+        best = (max if higher else min)(defined, key=defined.get) if defined and higher is not None else None
         for p in policies:
             if p not in means:
                 cells[p].append("—")
@@ -134,6 +139,8 @@ def write_report(path: str | Path, records: list[dict], command: str, total_plan
         out += _table(cond, policies, TABLE2, notes, label)
         out += ["", "Patrolling:", ""]
         out += _table(cond, policies, PATROL, notes, label)
+        out += ["", "Safety and flight (drones lost include scheduled failures):", ""]
+        out += _table(cond, policies, SAFETY, notes, label)
         if any(values(v, "resilience_coverage_pct").size for v in cond.values()):
             out += ["", "Resilience (window before vs after the largest loss of drones):", ""]
             out += _table(cond, policies, RESILIENCE, notes, label)
