@@ -95,7 +95,8 @@ def build_actor(algo: str, obs_dim: int, hidden: int) -> nn.Module:
 
 class MarlPolicy:
     """A trained actor flying every drone from its own observation, behind two shields
-    that act on the actor's output at flight time (training runs the raw actor):
+    that act on the actor's output at flight time (training runs the raw actor unless
+    MAPPO's ``shield`` option puts the same shields into its rollouts):
 
     * separation (``separation_m``; 0 turns it off): a drone with a peer it hears closer
       than ``separation_m`` horizontally and within ``SEPARATION_ALT_M`` vertically gets

@@ -46,8 +46,8 @@ battery, alive), then time and alive fraction.
 Reward per drone, weights from ``[reward]``: +w_coverage * scale per newly
 covered cell (or, with ``coverage_credit = "refresh"``, per unit of refresh: each
 cell seen pays min(age / tau, 1); with ``"detect"``, refresh times the look's
-detectability, :func:`twin.sensing.detectability`), +w_detection per intrusion detected, -w_redundant * scale per
-redundant cell, -w_energy * max(0, E / E_hover - 1) for energy above hover,
+detectability, :func:`twin.sensing.detectability`), +w_detection per intrusion
+detected, -w_redundant * scale per redundant cell, -w_energy * max(0, E / E_hover - 1) for energy above hover,
 -w_false_alarm per false alert, -w_crash once on loss by crash or empty battery,
 -w_no_fly per step in a no-fly zone. The final reward mixes the individual sum
 with the team mean: (1 - team_share) * own + team_share * mean. Each term is

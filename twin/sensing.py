@@ -149,17 +149,11 @@ class AnalyticSensor:
         cover[SETTLEMENT] = self.cfg.settlement_factor
         self._cover_factor = cover
 
-    def altitude_factor(self, agl_m: np.ndarray) -> np.ndarray:
-        return altitude_factor(self.cfg, agl_m)
-
-    def weather_factor(self, agl_m: np.ndarray) -> np.ndarray:
-        return weather_factor(self.cfg, self.weather, agl_m)
-
     def p_detect(self, agl_m: np.ndarray, obj_xy: np.ndarray) -> np.ndarray:
         """Per-frame detection probability for each (drone, object) pair."""
         cover = self._cover_factor[self.map.land_cover_at(obj_xy)]  # (M,)
-        a = self.altitude_factor(agl_m)[:, None]
-        return self.cfg.p_max * a * cover[None, :] * self.weather_factor(agl_m)[:, None]
+        a = altitude_factor(self.cfg, agl_m)[:, None]
+        return self.cfg.p_max * a * cover[None, :] * weather_factor(self.cfg, self.weather, agl_m)[:, None]
 
     def _in_view(self, xy, half, obj_xy):
         d = np.abs(obj_xy[None, :, :] - xy[:, None, :])
@@ -184,12 +178,12 @@ class AnalyticSensor:
                 continue
             p = self.p_detect(sagl, objs)
             if conf is not None:
-                p = p * conf * (1.5 - self.altitude_factor(sagl))[:, None]
+                p = p * conf * (1.5 - altitude_factor(c, sagl))[:, None]
             hit = view & (rng.random(view.shape) < p)
             di, oi = np.nonzero(hit)
             drones.append(idx[di])
             points.append(objs[oi] + rng.normal(0.0, 1.0, (len(di), 2)) * noise_std[di, None])
-        n_clutter = rng.poisson(c.clutter_per_frame * (1.0 - self.altitude_factor(sagl)) * self.weather_factor(sagl))
+        n_clutter = rng.poisson(c.clutter_per_frame * (1.0 - altitude_factor(c, sagl)) * weather_factor(c, self.weather, sagl))
         if n_clutter.any():
             di = np.repeat(np.arange(len(idx)), n_clutter)
             off = rng.uniform(-1.0, 1.0, (len(di), 2)) * shalf[di, None]
