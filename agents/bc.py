@@ -153,7 +153,9 @@ def train(cfg: BCConfig, out_dir: Path | str, resume: bool = False, progress: bo
     gen = torch.Generator().manual_seed(cfg.seed)
     schedule = Schedule.from_arg(cfg.scenario, 0, cfg.curriculum_stages, **scenario_overrides(cfg))
     scenarios = [st.scenario for st in schedule.stages]
-    obs_dim = make_env(scenarios[0]).obs_dim
+    probe = make_env(scenarios[0])
+    make_policy(cfg.teacher, probe)  # an unknown teacher fails here, before anything is written
+    obs_dim = probe.obs_dim
     spec = {"obs_dim": obs_dim, "action": "box5"}
     actor = GaussianActor(obs_dim, 5, cfg.hidden)
     opt = torch.optim.Adam(actor.parameters(), lr=cfg.lr)

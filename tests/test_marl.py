@@ -256,3 +256,10 @@ def test_mappo_critic_warmup_holds_a_warm_started_actor(tmp_path):
     w0, w1, w2 = (load(p)["models"]["actor"] for p in (warm, held, moved))
     assert all(torch.equal(w0[k], w1[k]) for k in w0)
     assert not all(torch.equal(w0[k], w2[k]) for k in w0)
+
+
+def test_bc_with_an_unknown_teacher_exits_2_and_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "bc"
+    assert main(["train", "--algo", "bc", "--hp", "teacher=nope", "--drones", "3", "--episode-steps", "20",
+                 "--steps", "100", "--inline", "--no-progress", "--out", str(out)]) == 2
+    assert "unknown policy 'nope'" in capsys.readouterr().err and not out.exists()
