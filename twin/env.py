@@ -68,6 +68,7 @@ from pettingzoo import ParallelEnv
 
 from twin.config import Scenario, ScenarioError, apply_overrides, load_scenario
 from twin.records import DRONE_STATUS, EpisodeHeader, StepRecord
+from twin.sensing import detectability
 from twin.terrain import BorderMap, Grid
 from twin.world import ACTIVE, BATTERY_EMPTY, CRASHED, World
 
@@ -248,7 +249,7 @@ class BorderEnv(ParallelEnv):
             return out["new_cells"]
         if kind == "refresh":
             return out["refresh_cells"]
-        return out["refresh_cells"] * out["detectability"]
+        return out["refresh_cells"] * detectability(self.scenario, self.world.agl)  # the AGL it scanned at
 
     def _rewards(self, out):
         r, w = self.scenario.reward, self.world

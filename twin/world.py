@@ -30,7 +30,7 @@ from twin.config import Scenario
 from twin.energy import GRAVITY_MPS2, RotorPowerModel
 from twin.intruders import Decoys, Intruders
 from twin.records import Event
-from twin.sensing import Coverage, detectability, make_sensor, match_alerts, repeat_alerts
+from twin.sensing import Coverage, make_sensor, match_alerts, repeat_alerts
 from twin.terrain import BorderMap, build_map
 from twin.wind import WindField
 
@@ -393,7 +393,6 @@ class World:
             "new_cells": new,
             "redundant_cells": red,
             "refresh_cells": refresh,
-            "detectability": detectability(self.sc, self.agl),
             "detections": detections,
             "false_alarms": false_alarms,
             "alerts": (a_xy, a_drone, a_match, a_first),
