@@ -100,14 +100,12 @@ def _episode(job):
     if actor_state is not None:
         actor = GaussianActor(env.obs_dim, 5, hidden)
         actor.load_state_dict(actor_state)
-        student = MarlPolicy("mappo", actor, "student", separation_m=0.0)
+        student = MarlPolicy("mappo", actor, "student")  # flies its raw actor (act_array), no shields
     metrics = EpisodeMetrics()
     env.add_listener(metrics)
     mix = np.random.default_rng(seed)
     obs, _ = env.reset(seed=seed)
     teacher.reset(env, seed=seed)
-    if student is not None:
-        student.reset(env, seed=seed)
     xs, ys = [], []
     while env.agents:
         label = teacher.act(obs, env)
@@ -116,7 +114,8 @@ def _episode(job):
         ys.append(np.stack([label[k] for k in names]))
         act = label
         if student is not None:
-            act = student.act(obs, env)
+            every = list(obs)
+            act = dict(zip(every, student.act_array(np.stack([obs[k] for k in every])), strict=True))
             for k in names:
                 if mix.random() < p_teacher:
                     act[k] = label[k]
@@ -199,9 +198,10 @@ def train(cfg: BCConfig, out_dir: Path | str, resume: bool = False, progress: bo
                     run.last_coverage = m["coverage_pct"]
                 run.advance(global_step)
             mse = fit(actor, opt, torch.cat(xs), torch.cat(ys), cfg, gen)
+            n_samples = sum(len(x) for x in xs)
             run.scalars({"losses/bc_mse": mse, "charts/action_std": actor.log_std.exp().mean().item(),
-                         "bc/round": rnd, "bc/samples": sum(len(x) for x in xs)}, global_step)
-            run.bar.write(f"bc: round {rnd} fit on {sum(len(x) for x in xs):,} samples, mse {mse:.4f}, "
+                         "bc/round": rnd, "bc/samples": n_samples}, global_step)
+            run.bar.write(f"bc: round {rnd} fit on {n_samples:,} samples, mse {mse:.4f}, "
                           f"last coverage {run.last_coverage:.1f} %")
             checkpoint.save(ckpt_path, algo="mappo", config=asdict(cfg), spec=spec, models={"actor": actor},
                             optim={"opt": opt}, extra={"trainer": "bc", "round": rnd, "global_step": global_step,
