@@ -4,7 +4,7 @@
 documented ``env.oracle()`` view.
 """
 
-from agents.policy import Policy
-from agents.registry import PolicyError, make_policy, policy_names
+from agents.policy import Policy, PolicyError
+from agents.registry import make_policy, policy_names
 
 __all__ = ["Policy", "PolicyError", "make_policy", "policy_names"]

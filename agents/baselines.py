@@ -1,7 +1,8 @@
 """Classical baselines: random walk, rule-based lawnmower patrol, and the flight helpers
 that the stronger baselines (``agents.central``, ``agents.idleness``) share.
 
-* :class:`RandomWalk` reads only its own observation vector (layout in ``twin.env``).
+* :class:`RandomWalk` reads only its own observation vector (decoded with ``env.obs_codec``,
+  :class:`twin.observation.ObservationCodec`).
 * :class:`RulePatrol` gives drone i the i-th of N equal corridor segments (along the
   border) once, at reset, from the map geometry in ``env.oracle()`` as a mission
   planner would, and then flies a back-and-forth boustrophedon over it for the whole
@@ -23,21 +24,20 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-# observation indices (see twin.env module docstring)
-OBS_X, OBS_Y, OBS_AGL, OBS_BATT, OBS_BASE_DX, OBS_BASE_DY, OBS_DOCKED = 0, 1, 4, 5, 6, 7, 11
+from twin.footprint import half_width_m
+from twin.observation import ObservationCodec
 
 PATROL, RETURN, CHARGE = 0, 1, 2
 
 
-def _return_to_base(o: np.ndarray, reserve: float) -> np.ndarray | None:
+def _return_to_base(codec: ObservationCodec, o: np.ndarray, reserve: float) -> np.ndarray | None:
     """Action that flies home and lands when the battery is below ``reserve`` (fraction)."""
-    batt = (o[OBS_BATT] + 1) / 2
-    docked = o[OBS_DOCKED] > 0
-    if docked:
+    batt = codec.battery_frac(o)
+    if codec.docked(o):
         return np.array([0, 0, -1, -1, 1], dtype=np.float32) if batt < 0.95 else None
     if batt >= reserve:
         return None
-    d = np.array([o[OBS_BASE_DX], o[OBS_BASE_DY]])
+    d = codec.base_offset(o)
     dist = np.linalg.norm(d)
     v = d / dist if dist > 1e-3 else np.zeros(2)
     v *= min(1.0, dist * 40)  # slow down over the pad (dx is in corridor lengths)
@@ -59,20 +59,22 @@ class RandomWalk:
         self.cmd: dict[str, np.ndarray] = {}
         self.until: dict[str, float] = {}
         self.dt = env.scenario.episode.control_dt_s
+        self.codec = getattr(env, "unwrapped", env).obs_codec
         self.t = 0.0
 
     def act(self, obs, env):
         self.t += self.dt
         out = {}
         for a, o in obs.items():
-            home = _return_to_base(o, self.reserve)
+            home = _return_to_base(self.codec, o, self.reserve)
             if home is not None:
                 out[a] = home
                 continue
             if self.t >= self.until.get(a, 0.0):
                 ang = self.rng.uniform(0, 2 * np.pi)
                 sp = self.rng.uniform(0.3, 0.8)
-                self.cmd[a] = np.array([sp * np.cos(ang), sp * np.sin(ang), self.rng.uniform(-0.5, 0.5), 1, 1], dtype=np.float32)
+                climb = self.rng.uniform(-0.5, 0.5)
+                self.cmd[a] = np.array([sp * np.cos(ang), sp * np.sin(ang), climb, 1, 1], dtype=np.float32)
                 self.until[a] = self.t + self.rng.exponential(self.hold_s)
             out[a] = self.cmd[a]
         return out
@@ -82,7 +84,7 @@ class RandomWalk:
 class FlightParams:
     """How the classical baselines fly; shared by rule, central and idleness."""
 
-    patrol_agl_m: float = 80.0  # camera swath 2 * 80 * tan(35 deg) = 112 m; above the 70 m mast
+    patrol_agl_m: float = 80.0  # camera swath 112 m at the default 70 degree FOV; above the 70 m mast
     agl_stagger_m: float = 2.0  # drone i flies (i mod 5) * this higher: no two share an altitude
     speed_mps: float = 0.0  # patrol ground speed; 0 means the rotor model's minimum-power speed
     reserve_frac: float = 0.10  # battery fraction kept on landing
@@ -92,9 +94,9 @@ class FlightParams:
     waypoint_radius_m: float = 15.0  # a waypoint closer than this counts as reached
 
 
-def lane_spacing_m(params: FlightParams) -> float:
-    """One camera swath at the patrol AGL (70 degree square FOV, ``sensor.fov_deg`` default)."""
-    return 2.0 * params.patrol_agl_m * np.tan(np.deg2rad(35.0))
+def lane_spacing_m(params: FlightParams, fov_deg: float) -> float:
+    """One camera swath at the patrol AGL with the scenario's square field of view ``sensor.fov_deg``."""
+    return float(2.0 * half_width_m(params.patrol_agl_m, fov_deg))
 
 
 def no_fly_boxes(border_map, margin_m: float) -> np.ndarray:
@@ -212,7 +214,8 @@ class Pilot:
         self.mode = np.full(self.n, PATROL, dtype=np.int8)
         self.prev_wh = o.battery_wh.copy()
         # Wh per second while airborne, first guess: the minimum-power draw with camera and radio on
-        self.drain_whps = np.full(self.n, (o.hover_power_w * 0.8 + 7.0) / 3600.0)
+        sensors_w = sc.drone.camera_power_w + sc.drone.radio_power_w
+        self.drain_whps = np.full(self.n, (o.hover_power_w * 0.8 + sensors_w) / 3600.0)
 
     def observe(self, o) -> None:
         """Update each drone's own drain-rate estimate from its battery reading."""
@@ -317,7 +320,7 @@ class RulePatrol:
         self.pilot = Pilot(env, self.params.flight)
         o = env.oracle()
         n, length = self.pilot.n, o.map.length_m
-        spacing = lane_spacing_m(self.params.flight)
+        spacing = lane_spacing_m(self.params.flight, env.scenario.sensor.fov_deg)
         edges = np.linspace(0.0, length, n + 1)
         self.routes = [WaypointRoute(lawnmower(o.map, edges[i], edges[i + 1], spacing, self.pilot.boxes))
                        for i in range(n)]

@@ -6,18 +6,18 @@ and plain containers, so it always loads with ``torch.load(weights_only=True)``
 
     {
       "format": "bordertwin-marl/1",
-      "algo": "mappo" | "maddpg" | "qmix",
-      "config": "<JSON of the hyperparameter dataclass>",
+      "algo": "mappo" | "maddpg" | "qmix",          # the actor's kind (BC writes mappo actors)
+      "config": "<JSON of the experiment and algorithm configs, one flat dict>",
       "spec": {"obs_dim": 126, "action": "box5" | "discrete27", ...},
       "models": {"actor": state_dict, ...},        # network weights
       "optim": {"actor": optimizer state_dict, ...},
-      "extra": {...},                             # normalizer stats, counters, curriculum stage
+      "extra": {...},                             # trainer, normalizer stats, counters, curriculum stage
       "rng": {"torch": ByteTensor, "numpy": "<JSON of the bit generator state>"},
     }
 
-``check_spec`` compares the spec with an env and raises :class:`CheckpointError`
-(a ``PolicyError``) naming what differs, e.g. a policy trained on another
-observation layout.
+A policy file (``policy.pt``, the shipped weights) has the same layout with the actor
+alone: no critic, optimizer or RNG state. Unreadable files and ones made for another
+env shape raise :class:`CheckpointError` (a ``PolicyError``) naming what is wrong.
 """
 
 from __future__ import annotations
@@ -28,19 +28,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from agents.registry import PolicyError
+from agents.policy import PolicyError
 
 FORMAT = "bordertwin-marl/1"
 
 
 class CheckpointError(PolicyError):
     """Unreadable checkpoint, or one made for another env shape."""
-
-
-def env_spec(env, discrete: bool = False) -> dict:
-    """What a policy's networks depend on: observation size and action kind."""
-    base = getattr(env, "unwrapped", env)
-    return {"obs_dim": int(base.obs_dim), "action": "discrete27" if discrete else "box5"}
 
 
 def save(path: Path | str, *, algo: str, config, spec: dict, models: dict, optim: dict | None = None,
@@ -81,39 +75,40 @@ def load(path: Path | str) -> dict:
     return data
 
 
-def check_spec(data: dict, env, path: Path | str = "checkpoint", discrete: bool | None = None) -> None:
-    """Raise CheckpointError when the checkpoint does not fit ``env``'s observation/action shape."""
-    want = data["spec"]
-    have = env_spec(env, discrete=want["action"].startswith("discrete") if discrete is None else discrete)
-    for key in ("obs_dim", "action"):
-        if want.get(key) != have[key]:
-            raise CheckpointError(
-                f"{path}: trained for {key}={want.get(key)}, but this env has {key}={have[key]} "
-                f"(observation settings of the scenario differ from the training run's)"
-            )
-
-
 def restore_rng(data: dict, np_rng: np.random.Generator | None = None) -> None:
     torch.set_rng_state(data["rng"]["torch"])
     if np_rng is not None and data["rng"]["numpy"]:
         np_rng.bit_generator.state = json.loads(data["rng"]["numpy"])
 
 
+POLICY_EXTRA = ("global_step", "stage")
+"""The ``extra`` entries a policy file keeps."""
+
+
 def export_policy(src: Path | str, dst: Path | str) -> Path:
     """Write the actor of checkpoint ``src`` alone (no critic, optimizer or RNG) to ``dst``:
     what ``policy.pt`` and the shipped weights are."""
     data = load(src)
+    return save_policy(dst, algo=data["algo"], config=data["config"], spec=data["spec"],
+                       actor=data["models"]["actor"], extra=data["extra"])
+
+
+def save_policy(dst: Path | str, *, algo: str, config: dict, spec: dict, actor, extra: dict) -> Path:
+    """A policy file from an actor (module or state dict) and the run's config."""
+    state = actor.state_dict() if hasattr(actor, "state_dict") else actor
     out = {
         "format": FORMAT,
-        "algo": data["algo"],
-        "config": json.dumps(data["config"]),
-        "spec": data["spec"],
-        "models": {"actor": data["models"]["actor"]},
+        "algo": algo,
+        "config": json.dumps(config, default=str),
+        "spec": dict(spec),
+        "models": {"actor": {k: v.detach().clone() for k, v in state.items()}},
         "optim": {},
-        "extra": {k: data["extra"][k] for k in ("global_step", "stage") if k in data["extra"]},
+        "extra": {k: extra[k] for k in POLICY_EXTRA if k in extra},
         "rng": {"torch": torch.get_rng_state(), "numpy": ""},
     }
     dst = Path(dst)
     dst.parent.mkdir(parents=True, exist_ok=True)
-    torch.save(out, dst)
+    tmp = dst.with_suffix(dst.suffix + ".tmp")
+    torch.save(out, tmp)
+    tmp.replace(dst)
     return dst

@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from twin import Scenario, apply_overrides, load_curriculum, load_scenario
+from twin import IsCurriculumError, Scenario, apply_overrides, load_curriculum, load_scenario
 from twin.config import ScenarioError
 
 
@@ -42,12 +42,10 @@ class Schedule:
         stages if > 0) or a single scenario, with overrides."""
         try:
             sc = load_scenario(name)
-        except ScenarioError as e:
-            if "curriculum" not in str(e):
-                raise
+        except IsCurriculumError:
             cur = load_curriculum(name)
-            stages = [Stage(s.name, apply_overrides(s.scenario, **overrides), s.promote_metric, s.threshold, s.min_episodes)
-                      for s in cur.stages]
+            stages = [Stage(s.name, apply_overrides(s.scenario, **overrides), s.promote_metric, s.threshold,
+                            s.min_episodes) for s in cur.stages]
             return cls(stages[:max_stages] if max_stages > 0 else stages, stage_budget)
         return cls([Stage(sc.name, apply_overrides(sc, **overrides), None, math.inf, 1)], 0)
 

@@ -1,7 +1,9 @@
 """MAPPO (Yu et al., "The Surprising Effectiveness of PPO in Cooperative Multi-Agent Games", 2022).
 
-    from agents.mappo import MAPPOConfig, train
-    train(MAPPOConfig(scenario="curriculum", total_steps=4_000_000), "runs/mappo")
+    import dataclasses
+    from agents import mappo, scaffold
+    exp = dataclasses.replace(mappo.EXPERIMENT, total_steps=4_000_000)
+    scaffold.train(mappo.Learner, exp, mappo.MAPPOConfig(), "runs/mappo")
 
 * One actor shared by all drones (parameter sharing); the agent index and
   alive fraction in each observation are its role features. Actions are a
@@ -13,51 +15,36 @@
 * Value normalization (running mean/variance of the returns), GAE(lambda), PPO
   clipped surrogate, advantage normalization, gradient clipping.
 * Death masking: a lost drone's trajectory ends with a terminal transition and
-  its later slots are masked out of every loss.
+  its later slots are masked out of every loss. Time limits are not deaths: at a
+  truncation GAE bootstraps from V(final observation, final state).
 * Rollouts from ``n_envs`` env copies, each in its own subprocess
   (``agents.vec``); the run is deterministic given ``seed`` (all sampling uses
   the seeded torch generator in the learner, env seeds come from
   ``numpy.random.SeedSequence``).
-* Curriculum stages, checkpoints and logs: ``agents.curriculum``,
-  ``agents.checkpoint``, ``agents.trainer``.
+* Run folder, resume, checkpoints, evaluation, curriculum and logs: ``agents.scaffold``.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import nn
 
 from agents import checkpoint
-from agents.curriculum import Schedule
+from agents.experiment import ExperimentConfig, require
 from agents.marl_policy import GaussianActor, MarlPolicy, mlp
-from agents.trainer import Run, maybe_evaluate, scenario_overrides
 from agents.vec import VecEnv
 from twin import make_env
 
+EXPERIMENT = ExperimentConfig(scenario="curriculum", total_steps=4_000_000, eval_every=500_000)
+"""MAPPO's experiment defaults."""
 
-@dataclass
+
+@dataclass(frozen=True)
 class MAPPOConfig:
-    scenario: str = "curriculum"
-    """built-in scenario, TOML path, or ``curriculum`` (or a curriculum TOML)"""
-    total_steps: int = 4_000_000
-    """agent-steps to train for (one drone acting once is one step)"""
-    seed: int = 0
-    """seeds torch, the env seeds and the evaluation episodes"""
-    n_drones: int | None = None
-    """override every stage's swarm size (None: keep the scenario's)"""
-    episode_steps: int | None = None
-    """override every stage's episode length in control steps (None: keep)"""
-    overrides: dict = field(default_factory=dict)
-    """further dotted-key scenario overrides for every stage, e.g. {"map.length_m": 1000.0}"""
-    n_envs: int = 2
-    """env copies collecting rollouts in parallel"""
-    subprocess: bool = True
-    """run each env copy in its own process (False: inline, for tests)"""
     rollout_steps: int = 128
     """control steps per env copy between updates"""
     lr: float = 3e-4
@@ -94,14 +81,11 @@ class MAPPOConfig:
     critic_warmup_steps: int = 0
     """agent-steps at the start of a run in which only the critic learns (the actor is held):
     a warm-started actor is not pushed around by a fresh critic's advantages"""
-    stage_budget: int = 0
-    """curriculum: agent-steps after which a stage is promoted anyway (0: only by its metric)"""
-    curriculum_stages: int = 0
-    """curriculum: use only its first K stages (0: all)"""
-    eval_every: int = 500_000
-    """agent-steps between deterministic evaluation episodes (0: none)"""
-    checkpoint_every: int = 250_000
-    """agent-steps between checkpoints (``checkpoints/last.pt``)"""
+
+    def __post_init__(self):
+        require(self, 1, "rollout_steps", "update_epochs", "minibatch_size", "hidden")
+        require(self, 0, "lr", "ent_coef", "vf_coef", "max_grad_norm", "clip_coef", "critic_warmup_steps")
+        require(self, 0, "gamma", "gae_lambda", at_most=1)
 
 
 class Critic(nn.Module):
@@ -146,169 +130,177 @@ def critic_input(obs: torch.Tensor, state: torch.Tensor, map_cells: int) -> torc
     return torch.cat([obs, glob[:, None, :].expand(-1, obs.shape[1], -1)], dim=-1)
 
 
-def train(cfg: MAPPOConfig, out_dir: Path | str, resume: bool = False, progress: bool = True,
-          eval_recorder=None) -> Path:
-    """Train; write checkpoints, TensorBoard logs and ``policy.pt`` under ``out_dir``; return policy.pt."""
-    torch.set_num_threads(1)
-    torch.manual_seed(cfg.seed)
-    schedule = Schedule.from_arg(cfg.scenario, cfg.stage_budget, cfg.curriculum_stages, **scenario_overrides(cfg))
-    sc0 = schedule.stage.scenario
-    obs_cfg = sc0.observation
-    map_cells = obs_cfg.state_rows * obs_cfg.state_cols
-    obs_dim = make_env(sc0).obs_dim
-    spec = {"obs_dim": obs_dim, "action": "box5"}
-    actor = GaussianActor(obs_dim, 5, cfg.hidden, cfg.init_log_std)
-    critic = Critic(obs_dim + map_cells + 2, cfg.hidden)
-    params = list(actor.parameters()) + list(critic.parameters())
-    opt = torch.optim.Adam(params, lr=cfg.lr, eps=1e-5)
-    vnorm = ValueNorm()
-    global_step, update = 0, 0
-    out_dir = Path(out_dir)
-    ckpt_path = out_dir / "checkpoints" / "last.pt"
-    if cfg.init_actor and not resume:
-        warm = checkpoint.load(cfg.init_actor)
-        if warm["algo"] != "mappo" or int(warm["spec"]["obs_dim"]) != obs_dim:
-            raise checkpoint.CheckpointError(f"{cfg.init_actor}: a {warm['algo']} actor for obs_dim="
-                                             f"{warm['spec']['obs_dim']}, not a mappo actor for obs_dim={obs_dim}")
-        actor.load_state_dict(warm["models"]["actor"])
-    if resume:
-        data = checkpoint.load(ckpt_path)
-        if data["algo"] != "mappo":
-            raise checkpoint.CheckpointError(f"{ckpt_path}: a {data['algo']} run, not mappo")
-        if data["spec"] != spec:
-            raise checkpoint.CheckpointError(f"{ckpt_path}: trained for {data['spec']}, this env is {spec}")
-        actor.load_state_dict(data["models"]["actor"])
-        critic.load_state_dict(data["models"]["critic"])
-        opt.load_state_dict(data["optim"]["opt"])
-        vnorm.load_state_dict(data["extra"]["value_norm"])
-        schedule.load_state_dict(data["extra"]["schedule"])
-        global_step, update = int(data["extra"]["global_step"]), int(data["extra"]["update"])
-        checkpoint.restore_rng(data)
-    run = Run(out_dir, "mappo", cfg, global_step, progress)
-    next_eval = (global_step // cfg.eval_every + 1) * cfg.eval_every if cfg.eval_every else math.inf
-    next_ckpt = (global_step // cfg.checkpoint_every + 1) * cfg.checkpoint_every if cfg.checkpoint_every else math.inf
+def gae(rew, values, last_val, term, trunc, boot, gamma: float, lam: float) -> torch.Tensor:
+    """GAE(lambda) advantages over a rollout (T, E, N). A terminated slot ends with nothing to
+    bootstrap; a truncated one ends with ``boot`` = V(final observation), not V(next episode)."""
+    adv = torch.zeros_like(rew)
+    lastgae = torch.zeros_like(last_val)
+    for t in reversed(range(rew.shape[0])):
+        ended = torch.maximum(term[t], trunc[t])
+        nxt = last_val if t == rew.shape[0] - 1 else values[t + 1]
+        delta = rew[t] + gamma * ((1.0 - ended) * nxt + trunc[t] * boot[t]) - values[t]
+        lastgae = delta + gamma * lam * (1.0 - ended) * lastgae
+        adv[t] = lastgae
+    return adv
 
-    def save(path):
-        return checkpoint.save(path, algo="mappo", config=asdict(cfg), spec=spec,
-                               models={"actor": actor, "critic": critic}, optim={"opt": opt},
-                               extra={"value_norm": vnorm.state_dict(), "schedule": schedule.state_dict(),
-                                      "global_step": global_step, "update": update, "stage": schedule.stage.name})
 
-    vec = None
-    try:
-        while global_step < cfg.total_steps:
-            if vec is None:
-                vec = VecEnv(schedule.stage.scenario, cfg.n_envs, seed=cfg.seed * 1_000_003 + update,
-                             subprocess=cfg.subprocess)
-                obs_np, alive_np, state_np = vec.reset()
-                shield = None
-                if cfg.shield:
-                    shield = MarlPolicy("mappo", actor, "shield")
-                    shield.reset(make_env(schedule.stage.scenario, seed=0))  # reads the static map
-                    actor.train()
-                E, N, T = vec.n_envs, vec.n_agents, cfg.rollout_steps
-                b_obs = torch.zeros(T, E, N, obs_dim)
-                b_cin = torch.zeros(T, E, N, obs_dim + map_cells + 2)
-                b_act = torch.zeros(T, E, N, 5)
-                b_logp = torch.zeros(T, E, N)
-                b_val = torch.zeros(T, E, N)
-                b_rew = torch.zeros(T, E, N)
-                b_done = torch.zeros(T, E, N)
-                b_mask = torch.zeros(T, E, N)
-            if cfg.anneal_lr:
-                opt.param_groups[0]["lr"] = cfg.lr * max(0.0, 1.0 - global_step / cfg.total_steps)
-            n_new = 0
-            for t in range(T):
-                obs = torch.from_numpy(obs_np)
-                cin = critic_input(obs, torch.from_numpy(state_np), map_cells)
-                with torch.no_grad():
-                    dist = actor.dist(obs.reshape(E * N, -1))
-                    act = dist.sample()
-                    logp = dist.log_prob(act).sum(-1)
-                    val = critic(cin)
-                b_obs[t], b_cin[t], b_act[t] = obs, cin, act.reshape(E, N, 5)
-                b_logp[t], b_val[t] = logp.reshape(E, N), val
-                b_mask[t] = torch.from_numpy(alive_np.astype(np.float32))
-                n_new += int(alive_np.sum())
-                env_act = act.clamp(-1, 1).reshape(E, N, 5).numpy()
-                if shield is not None:
-                    env_act = np.stack([shield.shield(obs_np[e], env_act[e]) for e in range(E)])
-                obs_np, alive_np, state_np, rew, done, infos = vec.step(env_act)
-                b_rew[t] = torch.from_numpy(rew)
-                b_done[t] = torch.from_numpy(done.astype(np.float32))
-                for info in infos:
-                    if "episode" in info:
-                        run.episode(info, N, global_step + n_new)
-                        schedule.record(info["episode"])
-            global_step += n_new
-            schedule.add_steps(n_new)
-            update += 1
-            # GAE on denormalized values
+@dataclass
+class Rollout:
+    """One rollout's tensors, (T, E, N, ...)."""
+
+    obs: torch.Tensor
+    cin: torch.Tensor
+    act: torch.Tensor
+    logp: torch.Tensor
+    val: torch.Tensor
+    rew: torch.Tensor
+    term: torch.Tensor
+    trunc: torch.Tensor
+    boot: torch.Tensor
+    mask: torch.Tensor
+
+    @classmethod
+    def empty(cls, t: int, e: int, n: int, obs_dim: int, cin_dim: int) -> Rollout:
+        z = torch.zeros
+        return cls(z(t, e, n, obs_dim), z(t, e, n, cin_dim), z(t, e, n, 5), *(z(t, e, n) for _ in range(7)))
+
+
+class Learner:
+    """MAPPO's rollout and update; the scaffold (``agents.scaffold``) runs the rest."""
+
+    name = algo = "mappo"
+    Config = MAPPOConfig
+
+    def __init__(self, exp: ExperimentConfig, cfg: MAPPOConfig, schedule):
+        self.exp, self.cfg, self.rng = exp, cfg, None
+        obs_cfg = schedule.stage.scenario.observation
+        self.map_cells = obs_cfg.state_rows * obs_cfg.state_cols
+        self.obs_dim = make_env(schedule.stage.scenario).obs_dim
+        self.spec = {"obs_dim": self.obs_dim, "action": "box5"}
+        self.actor = GaussianActor(self.obs_dim, 5, cfg.hidden, cfg.init_log_std)
+        self.critic = Critic(self.obs_dim + self.map_cells + 2, cfg.hidden)
+        self.params = list(self.actor.parameters()) + list(self.critic.parameters())
+        self.opt = torch.optim.Adam(self.params, lr=cfg.lr, eps=1e-5)
+        self.vnorm = ValueNorm()
+        self.update = 0
+        self.vec = None
+        if cfg.init_actor:
+            self._warm_start(cfg.init_actor)
+
+    def _warm_start(self, path: str) -> None:
+        warm = checkpoint.load(path)
+        if warm["algo"] != "mappo" or int(warm["spec"]["obs_dim"]) != self.obs_dim:
+            raise checkpoint.CheckpointError(f"{path}: a {warm['algo']} actor for obs_dim={warm['spec']['obs_dim']}, "
+                                             f"not a mappo actor for obs_dim={self.obs_dim}")
+        self.actor.load_state_dict(warm["models"]["actor"])
+
+    def modules(self) -> dict:
+        return {"actor": self.actor, "critic": self.critic}
+
+    def optimizers(self) -> dict:
+        return {"opt": self.opt}
+
+    def state_dict(self) -> dict:
+        return {"value_norm": self.vnorm.state_dict(), "update": self.update}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.vnorm.load_state_dict(d["value_norm"])
+        self.update = int(d["update"])
+
+    def policy(self) -> MarlPolicy:
+        return MarlPolicy("mappo", self.actor, "mappo")
+
+    def start(self, scenario) -> None:
+        self.vec = VecEnv(scenario, self.exp.n_envs, seed=self.exp.worker_seed(self.update),
+                          subprocess=self.exp.subprocess)
+        self.cur = self.vec.reset()
+        self.shield = None
+        if self.cfg.shield:
+            self.shield = MarlPolicy("mappo", self.actor, "shield")
+            self.shield.reset(make_env(scenario, seed=0))  # reads the static map
+            self.actor.train()
+
+    def stop(self) -> None:
+        if self.vec is not None:
+            self.vec.close()
+            self.vec = None
+
+    def _value_in(self, obs_np, state_np) -> torch.Tensor:
+        return critic_input(torch.from_numpy(obs_np), torch.from_numpy(state_np), self.map_cells)
+
+    def collect(self, run) -> tuple[Rollout, int]:
+        """``rollout_steps`` joint steps of every env copy; returns the rollout and its agent-steps."""
+        E, N, T = self.vec.n_envs, self.vec.n_agents, self.cfg.rollout_steps
+        b = Rollout.empty(T, E, N, self.obs_dim, self.obs_dim + self.map_cells + 2)
+        n_new = 0
+        for t in range(T):
+            obs_np, alive_np, state_np = self.cur
+            obs = torch.from_numpy(obs_np)
+            cin = self._value_in(obs_np, state_np)
             with torch.no_grad():
-                last_val = vnorm.denormalize(critic(critic_input(torch.from_numpy(obs_np), torch.from_numpy(state_np), map_cells)))
-                values = vnorm.denormalize(b_val)
-                adv = torch.zeros_like(b_rew)
-                lastgae = torch.zeros(E, N)
-                for t in reversed(range(T)):
-                    nxt = last_val if t == T - 1 else values[t + 1]
-                    nonterm = 1.0 - b_done[t]
-                    delta = b_rew[t] + cfg.gamma * nxt * nonterm - values[t]
-                    lastgae = delta + cfg.gamma * cfg.gae_lambda * nonterm * lastgae
-                    adv[t] = lastgae
-                returns = adv + values
-            m = b_mask.reshape(-1) > 0
-            f_obs, f_cin, f_act = b_obs.reshape(-1, obs_dim)[m], b_cin.reshape(-1, b_cin.shape[-1])[m], b_act.reshape(-1, 5)[m]
-            f_logp, f_adv, f_ret = b_logp.reshape(-1)[m], adv.reshape(-1)[m], returns.reshape(-1)[m]
-            vnorm.update(f_ret)
-            f_ret_n = vnorm.normalize(f_ret)
-            n = f_obs.shape[0]
-            stats = []
-            for _ in range(cfg.update_epochs):
-                perm = torch.randperm(n)
-                for s in range(0, n, cfg.minibatch_size):
-                    idx = perm[s : s + cfg.minibatch_size]
-                    if len(idx) < 2:  # a 1-sample remainder has no advantage std (NaN)
-                        continue
-                    dist = actor.dist(f_obs[idx])
-                    new_logp = dist.log_prob(f_act[idx]).sum(-1)
-                    ratio = (new_logp - f_logp[idx]).exp()
-                    a = f_adv[idx]
-                    a = (a - a.mean()) / (a.std() + 1e-8)
-                    pg_loss = torch.max(-a * ratio, -a * ratio.clamp(1 - cfg.clip_coef, 1 + cfg.clip_coef)).mean()
-                    v_loss = 0.5 * ((critic(f_cin[idx]) - f_ret_n[idx]) ** 2).mean()
-                    entropy = dist.entropy().sum(-1).mean()
-                    loss = cfg.vf_coef * v_loss
-                    if global_step > cfg.critic_warmup_steps:
-                        loss = loss + pg_loss - cfg.ent_coef * entropy
-                    opt.zero_grad()
-                    loss.backward()
-                    nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
-                    opt.step()
-                    with torch.no_grad():
-                        clipfrac = ((ratio - 1).abs() > cfg.clip_coef).float().mean()
-                    stats.append((pg_loss.item(), v_loss.item(), entropy.item(), clipfrac.item()))
-            s = np.mean(stats, axis=0)
-            run.scalars({"losses/policy": s[0], "losses/value": s[1], "losses/entropy": s[2], "losses/clipfrac": s[3],
-                         "charts/action_std": actor.log_std.exp().mean().item(), "charts/lr": opt.param_groups[0]["lr"],
-                         "curriculum/stage": schedule.index}, global_step)
-            run.advance(global_step)
-            reason = schedule.maybe_promote(global_step)
-            if reason:
-                run.bar.write(f"curriculum: promoted to stage {schedule.index} '{schedule.stage.name}' "
-                              f"by {reason} at step {global_step}")
-                vec.close()
-                vec = None
-            if global_step >= next_eval:
-                next_eval += cfg.eval_every
-                maybe_evaluate(run, MarlPolicy("mappo", actor, "mappo"), schedule.stage.scenario, global_step,
-                               seed=cfg.seed + 10_000, eval_recorder=eval_recorder)
-                actor.train()
-            if global_step >= next_ckpt:
-                next_ckpt += cfg.checkpoint_every
-                save(ckpt_path)
-    finally:
-        if vec is not None:
-            vec.close()
-        run.close()
-    save(ckpt_path)
-    return checkpoint.export_policy(ckpt_path, run.policy_path)
+                dist = self.actor.dist(obs.reshape(E * N, -1))
+                act = dist.sample()
+                b.logp[t], b.val[t] = dist.log_prob(act).sum(-1).reshape(E, N), self.critic(cin)
+            b.obs[t], b.cin[t], b.act[t] = obs, cin, act.reshape(E, N, 5)
+            b.mask[t] = torch.from_numpy(alive_np.astype(np.float32))
+            n_new += int(alive_np.sum())
+            env_act = act.clamp(-1, 1).reshape(E, N, 5).numpy()
+            if self.shield is not None:
+                env_act = np.stack([self.shield.shield(obs_np[e], env_act[e]) for e in range(E)])
+            st = self.vec.step(env_act)
+            b.rew[t] = torch.from_numpy(st.reward)
+            b.term[t] = torch.from_numpy(st.terminated.astype(np.float32))
+            b.trunc[t] = torch.from_numpy(st.truncated.astype(np.float32))
+            if st.truncated.any():
+                with torch.no_grad():
+                    b.boot[t] = self.vnorm.denormalize(self.critic(self._value_in(st.next_obs, st.next_state)))
+            self.cur = (st.obs, st.alive, st.state)
+            for info in st.infos:
+                if "episode" in info:
+                    run.episode(info, N, run.global_step + n_new)
+        return b, n_new
+
+    def iterate(self, run) -> int:
+        cfg = self.cfg
+        if cfg.anneal_lr:
+            self.opt.param_groups[0]["lr"] = cfg.lr * max(0.0, 1.0 - run.global_step / self.exp.total_steps)
+        b, n_new = self.collect(run)
+        self.update += 1
+        with torch.no_grad():
+            last_val = self.vnorm.denormalize(self.critic(self._value_in(self.cur[0], self.cur[2])))
+            values = self.vnorm.denormalize(b.val)
+            adv = gae(b.rew, values, last_val, b.term, b.trunc, b.boot, cfg.gamma, cfg.gae_lambda)
+            returns = adv + values
+        m = b.mask.reshape(-1) > 0
+        flat = [x.reshape(-1, *x.shape[3:])[m] for x in (b.obs, b.cin, b.act, b.logp, adv, returns)]
+        self.vnorm.update(flat[-1])
+        flat[-1] = self.vnorm.normalize(flat[-1])
+        s = self.learn(*flat, actor_on=run.global_step + n_new > cfg.critic_warmup_steps)
+        run.log({"losses/policy": s[0], "losses/value": s[1], "losses/entropy": s[2], "losses/clipfrac": s[3],
+                 "charts/action_std": self.actor.log_std.exp().mean().item(),
+                 "charts/lr": self.opt.param_groups[0]["lr"]}, run.global_step + n_new)
+        return n_new
+
+    def learn(self, obs, cin, act, logp, adv, ret, actor_on: bool) -> np.ndarray:
+        """PPO epochs over the flattened rollout; mean (policy, value, entropy, clipfrac) losses."""
+        cfg, n, stats = self.cfg, len(obs), []
+        for _ in range(cfg.update_epochs):
+            perm = torch.randperm(n)
+            for s in range(0, n, cfg.minibatch_size):
+                idx = perm[s : s + cfg.minibatch_size]
+                if len(idx) < 2:  # a 1-sample remainder has no advantage std (NaN)
+                    continue
+                dist = self.actor.dist(obs[idx])
+                ratio = (dist.log_prob(act[idx]).sum(-1) - logp[idx]).exp()
+                a = (adv[idx] - adv[idx].mean()) / (adv[idx].std() + 1e-8)
+                pg_loss = torch.max(-a * ratio, -a * ratio.clamp(1 - cfg.clip_coef, 1 + cfg.clip_coef)).mean()
+                v_loss = 0.5 * ((self.critic(cin[idx]) - ret[idx]) ** 2).mean()
+                entropy = dist.entropy().sum(-1).mean()
+                loss = cfg.vf_coef * v_loss + ((pg_loss - cfg.ent_coef * entropy) if actor_on else 0.0)
+                self.opt.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(self.params, cfg.max_grad_norm)
+                self.opt.step()
+                clipfrac = ((ratio.detach() - 1).abs() > cfg.clip_coef).float().mean()
+                stats.append((pg_loss.item(), v_loss.item(), entropy.item(), clipfrac.item()))
+        return np.mean(stats, axis=0) if stats else np.full(4, np.nan)

@@ -9,9 +9,6 @@ role features), so a policy trained at one swarm size flies any other.
 
 Actions are deterministic: the MAPPO Gaussian's mean, the MADDPG actor, or
 QMIX's greedy Q-value mapped through ``twin.wrappers.action_table``.
-``sample=True`` makes a MAPPO policy sample its Gaussian instead, from a torch
-generator seeded by ``reset(env, seed)`` (reproducible per seed); on the shipped
-weights that covers less (docs/training.md).
 """
 
 from __future__ import annotations
@@ -23,6 +20,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from agents import checkpoint
+from agents.policy import PolicyError
 from twin.wrappers import action_table
 
 SHIPPED = "marl_mappo.pt"
@@ -31,7 +30,8 @@ GEOFENCE_LOOKAHEAD_S = 3.0  # how far ahead a command is checked against the no-
 
 
 def mlp(n_in: int, hidden: int, n_out: int, out_gain: float = 1.0) -> nn.Sequential:
-    net = nn.Sequential(nn.Linear(n_in, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(), nn.Linear(hidden, n_out))
+    net = nn.Sequential(nn.Linear(n_in, hidden), nn.Tanh(), nn.Linear(hidden, hidden), nn.Tanh(),
+                        nn.Linear(hidden, n_out))
     for layer in net:
         if isinstance(layer, nn.Linear):
             nn.init.orthogonal_(layer.weight, np.sqrt(2) if layer is not net[-1] else out_gain)
@@ -111,34 +111,25 @@ class MarlPolicy:
 
     uses_global_state = False
 
-    def __init__(self, algo: str, actor: nn.Module, name: str = "marl", sample: bool = False,
-                 separation_m: float = 15.0, geofence_m: float = 30.0):
+    def __init__(self, algo: str, actor: nn.Module, name: str = "marl", separation_m: float = 15.0,
+                 geofence_m: float = 30.0):
         self.algo, self.actor, self.name = algo, actor.eval(), name
-        self.sample = bool(sample) and algo == "mappo"
         self.separation_m = float(separation_m)
         self.geofence_m = float(geofence_m)
         self.table = torch.from_numpy(action_table())
-        self.gen = torch.Generator().manual_seed(0)
-        self._nbr, self._index, self._radio_m = None, None, 0.0
-        self._polygons, self._bounds, self._own, self._max_speed = (), None, None, 0.0
+        self._codec, self._polygons, self._max_speed = None, (), 0.0
 
     def reset(self, env, seed: int | None = None) -> None:
-        self.gen = torch.Generator().manual_seed(0 if seed is None else int(seed))
         base = getattr(env, "unwrapped", env)
-        self._nbr = base.obs_slices["neighbors"]
-        self._index = base.obs_slices["meta"].start  # the agent-index feature
-        self._radio_m = base.scenario.comms.radio_range_m
-        self._own = base.obs_slices["own"].start
+        self._codec = base.obs_codec  # decodes the own position and the neighbours from an observation
         self._max_speed = base.scenario.drone.max_speed_mps
-        m = base.oracle().map
-        self._polygons, self._bounds = tuple(m.no_fly_polygons), np.asarray(m.bounds, dtype=float)
+        self._polygons = tuple(base.oracle().map.no_fly_polygons)
 
     def geofence(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
         """The geofence: ``act`` (N, 5) with commands into a no-fly box (grown by geofence_m) removed."""
         if self.geofence_m <= 0 or not self._polygons:
             return act
-        x0, y0, x1, y1 = self._bounds
-        xy = np.stack([(obs[:, self._own] + 1) / 2 * (x1 - x0) + x0, (obs[:, self._own + 1] + 1) / 2 * (y1 - y0) + y0], -1)
+        xy = self._codec.own_xy_m(obs)
         v = act[:, 0:2] * self._max_speed
         out = act.copy()
         for poly in self._polygons:
@@ -158,17 +149,16 @@ class MarlPolicy:
 
     def separate(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
         """The shield: ``act`` (N, 5) nudged away from peers closer than ``separation_m``."""
-        if self.separation_m <= 0 or self._nbr is None:
+        if self.separation_m <= 0 or self._codec is None:
             return act
-        nb = obs[:, self._nbr].reshape(len(obs), -1, 5)
-        dxy = nb[..., 0:2] * self._radio_m
-        dalt = nb[..., 2] * 100.0
+        dxy, dalt, _, present = self._codec.neighbors(obs)
         d = np.hypot(dxy[..., 0], dxy[..., 1])
-        close = (nb[..., 4] > 0.5) & (d < self.separation_m) & (np.abs(dalt) < SEPARATION_ALT_M)
+        close = present & (d < self.separation_m) & (np.abs(dalt) < SEPARATION_ALT_M)
         if not close.any():
             return act
         w = np.where(close, 1.0 - d / self.separation_m, 0.0)
-        ang = np.arange(nb.shape[1]) * 2.39996 + obs[:, self._index, None] * 7.0  # coincident peers: per-drone direction
+        role = self._codec.agent_index_feature(obs)[:, None]
+        ang = np.arange(present.shape[1]) * 2.39996 + role * 7.0  # coincident peers: per-drone direction
         unit = np.where((d > 1e-3)[..., None], dxy / np.maximum(d, 1e-3)[..., None],
                         np.stack([np.cos(ang), np.sin(ang)], -1))
         out = act.copy()
@@ -185,9 +175,6 @@ class MarlPolicy:
         x = torch.as_tensor(obs, dtype=torch.float32)
         if self.algo == "qmix":
             return self.table[self.actor(x).argmax(-1)].numpy()
-        if self.sample:
-            d = self.actor.dist(x)
-            return (d.mean + d.stddev * torch.randn(d.mean.shape, generator=self.gen)).clamp(-1.0, 1.0).numpy()
         return self.actor.deterministic(x).numpy()
 
     def act(self, obs: dict, env) -> dict:
@@ -199,24 +186,16 @@ class MarlPolicy:
         return {k: a[i] for i, k in enumerate(names)}
 
 
-def load_checkpoint(path: Path | str, env=None, name: str | None = None, sample: bool = False) -> MarlPolicy:
-    from agents import checkpoint
-
+def load_checkpoint(path: Path | str, env=None, name: str | None = None) -> MarlPolicy:
+    """A ``policy.pt`` or training checkpoint as a policy; with ``env``, its observation size is checked."""
     data = checkpoint.load(path)
-    if env is not None:
-        _check_obs(data, env, path)
+    have = None if env is None else int(getattr(env, "unwrapped", env).obs_dim)
+    if have is not None and int(data["spec"]["obs_dim"]) != have:
+        raise checkpoint.CheckpointError(f"{path}: trained for obs_dim={data['spec']['obs_dim']}, "
+                                         f"but this env has obs_dim={have}")
     actor = build_actor(data["algo"], int(data["spec"]["obs_dim"]), int(data["config"]["hidden"]))
     actor.load_state_dict(data["models"]["actor"])
-    return MarlPolicy(data["algo"], actor, name or str(path), sample)
-
-
-def _check_obs(data: dict, env, path) -> None:
-    """Policies act on raw observations (QMIX through the action table), so only obs_dim must match."""
-    from agents import checkpoint
-
-    have = int(getattr(env, "unwrapped", env).obs_dim)
-    if int(data["spec"]["obs_dim"]) != have:
-        raise checkpoint.CheckpointError(f"{path}: trained for obs_dim={data['spec']['obs_dim']}, but this env has obs_dim={have}")
+    return MarlPolicy(data["algo"], actor, name or str(path))
 
 
 def shipped_path() -> Path:
@@ -224,8 +203,6 @@ def shipped_path() -> Path:
 
 
 def load_shipped(env=None) -> MarlPolicy:
-    from agents.registry import PolicyError
-
     p = shipped_path()
     if not p.is_file():
         raise PolicyError(f"the shipped MARL weights are missing ({p})")

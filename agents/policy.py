@@ -21,6 +21,10 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 
 
+class PolicyError(ValueError):
+    """Unknown policy name, or an unreadable or mismatched checkpoint."""
+
+
 @runtime_checkable
 class Policy(Protocol):
     name: str

@@ -1,7 +1,9 @@
 """QMIX (Rashid et al., "QMIX: Monotonic Value Function Factorisation for Deep Multi-Agent RL", 2018).
 
-    from agents.qmix import QMIXConfig, train
-    train(QMIXConfig(scenario="normal", n_drones=8, total_steps=500_000), "runs/qmix")
+    import dataclasses
+    from agents import qmix, scaffold
+    exp = dataclasses.replace(qmix.EXPERIMENT, n_drones=8, total_steps=500_000)
+    scaffold.train(qmix.Learner, exp, qmix.QMIXConfig(), "runs/qmix")
 
 * Acts through ``twin.wrappers.DiscreteActions`` (27 actions: 8 compass
   directions or stop, x hold / climb / descend; camera and radio on).
@@ -15,7 +17,9 @@
   feed-forward, so sampling steps of stored episodes trains it exactly like
   sampling whole episodes. Target networks (agents and mixer) are copied every
   ``target_every`` updates; double-Q targets.
-* Death masking: lost drones contribute nothing to Q_tot. The state size grows
+* Death masking: lost drones contribute nothing to Q_tot. Time limits are not
+  deaths: the target bootstraps from the real final observation and state, and
+  only an episode that ended with every drone lost is terminal. The state size grows
   with N, so a run keeps one swarm size: a curriculum whose stages change N is
   rejected. Deterministic given ``seed``.
 """
@@ -23,41 +27,24 @@
 from __future__ import annotations
 
 import copy
-import math
-from dataclasses import asdict, dataclass, field
-from pathlib import Path
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch import nn
 
-from agents import checkpoint
-from agents.curriculum import Schedule
+from agents.experiment import ExperimentConfig, require
 from agents.marl_policy import MarlPolicy, QNetwork
-from agents.trainer import Run, maybe_evaluate, scenario_overrides
 from agents.vec import VecEnv
 from twin import ScenarioError, make_env
 from twin.wrappers import action_table
 
+EXPERIMENT = ExperimentConfig(scenario="normal", total_steps=1_000_000)
+"""QMIX's experiment defaults (a curriculum must keep one swarm size)."""
 
-@dataclass
+
+@dataclass(frozen=True)
 class QMIXConfig:
-    scenario: str = "normal"
-    """built-in scenario or TOML path (or a curriculum whose stages all have one swarm size)"""
-    total_steps: int = 1_000_000
-    """agent-steps to train for (one drone acting once is one step)"""
-    seed: int = 0
-    """seeds torch, epsilon-greedy draws, replay sampling and the env seeds"""
-    n_drones: int | None = None
-    """override every stage's swarm size (None: keep the scenario's)"""
-    episode_steps: int | None = None
-    """override every stage's episode length in control steps (None: keep)"""
-    overrides: dict = field(default_factory=dict)
-    """further dotted-key scenario overrides for every stage"""
-    n_envs: int = 2
-    """env copies collecting experience in parallel"""
-    subprocess: bool = True
-    """run each env copy in its own process (False: inline, for tests)"""
     buffer_steps: int = 5_000
     """joint env steps kept in the replay buffer (per env copy)"""
     batch_size: int = 64
@@ -82,14 +69,11 @@ class QMIXConfig:
     """units in the agent network's hidden layers"""
     mixer_embed: int = 32
     """mixing network hidden width"""
-    stage_budget: int = 0
-    """curriculum: agent-steps after which a stage is promoted anyway (0: only by its metric)"""
-    curriculum_stages: int = 0
-    """curriculum: use only its first K stages (0: all)"""
-    eval_every: int = 250_000
-    """agent-steps between deterministic evaluation episodes (0: none)"""
-    checkpoint_every: int = 250_000
-    """agent-steps between checkpoints"""
+
+    def __post_init__(self):
+        require(self, 1, "buffer_steps", "batch_size", "train_every", "target_every", "hidden", "mixer_embed")
+        require(self, 0, "learning_starts", "lr")
+        require(self, 0, "gamma", "eps_start", "eps_end", "eps_fraction", at_most=1)
 
 
 class Mixer(nn.Module):
@@ -111,133 +95,137 @@ class Mixer(nn.Module):
         return (hidden * w2).sum(-1) + self.v(state).squeeze(-1)
 
 
-def train(cfg: QMIXConfig, out_dir: Path | str, resume: bool = False, progress: bool = True,
-          eval_recorder=None) -> Path:
-    """Train; write checkpoints, TensorBoard logs and ``policy.pt`` under ``out_dir``; return policy.pt."""
-    torch.set_num_threads(1)
-    torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
-    schedule = Schedule.from_arg(cfg.scenario, cfg.stage_budget, cfg.curriculum_stages, **scenario_overrides(cfg))
-    sizes = {s.scenario.swarm.n_drones for s in schedule.stages}
-    if len(sizes) > 1:
-        raise ScenarioError(f"QMIX keeps one swarm size per run, but the stages use {sorted(sizes)} drones "
-                            "(pass --drones N, or use mappo for this curriculum)")
-    probe = make_env(schedule.stage.scenario)
-    obs_dim, state_dim, n = probe.obs_dim, probe.state_dim, len(probe.possible_agents)
-    n_act = len(action_table())
-    spec = {"obs_dim": obs_dim, "action": "discrete27", "n_agents": n}
-    qnet = QNetwork(obs_dim, n_act, cfg.hidden)
-    mixer = Mixer(n, state_dim, cfg.mixer_embed)
-    qnet_t, mixer_t = copy.deepcopy(qnet), copy.deepcopy(mixer)
-    params = list(qnet.parameters()) + list(mixer.parameters())
-    opt = torch.optim.Adam(params, lr=cfg.lr)
-    global_step, joint_steps, updates = 0, 0, 0
-    out_dir = Path(out_dir)
-    ckpt_path = out_dir / "checkpoints" / "last.pt"
-    if resume:
-        data = checkpoint.load(ckpt_path)
-        if data["algo"] != "qmix" or data["spec"] != spec:
-            raise checkpoint.CheckpointError(f"{ckpt_path}: a {data['algo']} run for {data['spec']}, not qmix for {spec}")
-        for name, mod in (("actor", qnet), ("mixer", mixer), ("actor_target", qnet_t), ("mixer_target", mixer_t)):
-            mod.load_state_dict(data["models"][name])
-        opt.load_state_dict(data["optim"]["opt"])
-        schedule.load_state_dict(data["extra"]["schedule"])
-        global_step, joint_steps, updates = (int(data["extra"][k]) for k in ("global_step", "joint_steps", "updates"))
-        checkpoint.restore_rng(data, rng)
-    run = Run(out_dir, "qmix", cfg, global_step, progress)
-    next_eval = (global_step // cfg.eval_every + 1) * cfg.eval_every if cfg.eval_every else math.inf
-    next_ckpt = (global_step // cfg.checkpoint_every + 1) * cfg.checkpoint_every if cfg.checkpoint_every else math.inf
+class Replay:
+    """Ring buffer of joint steps (E env copies each): observations, actions, masks, team reward."""
 
-    def save(path):
-        return checkpoint.save(path, algo="qmix", config=asdict(cfg), spec=spec,
-                               models={"actor": qnet, "mixer": mixer, "actor_target": qnet_t, "mixer_target": mixer_t},
-                               optim={"opt": opt},
-                               extra={"schedule": schedule.state_dict(), "global_step": global_step, "joint_steps": joint_steps,
-                                      "updates": updates, "stage": schedule.stage.name}, np_rng=rng)
+    def __init__(self, cap: int, n_envs: int, n: int, obs_dim: int, state_dim: int):
+        shp = (cap, n_envs)
+        self.obs = np.zeros((*shp, n, obs_dim), np.float32)
+        self.next_obs = np.zeros((*shp, n, obs_dim), np.float32)
+        self.state = np.zeros((*shp, state_dim), np.float32)
+        self.next_state = np.zeros((*shp, state_dim), np.float32)
+        self.act = np.zeros((*shp, n), np.int64)
+        self.alive = np.zeros((*shp, n), np.float32)
+        self.next_alive = np.zeros((*shp, n), np.float32)
+        self.rew = np.zeros(shp, np.float32)
+        self.terminated = np.zeros(shp, np.float32)
+        self.cap, self.pos, self.size = cap, 0, 0
 
-    E, cap = cfg.n_envs, cfg.buffer_steps
-    buf = {
-        "obs": np.zeros((cap, E, n, obs_dim), np.float32), "next_obs": np.zeros((cap, E, n, obs_dim), np.float32),
-        "state": np.zeros((cap, E, state_dim), np.float32), "next_state": np.zeros((cap, E, state_dim), np.float32),
-        "act": np.zeros((cap, E, n), np.int64), "alive": np.zeros((cap, E, n), np.float32),
-        "next_alive": np.zeros((cap, E, n), np.float32), "rew": np.zeros((cap, E), np.float32),
-        "done": np.zeros((cap, E), np.float32),
-    }
-    pos, size = 0, 0
+    def add(self, **arrays) -> None:
+        for k, v in arrays.items():
+            getattr(self, k)[self.pos] = v
+        self.pos, self.size = (self.pos + 1) % self.cap, min(self.size + 1, self.cap)
 
-    def update() -> float:
-        s = rng.integers(0, size, cfg.batch_size)
-        e = rng.integers(0, E, cfg.batch_size)
-        t = {k: torch.from_numpy(v[s, e]) for k, v in buf.items()}
+    def sample(self, rng: np.random.Generator, batch: int) -> dict[str, torch.Tensor]:
+        s, e = rng.integers(0, self.size, batch), rng.integers(0, self.obs.shape[1], batch)
+        names = ("obs", "next_obs", "state", "next_state", "act", "alive", "next_alive", "rew", "terminated")
+        return {k: torch.from_numpy(getattr(self, k)[s, e]) for k in names}
+
+
+def team_reward(rew: np.ndarray, alive: np.ndarray) -> np.ndarray:
+    """(E, N) per-drone rewards -> (E,) mean over the drones that acted."""
+    live = alive.sum(1)
+    return np.where(live > 0, (rew * alive).sum(1) / np.maximum(live, 1), 0.0)
+
+
+class Learner:
+    """QMIX's collection and update; the scaffold (``agents.scaffold``) runs the rest."""
+
+    name = algo = "qmix"
+    Config = QMIXConfig
+
+    def __init__(self, exp: ExperimentConfig, cfg: QMIXConfig, schedule):
+        sizes = {s.scenario.swarm.n_drones for s in schedule.stages}
+        if len(sizes) > 1:
+            raise ScenarioError(f"QMIX keeps one swarm size per run, but the stages use {sorted(sizes)} drones "
+                                "(pass --drones N, or use mappo for this curriculum)")
+        self.exp, self.cfg = exp, cfg
+        self.rng = np.random.default_rng(exp.seed)
+        probe = make_env(schedule.stage.scenario)
+        self.obs_dim, self.state_dim, self.n = probe.obs_dim, probe.state_dim, len(probe.possible_agents)
+        self.n_act = len(action_table())
+        self.spec = {"obs_dim": self.obs_dim, "action": "discrete27", "n_agents": self.n}
+        self.qnet = QNetwork(self.obs_dim, self.n_act, cfg.hidden)
+        self.mixer = Mixer(self.n, self.state_dim, cfg.mixer_embed)
+        self.qnet_t, self.mixer_t = copy.deepcopy(self.qnet), copy.deepcopy(self.mixer)
+        self.params = list(self.qnet.parameters()) + list(self.mixer.parameters())
+        self.opt = torch.optim.Adam(self.params, lr=cfg.lr)
+        self.buf = Replay(cfg.buffer_steps, exp.n_envs, self.n, self.obs_dim, self.state_dim)
+        self.joint_steps, self.updates = 0, 0
+        self.vec = None
+
+    def modules(self) -> dict:
+        return {"actor": self.qnet, "mixer": self.mixer, "actor_target": self.qnet_t, "mixer_target": self.mixer_t}
+
+    def optimizers(self) -> dict:
+        return {"opt": self.opt}
+
+    def state_dict(self) -> dict:
+        return {"joint_steps": self.joint_steps, "updates": self.updates}
+
+    def load_state_dict(self, d: dict) -> None:
+        self.joint_steps, self.updates = int(d["joint_steps"]), int(d["updates"])
+
+    def policy(self) -> MarlPolicy:
+        return MarlPolicy("qmix", self.qnet, "qmix")
+
+    def start(self, scenario) -> None:
+        self.vec = VecEnv(scenario, self.exp.n_envs, seed=self.exp.worker_seed(self.joint_steps), discrete=True,
+                          subprocess=self.exp.subprocess)
+        self.cur = self.vec.reset()
+
+    def stop(self) -> None:
+        if self.vec is not None:
+            self.vec.close()
+            self.vec = None
+
+    def epsilon(self, global_step: int) -> float:
+        c = self.cfg
+        frac = max(0.0, 1 - global_step / (c.eps_fraction * self.exp.total_steps))
+        return c.eps_end + (c.eps_start - c.eps_end) * frac
+
+    def iterate(self, run) -> int:
+        """One joint step of every env copy, then a gradient step when due."""
+        cfg, (obs, alive, state) = self.cfg, self.cur
+        E, n = self.vec.n_envs, self.n
+        eps = self.epsilon(run.global_step)
+        with torch.no_grad():
+            greedy = self.qnet(torch.from_numpy(obs).reshape(-1, self.obs_dim)).argmax(-1).numpy().reshape(E, n)
+        explore = self.rng.random((E, n)) < eps
+        act = np.where(explore, self.rng.integers(0, self.n_act, (E, n)), greedy)
+        st = self.vec.step(act)
+        lost_all = ~st.next_alive.any(1) & ~st.truncated.any(1)
+        self.buf.add(obs=obs, next_obs=st.next_obs, state=state, next_state=st.next_state, act=act, alive=alive,
+                     next_alive=st.next_alive, rew=team_reward(st.reward, alive), terminated=lost_all)
+        self.cur = (st.obs, st.alive, st.state)
+        n_new = int(alive.sum())
+        self.joint_steps += 1
+        for info in st.infos:
+            if "episode" in info:
+                run.episode(info, n, run.global_step + n_new)
+        if self.buf.size >= cfg.learning_starts and self.joint_steps % cfg.train_every == 0:
+            loss = self.learn()
+            self.updates += 1
+            if self.updates % cfg.target_every == 0:
+                self.qnet_t.load_state_dict(self.qnet.state_dict())
+                self.mixer_t.load_state_dict(self.mixer.state_dict())
+            if self.updates % 20 == 0:
+                run.log({"losses/td": loss, "charts/epsilon": eps}, run.global_step + n_new)
+        return n_new
+
+    def learn(self) -> float:
+        cfg, n, t = self.cfg, self.n, self.buf.sample(self.rng, self.cfg.batch_size)
         b = cfg.batch_size
-        q = qnet(t["obs"].reshape(b * n, -1)).reshape(b, n, n_act)
+        q = self.qnet(t["obs"].reshape(b * n, -1)).reshape(b, n, self.n_act)
         q_taken = q.gather(-1, t["act"][..., None]).squeeze(-1) * t["alive"]
         with torch.no_grad():
-            nq = qnet(t["next_obs"].reshape(b * n, -1)).reshape(b, n, n_act)
-            nq_t = qnet_t(t["next_obs"].reshape(b * n, -1)).reshape(b, n, n_act)
+            nq = self.qnet(t["next_obs"].reshape(b * n, -1)).reshape(b, n, self.n_act)
+            nq_t = self.qnet_t(t["next_obs"].reshape(b * n, -1)).reshape(b, n, self.n_act)
             best = nq_t.gather(-1, nq.argmax(-1, keepdim=True)).squeeze(-1) * t["next_alive"]
-            target = t["rew"] + cfg.gamma * (1 - t["done"]) * mixer_t(best, t["next_state"])
-        loss = ((mixer(q_taken, t["state"]) - target) ** 2).mean()
-        opt.zero_grad()
+            target = t["rew"] + cfg.gamma * (1 - t["terminated"]) * self.mixer_t(best, t["next_state"])
+        loss = ((self.mixer(q_taken, t["state"]) - target) ** 2).mean()
+        self.opt.zero_grad()
         loss.backward()
-        nn.utils.clip_grad_norm_(params, 10.0)
-        opt.step()
+        nn.utils.clip_grad_norm_(self.params, 10.0)
+        self.opt.step()
         return loss.item()
-
-    vec = None
-    try:
-        while global_step < cfg.total_steps:
-            if vec is None:
-                vec = VecEnv(schedule.stage.scenario, E, seed=cfg.seed * 1_000_003 + joint_steps, discrete=True,
-                             subprocess=cfg.subprocess)
-                obs, alive, state = vec.reset()
-            eps = cfg.eps_end + (cfg.eps_start - cfg.eps_end) * max(0.0, 1 - global_step / (cfg.eps_fraction * cfg.total_steps))
-            with torch.no_grad():
-                greedy = qnet(torch.from_numpy(obs).reshape(-1, obs_dim)).argmax(-1).numpy().reshape(E, n)
-            explore = rng.random((E, n)) < eps
-            act = np.where(explore, rng.integers(0, n_act, (E, n)), greedy)
-            next_obs, next_alive, next_state, rew, done, infos = vec.step(act)
-            ended = np.array(["episode" in info for info in infos])
-            live = alive.sum(1)
-            team = np.where(live > 0, (rew * alive).sum(1) / np.maximum(live, 1), 0.0)
-            for k, v in (("obs", obs), ("next_obs", next_obs), ("state", state), ("next_state", next_state), ("act", act),
-                         ("alive", alive), ("next_alive", next_alive & ~done), ("rew", team), ("done", ended)):
-                buf[k][pos] = v
-            pos, size = (pos + 1) % cap, min(size + 1, cap)
-            n_new = int(alive.sum())
-            global_step += n_new
-            schedule.add_steps(n_new)
-            joint_steps += 1
-            for info in infos:
-                if "episode" in info:
-                    run.episode(info, n, global_step)
-                    schedule.record(info["episode"])
-            obs, alive, state = next_obs, next_alive, next_state
-            if size >= cfg.learning_starts and joint_steps % cfg.train_every == 0:
-                loss = update()
-                updates += 1
-                if updates % cfg.target_every == 0:
-                    qnet_t.load_state_dict(qnet.state_dict())
-                    mixer_t.load_state_dict(mixer.state_dict())
-                if updates % 20 == 0:
-                    run.scalars({"losses/td": loss, "charts/epsilon": eps, "curriculum/stage": schedule.index}, global_step)
-                    run.advance(global_step)
-            reason = schedule.maybe_promote(global_step)
-            if reason:
-                run.bar.write(f"curriculum: promoted to stage {schedule.index} '{schedule.stage.name}' by {reason}")
-                vec.close()
-                vec = None
-            if global_step >= next_eval:
-                next_eval += cfg.eval_every
-                maybe_evaluate(run, MarlPolicy("qmix", qnet, "qmix"), schedule.stage.scenario, global_step,
-                               seed=cfg.seed + 10_000, eval_recorder=eval_recorder)
-                qnet.train()
-            if global_step >= next_ckpt:
-                next_ckpt += cfg.checkpoint_every
-                save(ckpt_path)
-    finally:
-        if vec is not None:
-            vec.close()
-        run.close()
-    save(ckpt_path)
-    return checkpoint.export_policy(ckpt_path, run.policy_path)

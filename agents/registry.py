@@ -5,22 +5,23 @@ Every tool that takes ``--policy`` / ``--policies`` goes through :func:`make_pol
 
 from __future__ import annotations
 
-import importlib
 from pathlib import Path
 
-from agents.policy import Policy
+from agents.baselines import RandomWalk, RulePatrol
+from agents.central import CentralControl
+from agents.idleness import IdlenessPatroller
+from agents.marl_policy import load_checkpoint, load_shipped
+from agents.policy import Policy, PolicyError
 
 BUILTIN = {
-    "random": ("agents.baselines", "RandomWalk", "uncoordinated random walk with battery return"),
-    "rule": ("agents.baselines", "RulePatrol", "fixed lawnmower per corridor segment"),
-    "central": ("agents.central", "CentralControl", "central planner over the comms model"),
-    "idleness": ("agents.idleness", "IdlenessPatroller", "decentralized idleness-greedy Voronoi patrol"),
-    "marl": ("agents.marl_policy", "load_shipped", "the shipped MAPPO policy"),
+    "random": RandomWalk,  # uncoordinated random walk with battery return
+    "rule": RulePatrol,  # fixed lawnmower per corridor segment
+    "central": CentralControl,  # central planner over the comms model
+    "idleness": IdlenessPatroller,  # decentralized idleness-greedy Voronoi patrol
+    "marl": load_shipped,  # the shipped MAPPO policy (reads the env's observation size)
 }
 
-
-class PolicyError(ValueError):
-    """Unknown policy name or unreadable checkpoint."""
+__all__ = ["BUILTIN", "PolicyError", "make_policy", "policy_names"]
 
 
 def policy_names() -> list[str]:
@@ -30,19 +31,11 @@ def policy_names() -> list[str]:
 def make_policy(name: str, env=None) -> Policy:
     """A built-in name, or a path to a checkpoint (``.pt``) of a trained policy."""
     if name in BUILTIN:
-        module, attr, _ = BUILTIN[name]
-        try:
-            factory = getattr(importlib.import_module(module), attr)
-        except (ImportError, AttributeError) as e:
-            raise PolicyError(f"policy '{name}' is not available in this build: {e}") from None
-        return factory(env) if attr.startswith("load") else factory()
+        factory = BUILTIN[name]
+        return factory(env) if factory is load_shipped else factory()
     p = Path(name)
     if p.suffix == ".pt" or p.exists():
         if not p.is_file():
             raise PolicyError(f"{name}: no such checkpoint file")
-        try:
-            loader = importlib.import_module("agents.marl_policy").load_checkpoint
-        except (ImportError, AttributeError) as e:
-            raise PolicyError(f"{name}: checkpoints need the MARL policy module: {e}") from None
-        return loader(p, env)
+        return load_checkpoint(p, env)
     raise PolicyError(f"unknown policy '{name}' (built-ins: {', '.join(BUILTIN)}; or a .pt checkpoint path)")

@@ -1,30 +1,62 @@
 """Vectorized rollouts for the MARL trainers: several env copies, in subprocesses or inline.
 
     vec = VecEnv(scenario, n_envs=2, seed=0, subprocess=True)
-    obs, alive, state = vec.reset()           # (E, N, obs_dim), (E, N) bool, (E, state_dim)
-    obs, alive, state, rew, done, infos = vec.step(actions)   # actions (E, N, 5) or (E, N) ints
+    obs, alive, state = vec.reset()      # (E, N, obs_dim), (E, N) bool, (E, state_dim)
+    step = vec.step(actions)             # actions (E, N, 5), or (E, N) ints with discrete=True
+    step.terminated, step.truncated      # (E, N) bool, kept apart
+    step.next_obs, step.next_state       # the real observation after the step (final at an episode end)
+    step.obs, step.alive, step.state     # what the policy acts on next (after an auto-reset)
+    step.acted                           # (E, N) bool: the drones this step's transition is for
 
 Each copy holds a ``twin`` env with a fixed swarm size N, so per-agent data is a
-dense (E, N, ...) array: ``alive[e, i]`` says drone i is flying (its row of
-``obs`` is real), ``done[e, i]`` says drone i's trajectory ended this step (lost,
-or the episode ended). Finished episodes reset at once with the next seed drawn
-from that copy's own ``numpy.random.Generator`` (seeded from ``seed`` and the
-copy index), and ``infos[e]["episode"]`` then carries the episode's metrics
-(``twin.metrics.EpisodeMetrics.summary()``), its team reward and the summed
-reward terms. Results depend only on the seed and the actions, not on timing,
-so subprocess and inline runs give the same data.
+dense (E, N, ...) array: ``alive[e, i]`` says drone i is flying (its row of ``obs`` is
+real); ``acted[e, i]`` that it was flying before this step. ``terminated[e, i]``: drone i was lost this step (a true
+end, nothing to bootstrap from); ``truncated[e, i]``: the episode hit its time limit
+with drone i still flying (bootstrap from ``next_obs``, which is its real final
+observation, not the first of the next episode). Finished episodes reset at once
+with the next seed drawn from that copy's own ``numpy.random.Generator`` (seeded from
+``seed`` and the copy index); ``infos[e]["episode"]`` then carries the episode's
+metrics (``twin.metrics.EpisodeMetrics.summary()``) and team reward, and
+``infos[e]["reward_terms"]`` the summed reward terms. Results depend only on the seed
+and the actions, not on timing, so subprocess and inline runs give the same data.
+A worker that raises sends its traceback back; ``step``/``reset`` re-raise it as
+:class:`WorkerError` instead of hanging.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import traceback
+from typing import NamedTuple
 
 import numpy as np
 
 from twin import REWARD_TERMS, make_env
 from twin.metrics import EpisodeMetrics
 from twin.wrappers import DiscreteActions
+
+
+class WorkerError(RuntimeError):
+    """An env copy in a worker process raised; the message carries its traceback."""
+
+
+class VecStep(NamedTuple):
+    obs: np.ndarray
+    alive: np.ndarray
+    state: np.ndarray
+    acted: np.ndarray
+    reward: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    next_obs: np.ndarray
+    next_state: np.ndarray
+    infos: list[dict]
+
+    @property
+    def next_alive(self) -> np.ndarray:
+        """Drones whose trajectory goes on from ``next_obs`` (acted, not lost): the bootstrap mask."""
+        return self.acted & ~self.terminated
 
 
 class EnvCopy:
@@ -40,60 +72,69 @@ class EnvCopy:
         self.base.add_listener(self.metrics)
         self.n = len(self.base.possible_agents)
         self.index = self.base.agent_index
+        self.alive = np.zeros(self.n, dtype=bool)
 
     def reset(self):
         self.ep_reward = 0.0
         self.ep_terms = dict.fromkeys(REWARD_TERMS, 0.0)
         obs, _ = self.env.reset(seed=int(self.rng.integers(0, 2**31 - 1)))
-        return self._pack(obs)
+        o = self._dense(obs)
+        self.alive = self._mask(self.env.agents)
+        return o, self.alive.copy(), self.base.state()
 
-    def _pack(self, obs):
+    def _dense(self, obs: dict) -> np.ndarray:
         o = np.zeros((self.n, self.base.obs_dim), dtype=np.float32)
-        alive = np.zeros(self.n, dtype=bool)
-        for a in self.env.agents:
-            i = self.index[a]
-            o[i] = obs[a]
-            alive[i] = True
-        return o, alive, self.base.state()
+        for a, v in obs.items():
+            o[self.index[a]] = v
+        return o
+
+    def _mask(self, agents) -> np.ndarray:
+        m = np.zeros(self.n, dtype=bool)
+        m[[self.index[a] for a in agents]] = True
+        return m
 
     def step(self, actions: np.ndarray):
-        act = {a: actions[self.index[a]] for a in self.env.agents}
-        obs, rew, term, trunc, infos = self.env.step(act)
+        alive = self.alive
+        obs, rew, term, trunc, infos = self.env.step({a: actions[self.index[a]] for a in self.env.agents})
         r = np.zeros(self.n, dtype=np.float32)
-        done = np.zeros(self.n, dtype=bool)
+        terminated, truncated = np.zeros(self.n, dtype=bool), np.zeros(self.n, dtype=bool)
         for a, v in rew.items():
             i = self.index[a]
-            r[i] = v
-            done[i] = term[a] or trunc[a]
+            r[i], terminated[i], truncated[i] = v, term[a], trunc[a]
             for k, x in infos[a]["reward_terms"].items():
                 self.ep_terms[k] += x
         self.ep_reward += float(r.sum())
+        next_obs, next_state = self._dense(obs), self.base.state()
         info = {}
-        if not self.env.agents:
-            ep = self.metrics.summary()
-            ep["episode_reward"] = self.ep_reward
-            info["episode"] = ep
-            info["reward_terms"] = dict(self.ep_terms)
-            o, alive, state = self.reset()
+        if self.env.agents:
+            o, self.alive = next_obs, self._mask(self.env.agents)
+            cur = (o, self.alive.copy(), next_state)
         else:
-            o, alive, state = self._pack(obs)
-        return o, alive, state, r, done, info
+            info = {"episode": {**self.metrics.summary(), "episode_reward": self.ep_reward},
+                    "reward_terms": dict(self.ep_terms)}
+            cur = self.reset()
+        return cur, (alive, r, terminated, truncated, next_obs, next_state, info)
 
 
 def _worker(conn, scenario, seed, discrete):
     import torch
 
     torch.set_num_threads(1)
-    copy = EnvCopy(scenario, seed, discrete)
+    try:
+        copy = EnvCopy(scenario, seed, discrete)
+    except Exception:
+        conn.send(("error", traceback.format_exc()))
+        return
+    conn.send(("ok", None))
     while True:
         cmd, arg = conn.recv()
-        if cmd == "reset":
-            conn.send(copy.reset())
-        elif cmd == "step":
-            conn.send(copy.step(arg))
-        elif cmd == "close":
+        if cmd == "close":
             conn.close()
             return
+        try:
+            conn.send(("ok", copy.reset() if cmd == "reset" else copy.step(arg)))
+        except Exception:
+            conn.send(("error", traceback.format_exc()))
 
 
 class VecEnv:
@@ -108,49 +149,63 @@ class VecEnv:
         self.state_dim = probe.state_dim
         self.scenario = probe.scenario
         self.subprocess = subprocess
+        self.conns, self.procs, self.copies = [], [], []
         if subprocess:
-            for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-                os.environ.setdefault(var, "1")  # inherited by the workers: one BLAS thread each
-            ctx = mp.get_context("spawn")
-            self.conns, self.procs = [], []
-            for s in seeds:
-                parent, child = ctx.Pipe()
-                p = ctx.Process(target=_worker, args=(child, probe.scenario, s, discrete), daemon=True)
-                p.start()
-                child.close()
-                self.conns.append(parent)
-                self.procs.append(p)
+            self._start_workers(seeds, discrete)
         else:
             self.copies = [EnvCopy(probe.scenario, s, discrete) for s in seeds]
 
-    def _stack(self, results):
-        obs, alive, state = zip(*[r[:3] for r in results], strict=True)
-        return np.stack(obs), np.stack(alive), np.stack(state)
+    def _start_workers(self, seeds, discrete) -> None:
+        for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ.setdefault(var, "1")  # inherited by the workers: one BLAS thread each
+        ctx = mp.get_context("spawn")
+        for s in seeds:
+            parent, child = ctx.Pipe()
+            p = ctx.Process(target=_worker, args=(child, self.scenario, s, discrete), daemon=True)
+            p.start()
+            child.close()
+            self.conns.append(parent)
+            self.procs.append(p)
+        self._gather()
+
+    def _gather(self) -> list:
+        out = []
+        for k, c in enumerate(self.conns):
+            try:
+                status, payload = c.recv()
+            except EOFError:
+                raise WorkerError(f"env worker {k} died (exit code {self.procs[k].exitcode})") from None
+            if status == "error":
+                raise WorkerError(f"env worker {k} raised:\n{payload}")
+            out.append(payload)
+        return out
+
+    def _call(self, cmd: str, args) -> list:
+        if not self.subprocess:
+            return [c.reset() if cmd == "reset" else c.step(a) for c, a in zip(self.copies, args, strict=True)]
+        for c, a in zip(self.conns, args, strict=True):
+            c.send((cmd, a))
+        return self._gather()
 
     def reset(self):
-        if self.subprocess:
-            for c in self.conns:
-                c.send(("reset", None))
-            res = [c.recv() for c in self.conns]
-        else:
-            res = [c.reset() for c in self.copies]
-        return self._stack(res)
+        res = self._call("reset", [None] * self.n_envs)
+        return tuple(np.stack(x) for x in zip(*res, strict=True))
 
-    def step(self, actions: np.ndarray):
-        if self.subprocess:
-            for c, a in zip(self.conns, actions, strict=True):
-                c.send(("step", a))
-            res = [c.recv() for c in self.conns]
-        else:
-            res = [c.step(a) for c, a in zip(self.copies, actions, strict=True)]
-        obs, alive, state = self._stack(res)
-        rew = np.stack([r[3] for r in res])
-        done = np.stack([r[4] for r in res])
-        return obs, alive, state, rew, done, [r[5] for r in res]
+    def step(self, actions: np.ndarray) -> VecStep:
+        res = self._call("step", list(actions))
+        cur = [np.stack(x) for x in zip(*[r[0] for r in res], strict=True)]
+        alive, rew, term, trunc, nobs, nstate, infos = zip(*[r[1] for r in res], strict=True)
+        return VecStep(*cur, np.stack(alive), np.stack(rew), np.stack(term), np.stack(trunc),
+                       np.stack(nobs), np.stack(nstate), list(infos))
 
     def close(self) -> None:
-        if self.subprocess:
-            for c in self.conns:
+        for c in self.conns:
+            try:
                 c.send(("close", None))
-            for p in self.procs:
-                p.join(timeout=5)
+            except (BrokenPipeError, OSError):
+                pass
+        for p in self.procs:
+            p.join(timeout=5)
+            if p.is_alive():
+                p.terminate()
+        self.conns, self.procs = [], []

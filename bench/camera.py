@@ -24,7 +24,8 @@ import torch
 
 import twin
 from twin.camera import VEHICLE, Camera, SceneObjects
-from twin.detector import ClassicalDetector, CNNDetector, sample_frames
+from twin.detector import ClassicalDetector, CNNDetector
+from twin.detector_training import sample_frames
 from twin.terrain import build_map
 
 
@@ -68,7 +69,8 @@ def main() -> None:
     vis = np.full(args.batch, 1e4)
     zero = np.zeros(args.batch)
     objs_xy = data.intruder_xy
-    objs = SceneObjects.from_world(np.arange(len(objs_xy)), objs_xy, (data.intruder_kind == VEHICLE).astype(int), data.decoy_xy)
+    is_vehicle = (data.intruder_kind == VEHICLE).astype(int)
+    objs = SceneObjects.from_world(np.arange(len(objs_xy)), objs_xy, is_vehicle, data.decoy_xy)
     frames = args.reps * args.batch
 
     def timed(fn):

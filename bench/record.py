@@ -12,9 +12,10 @@ machine disturbs far less than wall time; both are printed.
 fixed, smoothed noise texture that moves with the drone) for every scanning drone,
 because the episode flies the analytic sensor, which renders none (the camera's own
 cost is bench/camera.py's; with it the env is 8-9x slower and the recorders' share
-smaller); it measures the recorder's JPEG + write cost, not the camera's rendering. The overheads are relative to the metrics-only
-run (what ``simulate`` always attaches: ``EpisodeMetrics``, which also makes the env
-build step records and the coverage grid).
+smaller); it measures the recorder's JPEG + write cost, not the camera's rendering.
+The overheads are relative to the metrics-only run (what ``simulate`` always
+attaches: ``EpisodeMetrics``, which also makes the env build step records and the
+coverage grid).
 """
 
 from __future__ import annotations
@@ -120,7 +121,10 @@ def main() -> None:
             cpu[name], wall[name] = min(cpu[name], c), min(wall[name], w)
     base_c, base_w = cpu["metrics only"], wall["metrics only"]
     print(f"normal, {args.drones} drones, {args.steps} steps, best of {args.repeats} (whole episode, policy included)")
-    print(f"  {'configuration':<18} {'steps/s':>8} {'CPU ms/step':>12} {'CPU vs metrics':>15} {'wall vs metrics':>16}  file")
+    print(
+        f"  {'configuration':<18} {'steps/s':>8} {'CPU ms/step':>12} "
+        f"{'CPU vs metrics':>15} {'wall vs metrics':>16}  file"
+    )
     files = {"MCAP, no images": out / "noimg0.mcap", "MCAP + images": out / "img0.mcap", "Rerun .rrd": out / "rr0.rrd"}
     for name in configs:
         size = f"{files[name].stat().st_size / 2**20:.2f} MiB" if name in files else ""

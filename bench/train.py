@@ -18,6 +18,7 @@ started at which the mean of the last 4 training episodes first exceeded it.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import importlib
 import tempfile
 import time
@@ -25,16 +26,19 @@ from pathlib import Path
 
 import numpy as np
 
-ALGOS = {"mappo": "MAPPOConfig", "maddpg": "MADDPGConfig", "qmix": "QMIXConfig"}
+ALGOS = ("mappo", "maddpg", "qmix")
 
 
 def throughput(algo: str, n: int, steps: int, seed: int = 0) -> float:
+    from agents.scaffold import train
+
     mod = importlib.import_module(f"agents.{algo}")
-    cfg = getattr(mod, ALGOS[algo])(scenario="normal", n_drones=n, total_steps=steps, seed=seed,
-                                     eval_every=0, checkpoint_every=0)
+    exp = dataclasses.replace(mod.EXPERIMENT, scenario="normal", n_drones=n, total_steps=steps, seed=seed,
+                              eval_every=0, checkpoint_every=0)
+    cfg = mod.Learner.Config()
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
-        mod.train(cfg, Path(tmp), progress=False)
+        train(mod.Learner, exp, cfg, Path(tmp), progress=False)
         wall = time.perf_counter() - t0
     return steps / wall
 
@@ -42,7 +46,7 @@ def throughput(algo: str, n: int, steps: int, seed: int = 0) -> float:
 def baseline_coverage(names: list[str], seeds: list[int]) -> dict[str, float]:
     import twin
     from agents import PolicyError, make_policy
-    from bordertwin.runner import run_episode
+    from agents.episode import run_episode
 
     out = {}
     for name in names:
@@ -66,7 +70,8 @@ def time_to_target(run_dir: Path, target: float) -> tuple[float | None, float, f
     tb = next((run_dir / "tb").iterdir())
     ea = EventAccumulator(str(tb), size_guidance={"scalars": 0})
     ea.Reload()
-    stage = {e.step: e.value for e in ea.Scalars("curriculum/stage")} if "curriculum/stage" in ea.Tags()["scalars"] else {}
+    has_stage = "curriculum/stage" in ea.Tags()["scalars"]
+    stage = {e.step: e.value for e in ea.Scalars("curriculum/stage")} if has_stage else {}
     cov = ea.Scalars("train/coverage_pct")
     start = min(e.wall_time for e in ea.Scalars("charts/agent_steps_per_s"))
     end = max(e.wall_time for e in ea.Scalars("charts/agent_steps_per_s"))

@@ -5,29 +5,31 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import pkgutil
 import sys
+from pathlib import Path
 
 import bordertwin
 import bordertwin.commands
+from bordertwin.keyvalues import KeyValueError
 
 
 class CliError(Exception):
     """A user error: printed as one line, exit status 2."""
 
 
-def key_values(items: list[str], what: str = "--set") -> dict:
-    """``["a.b=1", "c=[1, 2]"]`` -> ``{"a.b": 1, "c": [1, 2]}``: values are JSON, else strings."""
-    out = {}
-    for item in items:
-        if "=" not in item:
-            raise CliError(f"{what} expects KEY=VALUE, got {item!r}")
-        k, v = item.split("=", 1)
-        try:
-            out[k.strip()] = json.loads(v.strip())
-        except json.JSONDecodeError:
-            out[k.strip()] = v.strip()
+RUNS_DIR = Path("runs")
+
+
+def new_run_dir(prefix: str, root: str | Path = RUNS_DIR) -> Path:
+    """A fresh folder ``root/prefix-NNN`` (the first free number), created: a command's default ``--out``."""
+    root = Path(root)
+    root.mkdir(parents=True, exist_ok=True)
+    k = 0
+    while (root / f"{prefix}-{k:03d}").exists():
+        k += 1
+    out = root / f"{prefix}-{k:03d}"
+    out.mkdir()
     return out
 
 
@@ -51,6 +53,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     from agents.registry import PolicyError
+    from recorders import RecorderError
     from twin.config import ScenarioError
 
     parser = build_parser()
@@ -60,7 +63,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         return int(args.func(args) or 0)
-    except (CliError, ScenarioError, PolicyError) as e:
+    except (CliError, KeyValueError, RecorderError, ScenarioError, PolicyError) as e:
         print(f"bordertwin {args.command}: error: {e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

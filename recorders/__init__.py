@@ -5,11 +5,15 @@
 * :class:`RerunRecorder` (``recorders.rerun_recorder``): a Rerun recording, to ``.rrd``
   and/or a live viewer.
 
-``bordertwin.recording.attach_recorders`` wires them to an env and names the files;
+* :func:`attach_recorders` / :func:`close_recorders` (``recorders.session``): wire them
+  to an env under named files, and finish them; :class:`RecorderError` when they cannot start.
+
 ``docs/recording.md`` describes the file contents.
 """
 
 from recorders.mcap_recorder import EPOCH_NS, McapRecorder, sim_ns
-from recorders.rerun_recorder import RerunRecorder
+from recorders.rerun_recorder import HEATMAP_EVERY, RerunRecorder
+from recorders.session import RecorderError, attach_recorders, close_recorders
 
-__all__ = ["EPOCH_NS", "McapRecorder", "RerunRecorder", "sim_ns"]
+__all__ = ["EPOCH_NS", "HEATMAP_EVERY", "McapRecorder", "RecorderError", "RerunRecorder", "attach_recorders",
+           "close_recorders", "sim_ns"]

@@ -25,8 +25,7 @@ File layout (zstd chunks, Foxglove protobuf schemas; log times are simulation ti
 * ``/events`` ``foxglove.Log``: one per ``twin.records.Event``.
 * ``/bordertwin/metrics`` and ``/bordertwin/state``: see ``recorders.schema``; the
   state carries the cells seen each step, from which readers rebuild the truth
-  coverage grid of every step (``coverage=False`` leaves them out and stops asking
-  the env for the grid).
+  coverage grid of every step.
 
 A recorder killed mid-episode leaves a file without summary; readers keep every
 complete chunk (``replay.reader``). The file is flushed after every finished chunk.
@@ -63,7 +62,7 @@ from recorders.schema import (
     header_to_json,
 )
 from recorders.wire import PackedItems, field_record
-from twin.records import EpisodeHeader, StepRecord
+from twin.records import ACTIVE, EpisodeHeader, StepRecord
 
 EPOCH_NS = 1_767_225_600 * 10**9  # 2026-01-01T00:00:00Z, time zero of every episode
 METADATA_NAME = "bordertwin"
@@ -102,13 +101,13 @@ class McapRecorder:
     """Env listener writing one MCAP file per episode."""
 
     def __init__(self, path: str | Path, *, metadata: dict[str, str] | None = None, images: bool = True,
-                 chunk_size: int = 256 * 1024, coverage: bool = True):
+                 chunk_size: int = 256 * 1024):
         self.path = Path(path)  # file of the first episode
         self.metadata = dict(metadata or {})  # extra metadata: policy, checkpoint_hash, scenario_resolved...
         self.images = images  # write camera frames when records carry them
         self.wants_camera_frames = images  # ask the env for them (camera sensor only)
         self.chunk_size = chunk_size  # bytes of messages per zstd chunk (what a hard kill can lose)
-        self.wants_coverage_grid = coverage  # record the cells seen each step (needs the env's grid)
+        self.wants_coverage_grid = True  # record the cells seen each step (needs the env's grid)
         self.paths: list[Path] = []  # every file written, in order
         self._writer: Writer | None = None
 
@@ -173,7 +172,7 @@ class McapRecorder:
             self._pos = pos
 
     def _metrics(self, rec: StepRecord) -> Metrics:
-        alive = rec.status == 0
+        alive = rec.status == ACTIVE
         self._detections += int(rec.alert_first.sum())
         self._false_alarms += int((rec.alert_intruder < 0).sum())
         return Metrics(t_s=rec.t_s, coverage_pct=100.0 * rec.coverage_frac, idleness_mean_s=rec.idleness_mean_s,
@@ -186,7 +185,7 @@ class McapRecorder:
 
     def _scene(self, rec: StepRecord, t_ns: int) -> bytes:
         """The step's SceneUpdate, serialized; the drone entity is packed with numpy (recorders.wire)."""
-        alive = rec.status == 0
+        alive = rec.status == ACTIVE
         pos, alt = rec.pos_m[alive], rec.alt_msl_m[alive]
         color = np.where(rec.docked[alive, None], STATE_RGB["dock"],
                          np.where(rec.scanning[alive, None], STATE_RGB["scan"], STATE_RGB["cruise"]))

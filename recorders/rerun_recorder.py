@@ -36,13 +36,14 @@ import rerun as rr
 import rerun.blueprint as rrb
 
 from recorders.schema import encode_jpeg, event_text
-from twin.records import EpisodeHeader, StepRecord
+from twin.records import ACTIVE, EpisodeHeader, StepRecord
 
 STATE_COLORS = {"cruise": (50, 100, 255), "scan": (30, 200, 60), "dock": (128, 128, 128), "lost": (230, 30, 30)}
 EVENT_LEVELS = {"failure": "ERROR", "crash": "ERROR", "battery_empty": "ERROR", "false_alarm": "WARN",
                 "comms_loss": "WARN", "jam_enter": "WARN", "no_fly_enter": "WARN"}
 CAMERA_GRID = 4  # cameras shown in the blueprint's camera tab
 PLOTS = ("coverage_pct", "mean_battery_wh", "detections", "reward", "drones_alive")
+HEATMAP_EVERY = 10  # steps between coverage heatmaps
 
 
 def blueprint(n_drones: int) -> rrb.Blueprint:
@@ -65,8 +66,8 @@ class RerunRecorder:
     """Env listener logging one episode to Rerun."""
 
     def __init__(self, rrd_path: str | Path | None = None, *, live: str | None = None, images: bool = True,
-                 name: str = "bordertwin", heatmap_every: int = 10, flush_every: int | None = None,
-                 camera_fov_deg: float = 70.0, camera_px: int = 128, connect_url: str | None = None):
+                 name: str = "bordertwin", heatmap_every: int = HEATMAP_EVERY, flush_every: int | None = None,
+                 camera_fov_deg: float = 70.0, camera_px: int = 128):
         if rrd_path is None and live is None:
             raise ValueError("RerunRecorder needs an rrd_path, live='spawn'|'connect', or both")
         self.rrd_path = Path(rrd_path) if rrd_path is not None else None  # .rrd file to write
@@ -78,7 +79,6 @@ class RerunRecorder:
         self.flush_every = flush_every or (10 if live else 200)  # steps buffered per send_columns
         self.camera_fov_deg = camera_fov_deg  # drawn frustum of the nadir camera
         self.camera_px = camera_px  # frame side in pixels (the pinhole's resolution)
-        self.connect_url = connect_url  # gRPC url for live="connect" (None: the default local viewer)
         self.stream: rr.RecordingStream | None = None
         self._step = 0
 
@@ -100,7 +100,7 @@ class RerunRecorder:
         if self.live == "spawn":
             s.spawn(connect=False)
         if self.live in ("spawn", "connect"):
-            sinks.append(rr.GrpcSink(self.connect_url) if self.connect_url else rr.GrpcSink())
+            sinks.append(rr.GrpcSink())
         s.set_sinks(*sinks, default_blueprint=bp)
         s.send_recording_name(self.name)
         self._log_static(h)
@@ -124,8 +124,8 @@ class RerunRecorder:
         ang = np.linspace(0, 2 * np.pi, 65)
         circle = np.stack([np.cos(ang), np.sin(ang)], 1)
         if len(h.jam_radius_m):
-            s.log("world/map/jamming", rr.LineStrips3D([lift(c + r * circle) for c, r in zip(h.jam_center, h.jam_radius_m, strict=True)],
-                                                       colors=[(180, 80, 255)], radii=[2.0]), static=True)
+            rings = [lift(c + r * circle) for c, r in zip(h.jam_center, h.jam_radius_m, strict=True)]
+            s.log("world/map/jamming", rr.LineStrips3D(rings, colors=[(180, 80, 255)], radii=[2.0]), static=True)
         s.log("world/map/bases", rr.Points3D(lift(h.base_xy), colors=[(230, 230, 50)], radii=[30.0]), static=True)
         for ent, xy, col in (("decoys", h.decoy_xy, (150, 150, 150)), ("emitters", h.emitter_xy, (180, 80, 255))):
             if len(xy):
@@ -206,12 +206,14 @@ class RerunRecorder:
                 *rr.Points3D.columns(positions=np.zeros((k, 3)), colors=col, radii=np.full(k, 12.0)),
             ])
         self._points("world/intruders", buf, idx(),
-                     lambda r: r.intruder_xy, lambda r: np.where(r.intruder_detected[:, None], (255, 160, 0), (230, 25, 25)),
+                     lambda r: r.intruder_xy,
+                     lambda r: np.where(r.intruder_detected[:, None], (255, 160, 0), (230, 25, 25)),
                      lambda r: [f"intruder_{j}" for j in r.intruder_id.tolist()], 10.0)
         self._points("world/alerts", buf, idx(),
-                     lambda r: r.alert_xy, lambda r: np.where(r.alert_intruder[:, None] >= 0, (255, 255, 0), (255, 0, 255)),
+                     lambda r: r.alert_xy,
+                     lambda r: np.where(r.alert_intruder[:, None] >= 0, (255, 255, 0), (255, 0, 255)),
                      None, 25.0)
-        alive_mask = status == 0
+        alive_mask = status == ACTIVE
         batt = np.stack([r.battery_wh for r in buf])
         n_alive = alive_mask.sum(1)
         mean_batt = np.where(n_alive > 0, (batt * alive_mask).sum(1) / np.maximum(n_alive, 1), 0.0)

@@ -27,9 +27,7 @@ import cv2
 import numpy as np
 from google.protobuf import descriptor_pb2, descriptor_pool, message_factory
 
-from twin.records import EpisodeHeader, Event, StepRecord
-
-NEVER_S = -1e9  # last-seen time of a never-seen cell (twin.sensing.NEVER_S)
+from twin.records import NEVER_S, EpisodeHeader, Event, StepRecord
 
 STATE_TOPIC = "/bordertwin/state"
 METRICS_TOPIC = "/bordertwin/metrics"

@@ -26,6 +26,7 @@ import numpy as np
 
 from replay.reader import Recording
 from twin.metrics import EpisodeMetrics
+from twin.records import ACTIVE
 
 COVERAGE_SAMPLES = 20
 LOSS_KINDS = ("failure", "crash", "battery_empty")
@@ -55,7 +56,7 @@ def audit(rec: Recording) -> dict:
                            "left_t_s": exit_.get(j), "outcome": outcome})
     jam = np.zeros(h.n_drones)
     for r in steps:
-        jam += (r.jammed > 0) * (r.status == 0) * h.control_dt_s
+        jam += (r.jammed > 0) * (r.status == ACTIVE) * h.control_dt_s
     every = max(1, math.ceil(len(steps) / COVERAGE_SAMPLES))
     coverage = [(r.t_s, 100.0 * r.coverage_frac) for r in steps[every - 1::every]]
     summary = {}
@@ -93,7 +94,8 @@ def audit(rec: Recording) -> dict:
 
 
 def _who(e: dict) -> str:
-    parts = [f"drone_{e['drone']}" if e["drone"] >= 0 else "", f"intruder_{e['intruder']}" if e["intruder"] >= 0 else ""]
+    parts = [f"drone_{e['drone']}" if e["drone"] >= 0 else "",
+             f"intruder_{e['intruder']}" if e["intruder"] >= 0 else ""]
     if e["x_m"] is not None:
         parts.append(f"at ({e['x_m']:.0f}, {e['y_m']:.0f}) m")
     if e["text"]:

@@ -16,10 +16,8 @@ from collections import defaultdict
 from pathlib import Path
 
 from recorders.mcap_recorder import sim_ns
-from recorders.rerun_recorder import RerunRecorder
+from recorders.rerun_recorder import HEATMAP_EVERY, RerunRecorder
 from replay.reader import Recording, decoder_for_scan
-
-HEATMAP_EVERY = 10  # steps between coverage heatmaps, as in a live recording
 
 
 class _WithFrames:

@@ -168,7 +168,8 @@ def compare_steps(rec: StepRecord, got: StepRecord) -> Divergence | None:
     if rec.coverage_last_seen is not None:
         a, b = rec.coverage_last_seen, got.coverage_last_seen
         if b is None or a.shape != b.shape:
-            return Divergence(rec.step, "episode", "coverage_last_seen (shape)", a.shape, None if b is None else b.shape)
+            got_shape = None if b is None else b.shape
+            return Divergence(rec.step, "episode", "coverage_last_seen (shape)", a.shape, got_shape)
         diff = np.argwhere(a != b)
         if len(diff):
             r, c = (int(v) for v in diff[0])
@@ -196,8 +197,8 @@ def verify(recording: Recording) -> VerifyResult:
                                 recording.truncated)
     for n_done, rec in enumerate(recording.iter_steps()):
         if not env.agents:
-            return VerifyResult(n_done, Divergence(rec.step, "episode", "episode ended", "more steps", "no agents left"),
-                                recording.truncated)
+            ended = Divergence(rec.step, "episode", "episode ended", "more steps", "no agents left")
+            return VerifyResult(n_done, ended, recording.truncated)
         actions = {a: rec.actions[env.agent_index[a]] for a in env.agents}
         env.step(actions)
         div = compare_steps(rec, col.last)

@@ -8,9 +8,9 @@ import pytest
 import twin
 from agents.baselines import FlightParams, detour, lawnmower, no_fly_boxes
 from agents.central import CentralControl
+from agents.episode import run_episode
 from agents.idleness import IdlenessPatroller
 from agents.registry import make_policy
-from bordertwin.runner import run_episode
 
 
 class Events:
@@ -123,7 +123,9 @@ def test_central_changes_orders_only_over_working_links():
 
 
 def test_central_replans_when_drones_are_lost():
-    env = twin.make_env("normal", n_drones=4, max_steps=60, **{"failures.scheduled": [{"time_s": 3.0, "fraction": 0.25}]})
+    env = twin.make_env(
+        "normal", n_drones=4, max_steps=60, **{"failures.scheduled": [{"time_s": 3.0, "fraction": 0.25}]}
+    )
     obs, _ = env.reset(seed=1)
     pol = CentralControl()
     pol.reset(env, seed=1)

@@ -7,21 +7,25 @@ import pytest
 import torch
 
 import twin
-from agents import checkpoint, make_policy
-from agents.mappo import MAPPOConfig, train
+from agents import checkpoint, make_policy, mappo
+from agents.experiment import ExperimentConfig, split_config
 from agents.marl_policy import load_checkpoint
 from agents.registry import PolicyError
+from agents.scaffold import train as scaffold_train
 from bordertwin.cli import main
 
 TINY = {"map.length_m": 800.0, "map.depth_m": 600.0, "map.entry_points": [], "map.no_fly": [], "map.obstacles": [],
         "coverage.revisit_window_s": 60.0, "coverage.redundant_window_s": 30.0}
 
 
-def tiny_cfg(**kw) -> MAPPOConfig:
+def tiny_cfg(**kw) -> tuple[ExperimentConfig, mappo.MAPPOConfig]:
     base = dict(scenario="normal", n_drones=3, episode_steps=40, overrides=dict(TINY), n_envs=1, subprocess=False,
                 rollout_steps=20, minibatch_size=60, update_epochs=1, eval_every=0, checkpoint_every=60, seed=3)
-    base.update(kw)
-    return MAPPOConfig(**base)
+    return split_config({**base, **kw}, mappo.MAPPOConfig)
+
+
+def train(configs, out, resume: bool = False, progress: bool = False):
+    return scaffold_train(mappo.Learner, *configs, out, resume=resume, progress=progress)
 
 
 def tiny_env(**extra):
@@ -126,3 +130,31 @@ def test_warm_start_begins_from_the_given_actor_and_refuses_another_shape(traine
     with pytest.raises(checkpoint.CheckpointError, match="obs_dim"):
         train(tiny_cfg(total_steps=0, init_actor=str(src), overrides={**TINY, "observation.n_neighbors": 2}),
               tmp_path / "bad", progress=False)
+
+
+def test_resume_refuses_settings_that_differ_and_applies_a_longer_run(trained, tmp_path, capsys):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    with pytest.raises(checkpoint.CheckpointError, match=r"lr: saved 0.0003, now 0.001.*n_envs: saved 1, now 2"):
+        train(tiny_cfg(total_steps=240, lr=1e-3, n_envs=2), run, resume=True)
+    assert checkpoint.load(run / "checkpoints" / "last.pt")["extra"]["global_step"] == 120, "nothing was written"
+    train(tiny_cfg(total_steps=180, eval_every=60), run, resume=True)
+    printed = capsys.readouterr().out
+    assert "resume: total_steps 120 -> 180" in printed and "resume: eval_every 0 -> 60" in printed
+
+
+def test_cli_resume_keeps_the_saved_settings_and_names_a_changed_one(trained, tmp_path, capsys):
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(trained, run)
+    base = ["train", "--algo", "mappo", "--out", str(run), "--resume", "--no-progress", "--no-record"]
+    assert main([*base, "--steps", "180"]) == 0
+    data = checkpoint.load(run / "checkpoints" / "last.pt")
+    assert data["extra"]["global_step"] == 180 and data["config"]["rollout_steps"] == 20
+    capsys.readouterr()
+    assert main([*base, "--steps", "240", "--set", "reward.w_crash=1"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "overrides" in err[0] and "start a new run" in err[0]

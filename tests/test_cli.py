@@ -5,6 +5,7 @@ import json
 import pytest
 
 from bordertwin.cli import main
+from bordertwin.keyvalues import KeyValueError, parse_key_values, parse_value, split_key_value
 
 
 def test_help_lists_core_commands(capsys):
@@ -51,6 +52,28 @@ def test_simulate_set_overrides_scenario_keys_and_rejects_unknown_ones(capsys):
     assert "unknown key 'sensor.kinds'" in capsys.readouterr().err
     assert main(args + ["--set", "sensor.kind"]) == 2
     assert "KEY=VALUE" in capsys.readouterr().err
+    assert main(args + ["--set", " =3"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert "--set" in err and "non-empty KEY" in err and len(err.splitlines()) == 1
+
+
+@pytest.mark.parametrize("text, value", [
+    ("3", 3), (" 0.5 ", 0.5), ("1e3", 1000.0), ("-2", -2), ("01", 1), ("true", True), ("False", False),
+    ("[1, 2]", [1, 2]), ('{"a": 1}', {"a": 1}), ('"3"', "3"), ("analytic", "analytic"), ("", ""),
+    ("a=b", "a=b"),
+])
+def test_key_value_parser_types_values(text, value):
+    got = parse_value(text)
+    assert got == value and type(got) is type(value)
+
+
+def test_key_value_parser_splits_and_rejects_bad_items():
+    assert parse_key_values(["sensor.kind=analytic", " n_drones = 8", "x=a=b", "n_drones=9"]) == {
+        "sensor.kind": "analytic", "n_drones": 9, "x": "a=b"}
+    assert split_key_value("wind.mean_speed_mps=2,6", "--sweep") == ("wind.mean_speed_mps", "2,6")
+    for bad in ("sensor.kind", "=3", "  =3"):
+        with pytest.raises(KeyValueError, match="--hp"):
+            parse_key_values([bad], "--hp")
 
 
 def test_simulate_unknown_policy_exits_2(capsys):

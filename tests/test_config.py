@@ -5,7 +5,7 @@ import dataclasses
 import pytest
 
 import twin
-from twin.config import ScenarioError
+from twin.config import IsCurriculumError, ScenarioError
 
 GOOD = """
 extends = "normal"
@@ -82,8 +82,11 @@ def test_curriculum_loads_stages_in_order():
     assert cur.stages[0].scenario.swarm.n_drones == 8
     assert cur.stages[0].scenario.intruders.rate_per_h == 0.0
     assert cur.stages[3].scenario.map.jamming
-    with pytest.raises(ScenarioError, match="curriculum"):
+    with pytest.raises(IsCurriculumError, match="curriculum"):
         twin.load_scenario("curriculum")
+    with pytest.raises(ScenarioError) as e:
+        twin.load_scenario("normal", **{"wind.no_such_key": 1})
+    assert not isinstance(e.value, IsCurriculumError)
 
 
 def test_physics_and_control_rates_are_separate():

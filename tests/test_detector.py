@@ -7,15 +7,11 @@ import pytest
 
 import twin
 from twin.camera import VEHICLE, Camera, Frames, SceneObjects
-from twin.detector import (
-    AlertConfirmer,
-    ClassicalDetector,
-    CNNDetector,
-    Detections,
+from twin.detector import AlertConfirmer, ClassicalDetector, CNNDetector, Detections, default_weights_path
+from twin.detector_training import (
     FrameSampler,
     LabelledFrames,
     average_precision,
-    default_weights_path,
     evaluate,
     match_frames,
     sample_frames,
@@ -221,7 +217,7 @@ def test_analytic_defaults_are_the_calibration_of_the_shipped_cnn(camera, border
     """``bordertwin detector calibrate --frames-per-bin 150 --seed 31337`` gave the
     SensorConfig defaults; retraining the CNN without recalibrating fails here."""
     from twin.config import SensorConfig
-    from twin.detector import CALIBRATED_KEYS, calibrate_analytic
+    from twin.detector_training import CALIBRATED_KEYS, calibrate_analytic
 
     fit = calibrate_analytic(camera, border_map, CNNDetector(camera), np.random.default_rng(31337), 150, 0.5)
     d = SensorConfig()

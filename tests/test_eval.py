@@ -124,6 +124,8 @@ def test_failing_episode_is_reported_not_fatal(tmp_path, monkeypatch, capsys):
     (["--policies", "rule", "--sweep", "wind.no_such_key=1,2"], ["no_such_key"]),
     (["--policies", "random", "--sweep", "policy.flight.patrol_agl_m=60"], ["random", "patrol_agl_m"]),
     (["--policies", "rule", "--seeds", "x"], ["--seeds"]),
+    (["--policies", "rule", "--sweep", "wind.mean_speed_mps"], ["--sweep", "KEY=VALUE"]),
+    (["--policies", "rule", "--sweep", "=1,2"], ["--sweep", "non-empty KEY"]),
 ])
 def test_bad_input_exits_2_and_writes_nothing(tmp_path, capsys, args, words):
     out = tmp_path / "ev"
@@ -153,11 +155,11 @@ def test_ray_backend_matches_process_backend(tmp_path):
 
 
 def test_record_writes_one_mcap_per_episode(tmp_path):
-    pytest.importorskip("bordertwin.recording")
     out = tmp_path / "ev"
     assert cli("--policies", "rule", "--seeds", "2", "--jobs", "1", "--out", str(out), "--record", "--steps", "10",
                "--scenarios", "normal", "--drones", "3", "--no-progress") == 0
-    assert sorted(p.name for p in (out / "recordings").iterdir()) == ["rule-normal-n3-s0.mcap", "rule-normal-n3-s1.mcap"]
+    names = sorted(p.name for p in (out / "recordings").iterdir())
+    assert names == ["rule-normal-n3-s0.mcap", "rule-normal-n3-s1.mcap"]
 
 
 def test_sigterm_stops_the_pool_workers_too(tmp_path):
@@ -181,6 +183,7 @@ def test_sigterm_stops_the_pool_workers_too(tmp_path):
     proc.send_signal(15)
     assert proc.wait(timeout=60) == 130
     time.sleep(1.0)
-    alive = [w for w in workers if os.path.exists(f"/proc/{w}") and "Z" not in open(f"/proc/{w}/stat").read().split()[2]]
+    alive = [w for w in workers
+             if os.path.exists(f"/proc/{w}") and "Z" not in open(f"/proc/{w}/stat").read().split()[2]]
     assert not alive, f"pool workers still running after SIGTERM: {alive}"
     assert len(read_csv(tmp_path / "ev" / "results.csv")) >= 1

@@ -9,10 +9,11 @@ import pytest
 import torch
 
 import twin
-from agents import make_policy
+from agents import checkpoint, make_policy
 from agents.curriculum import Schedule
+from agents.experiment import ExperimentConfig
 from agents.marl_policy import MarlPolicy, build_actor, load_checkpoint
-from agents.trainer import evaluate
+from agents.scaffold import evaluate, train
 from agents.vec import VecEnv
 from bordertwin.cli import main
 
@@ -35,18 +36,22 @@ def scores(policy, seeds=(0, 1)) -> tuple[float, float]:
     return float(np.mean([m["coverage_pct"] for m in ms])), float(np.mean([m["episode_reward"] for m in ms]))
 
 
-def learn(algo: str, tmp_path, **hp) -> tuple[tuple[float, float], tuple[float, float]]:
+def tiny_experiment(**kw) -> ExperimentConfig:
+    base = dict(scenario="normal", n_drones=3, episode_steps=60, overrides=dict(TINY), n_envs=1, subprocess=False,
+                eval_every=0, checkpoint_every=0, seed=0)
+    return ExperimentConfig(**{**base, **kw})
+
+
+def learn(algo: str, tmp_path, total_steps: int, **hp) -> tuple[tuple[float, float], tuple[float, float]]:
     """Train ``algo`` briefly; return (coverage, return) of the trained and of the untrained actor."""
     import importlib
 
     mod = importlib.import_module(f"agents.{algo}")
-    cfg_cls = getattr(mod, {"mappo": "MAPPOConfig", "maddpg": "MADDPGConfig", "qmix": "QMIXConfig"}[algo])
-    cfg = cfg_cls(scenario="normal", n_drones=3, episode_steps=60, overrides=dict(TINY), n_envs=1, subprocess=False,
-                  eval_every=0, checkpoint_every=0, seed=0, **hp)
-    path = mod.train(cfg, tmp_path / algo, progress=False)
+    cfg = getattr(mod, {"mappo": "MAPPOConfig", "maddpg": "MADDPGConfig", "qmix": "QMIXConfig"}[algo])(**hp)
+    path = train(mod.Learner, tiny_experiment(total_steps=total_steps), cfg, tmp_path / algo, progress=False)
     env = twin.make_env(tiny_scenario())
     trained = load_checkpoint(path, env)
-    torch.manual_seed(cfg.seed)
+    torch.manual_seed(0)
     untrained = MarlPolicy(algo, build_actor(algo, env.obs_dim, cfg.hidden))
     return scores(trained), scores(untrained)
 
@@ -57,15 +62,17 @@ def random_walk() -> tuple[float, float]:
 
 
 def test_mappo_learns_to_cover_better_than_random(tmp_path, random_walk):
-    # measured: 61.8 % after 15,000 agent-steps (random 25.0 %, untrained 5.0 %)
-    (cov, _), (cov0, _) = learn("mappo", tmp_path, total_steps=15_000, rollout_steps=30, minibatch_size=90, lr=1e-3)
+    # measured: 67.9 % after 20,000 agent-steps (random 25.0 %, untrained 5.0 %); 51.8 % after 15,000
+    # (61.8 % there before time limits were bootstrapped instead of learned as deaths)
+    (cov, _), (cov0, _) = learn("mappo", tmp_path, total_steps=20_000, rollout_steps=30, minibatch_size=90, lr=1e-3)
     assert cov > random_walk[0] + 25.0 and cov > cov0 + 25.0, (cov, random_walk, cov0)
 
 
 def test_maddpg_learns_to_cover_better_than_random(tmp_path, random_walk):
-    # measured: 69.6 % after 15,000 agent-steps (random 25.0 %, untrained 5.0 %); with the
+    # measured: 73.9 % after 30,000 agent-steps (random 25.0 %, untrained 5.0 %); after 15,000: 36.3 and
+    # 45.6 % (training seeds 0, 1; 69.6 % for seed 0 when time limits were learned as deaths); with the
     # default exploration noise (0.3) it stays near the random walk at this budget
-    (cov, _), (cov0, _) = learn("maddpg", tmp_path, total_steps=15_000, learning_starts=100, batch_size=128,
+    (cov, _), (cov0, _) = learn("maddpg", tmp_path, total_steps=30_000, learning_starts=100, batch_size=128,
                                 gradient_steps=1, train_every=2, noise_std=0.5)
     assert cov > random_walk[0] + 25.0 and cov > cov0 + 25.0, (cov, random_walk, cov0)
 
@@ -119,10 +126,11 @@ def test_geofence_stops_commands_into_no_fly_boxes_and_leads_out():
 
 
 def test_qmix_rejects_a_curriculum_that_changes_swarm_size(tmp_path):
-    from agents.qmix import QMIXConfig, train
+    from agents import qmix
 
     with pytest.raises(twin.ScenarioError, match="one swarm size"):
-        train(QMIXConfig(scenario="curriculum", total_steps=10), tmp_path, progress=False)
+        train(qmix.Learner, ExperimentConfig(scenario="curriculum", total_steps=10), qmix.QMIXConfig(), tmp_path,
+              progress=False)
 
 
 def test_subprocess_rollouts_match_inline():
@@ -133,7 +141,7 @@ def test_subprocess_rollouts_match_inline():
         vec = VecEnv(sc, 1, seed=5, subprocess=sub)
         try:
             frames = [vec.reset()]
-            frames += [vec.step(a)[:5] for a in acts]
+            frames += [vec.step(a)[:8] for a in acts]
         finally:
             vec.close()
         results.append(frames)
@@ -142,18 +150,66 @@ def test_subprocess_rollouts_match_inline():
             np.testing.assert_array_equal(xa, xb)
 
 
-def test_vec_reports_episodes_and_masks_dead_drones():
+def test_vec_keeps_time_limits_apart_from_deaths_with_the_real_final_observation():
     sc = twin.apply_overrides(tiny_scenario(), max_steps=5)
     vec = VecEnv(sc, 2, seed=0)
     obs, alive, state = vec.reset()
     assert obs.shape == (2, 3, 126) and alive.all() and state.shape[0] == 2
     for _ in range(4):
-        *_, done, infos = vec.step(np.zeros((2, 3, 5), np.float32))
-        assert not done.any() and not any(infos)
-    *_, done, infos = vec.step(np.zeros((2, 3, 5), np.float32))
-    assert done.all()
-    assert all("episode" in i and i["episode"]["duration_s"] == 5.0 for i in infos)
-    assert set(infos[0]["reward_terms"]) == set(twin.REWARD_TERMS)
+        st = vec.step(np.zeros((2, 3, 5), np.float32))
+        assert not st.terminated.any() and not st.truncated.any() and not any(st.infos)
+        np.testing.assert_array_equal(st.next_obs, st.obs)
+    st = vec.step(np.zeros((2, 3, 5), np.float32))
+    assert st.truncated.all() and not st.terminated.any() and st.next_alive.all()
+    assert all("episode" in i and i["episode"]["duration_s"] == 5.0 for i in st.infos)
+    assert set(st.infos[0]["reward_terms"]) == set(twin.REWARD_TERMS)
+    t_feature = twin.make_env(sc).obs_slices["meta"].stop - 1  # episode time, -1 at the start .. 1 at the limit
+    assert np.all(st.next_obs[..., t_feature] == 1.0), "next_obs is the final observation of the episode"
+    assert np.all(st.obs[..., t_feature] == -1.0), "obs is the first observation of the next episode"
+
+
+def test_vec_marks_a_lost_drone_terminated():
+    sc = twin.apply_overrides(tiny_scenario(), max_steps=30, **{"battery.capacity_wh": 0.1})
+    vec = VecEnv(sc, 1, seed=0)
+    vec.reset()
+    up = np.tile(np.array([0.0, 0.0, 1.0, 1.0, 1.0], np.float32), (1, 3, 1))  # climb off the dock, scan
+    st = vec.step(up)
+    while not st.terminated.any() and not st.truncated.any():
+        st = vec.step(up)
+    assert st.terminated.any(), "drones with 0.1 Wh are lost before the time limit"
+    assert not st.truncated[st.terminated].any() and not st.next_alive[st.terminated].any()
+
+
+def test_gae_bootstraps_through_a_time_limit_but_not_through_a_death():
+    from agents.mappo import gae
+
+    one = torch.ones(1, 1, 1)
+    zero = torch.zeros(1, 1, 1)
+    boot = torch.full((1, 1, 1), 10.0)
+    args = dict(rew=one, values=zero, last_val=torch.full((1, 1), 99.0), boot=boot, gamma=0.9, lam=0.95)
+    truncated = gae(term=zero, trunc=one, **args)
+    terminated = gae(term=one, trunc=zero, **args)
+    going_on = gae(term=zero, trunc=zero, **args)
+    assert truncated.item() == pytest.approx(1.0 + 0.9 * 10.0)  # r + gamma * V(final obs), not V(next episode)
+    assert terminated.item() == pytest.approx(1.0)
+    assert going_on.item() == pytest.approx(1.0 + 0.9 * 99.0)
+
+
+def test_maddpg_target_bootstraps_through_a_time_limit_but_not_through_a_death():
+    from agents import maddpg
+
+    exp = tiny_experiment(total_steps=10)
+    lr = maddpg.Learner(exp, maddpg.MADDPGConfig(), Schedule.from_arg("normal", **exp.scenario_overrides()))
+    k, obs_dim = lr.cfg.k_neighbors, lr.obs_dim
+    nxt = torch.rand(1, obs_dim)
+    nnb_kin, nnb_obs, nok = torch.zeros(1, k, 4), torch.zeros(1, k, obs_dim), torch.zeros(1, k)
+    with torch.no_grad():
+        q_next = lr.critic_t(nxt, lr.actor_t(nxt), nnb_kin, torch.zeros(1, k, 5), nok)
+    rew = torch.ones(1)
+    at_limit = lr.td_target(rew, torch.zeros(1), nxt, nnb_kin, nnb_obs, nok)
+    lost = lr.td_target(rew, torch.ones(1), nxt, nnb_kin, nnb_obs, nok)
+    assert at_limit.item() == pytest.approx(1.0 + lr.cfg.gamma * q_next.item(), rel=1e-5)
+    assert lost.item() == pytest.approx(1.0)
 
 
 def test_curriculum_promotes_on_metric_and_budget():
@@ -197,7 +253,7 @@ def test_shipped_policy_flies_any_swarm_size():
 def test_shipped_policy_patrols_like_the_strong_baseline():
     # measured (analytic sensor, normal, 500 s, seed 7): see the assertion message; on the
     # camera over 10 seeds it covers more than idleness (docs/results.md)
-    from bordertwin.runner import run_episode
+    from agents.episode import run_episode
 
     got = {}
     for name in ("marl", "idleness"):
@@ -213,53 +269,79 @@ def test_shipped_policy_patrols_like_the_strong_baseline():
 def test_train_cli_writes_policy_and_refuses_to_overwrite(tmp_path, capsys):
     out = tmp_path / "cli"
     args = ["train", "--algo", "mappo", "--scenario", "normal", "--drones", "3", "--episode-steps", "20",
-            "--steps", "120", "--inline", "--envs", "1", "--no-progress", "--out", str(out),
-            "--hp", "rollout_steps=20", "--hp", "minibatch_size=60", "--eval-every", "60", "--no-record"]
+            "--steps", "120", "--no-subprocess", "--envs", "1", "--no-progress", "--out", str(out),
+            "--rollout-steps", "20", "--minibatch-size", "60", "--eval-every", "60", "--no-record"]
     for kv in ("map.length_m=800.0", "map.entry_points=[]", "map.no_fly=[]", "map.obstacles=[]"):
         args += ["--set", kv]
     assert main(args) == 0
     assert (out / "policy.pt").is_file() and (out / "checkpoints" / "last.pt").is_file()
     assert [p.name for p in (out / "tb").iterdir()] == ["mappo_normal_s0"]
+    saved = checkpoint.load(out / "checkpoints" / "last.pt")["config"]
+    assert saved["rollout_steps"] == 20 and saved["overrides"]["map.length_m"] == 800.0
     capsys.readouterr()
     assert main(args) == 2
     assert "already holds a run" in capsys.readouterr().err
-    assert main(["train", "--algo", "mappo", "--hp", "nonsense=1", "--out", str(tmp_path / "x")]) == 2
+
+
+@pytest.mark.parametrize("argv, names", [
+    (["--minibatch-size", "2e3"], "--minibatch-size"),
+    (["--nonsense", "1"], "--nonsense"),
+    (["--algo", "qmix", "--gamma", "1.5"], "QMIXConfig.gamma"),
+    (["--envs", "0"], "n_envs"),
+    (["--algo", "sac"], "--algo"),
+])
+def test_train_cli_bad_values_exit_2_naming_the_field(tmp_path, capsys, argv, names):
+    assert main(["train", *argv, "--out", str(tmp_path / "x")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and names in err[0], err
+    assert not (tmp_path / "x").exists()
+
+
+def test_train_help_lists_every_field_with_type_and_default(capsys):
+    import dataclasses
+
+    from agents.experiment import ExperimentConfig
+    from agents.qmix import QMIXConfig
+
+    with pytest.raises(SystemExit) as e:
+        main(["train", "--algo", "qmix", "--help"])
+    text = capsys.readouterr().out
+    assert e.value.code == 0
+    for f in dataclasses.fields(QMIXConfig) + dataclasses.fields(ExperimentConfig):
+        if f.name != "overrides":
+            assert "--" + f.name.replace("_", "-") in text, f.name
+    flat = " ".join(text.split())
+    assert "--batch-size INT" in flat and "--lr FLOAT" in flat and f"(default: {QMIXConfig().batch_size})" in flat
 
 
 def test_bc_student_flies_close_to_its_teacher(tmp_path, random_walk):
     # measured: student 43.2 %, rule patrol 45.1 %, random walk 25.0 % (18,000 samples, no DAgger);
     # from the idleness patroller 44.7 vs 45.4 % (36,000); one DAgger round made that 33.5 %
-    from agents.bc import BCConfig, train
+    from agents import bc
 
-    cfg = BCConfig(scenario="normal", n_drones=3, episode_steps=60, overrides=dict(TINY), teacher="rule",
-                   total_steps=18_000, dagger_rounds=0, epochs=30, minibatch_size=256, subprocess=False, seed=0)
-    path = train(cfg, tmp_path / "bc", progress=False)
+    cfg = bc.BCConfig(teacher="rule", dagger_rounds=0, epochs=30, minibatch_size=256)
+    path = train(bc.Learner, tiny_experiment(total_steps=18_000), cfg, tmp_path / "bc", progress=False)
     student, _ = scores(load_checkpoint(path, twin.make_env(tiny_scenario())))
     teacher, _ = scores(make_policy("rule"))
     assert student > teacher - 6.0 and student > random_walk[0] + 12.0, (student, teacher, random_walk)
 
 
 def test_mappo_critic_warmup_holds_a_warm_started_actor(tmp_path):
-    from agents.bc import BCConfig
-    from agents.bc import train as bc_train
-    from agents.checkpoint import load
-    from agents.mappo import MAPPOConfig
-    from agents.mappo import train as mappo_train
+    from agents import bc, mappo
 
-    common = dict(scenario="normal", n_drones=3, episode_steps=60, overrides=dict(TINY), subprocess=False, seed=0)
-    warm = bc_train(BCConfig(total_steps=360, dagger_rounds=0, epochs=1, **common), tmp_path / "bc", progress=False)
-    held = mappo_train(MAPPOConfig(total_steps=360, rollout_steps=30, minibatch_size=90, n_envs=1, eval_every=0,
-                                   checkpoint_every=0, init_actor=str(warm), critic_warmup_steps=10_000, **common),
-                       tmp_path / "held", progress=False)
-    moved = mappo_train(MAPPOConfig(total_steps=360, rollout_steps=30, minibatch_size=90, n_envs=1, eval_every=0,
-                                    checkpoint_every=0, init_actor=str(warm), **common), tmp_path / "moved", progress=False)
-    w0, w1, w2 = (load(p)["models"]["actor"] for p in (warm, held, moved))
+    exp = tiny_experiment(total_steps=360)
+    warm = train(bc.Learner, exp, bc.BCConfig(epochs=1), tmp_path / "bc", progress=False)
+    common = dict(rollout_steps=30, minibatch_size=90, init_actor=str(warm))
+    held = train(mappo.Learner, exp, mappo.MAPPOConfig(critic_warmup_steps=10_000, **common), tmp_path / "held",
+                 progress=False)
+    moved = train(mappo.Learner, exp, mappo.MAPPOConfig(**common), tmp_path / "moved", progress=False)
+    w0, w1, w2 = (checkpoint.load(p)["models"]["actor"] for p in (warm, held, moved))
     assert all(torch.equal(w0[k], w1[k]) for k in w0)
     assert not all(torch.equal(w0[k], w2[k]) for k in w0)
 
 
 def test_bc_with_an_unknown_teacher_exits_2_and_writes_nothing(tmp_path, capsys):
     out = tmp_path / "bc"
-    assert main(["train", "--algo", "bc", "--hp", "teacher=nope", "--drones", "3", "--episode-steps", "20",
-                 "--steps", "100", "--inline", "--no-progress", "--out", str(out)]) == 2
+    assert main(["train", "--algo", "bc", "--teacher", "nope", "--drones", "3", "--episode-steps", "20",
+                 "--steps", "100", "--no-subprocess", "--no-progress", "--out", str(out)]) == 2
     assert "unknown policy 'nope'" in capsys.readouterr().err and not out.exists()

@@ -127,8 +127,12 @@ def test_obstacle_below_its_height_is_a_crash_above_is_not():
 
 
 def test_scheduled_failure_removes_20_percent():
-    env = twin.make_env("agent_loss", n_drones=10, max_steps=100,
-                        **{"failures.scheduled": [{"time_s": 30.0, "fraction": 0.2}], "failures.random_rate_per_h": 0.0})
+    env = twin.make_env(
+        "agent_loss",
+        n_drones=10,
+        max_steps=100,
+        **{"failures.scheduled": [{"time_s": 30.0, "fraction": 0.2}], "failures.random_rate_per_h": 0.0},
+    )
     env.reset(seed=1)
     for step in range(1, 40):
         _, _, term, _, infos = env.step(hold(env))

@@ -13,11 +13,10 @@ from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
 import twin
+from agents.episode import run_episode
 from agents.registry import make_policy
-from bordertwin.cli import CliError, main
-from bordertwin.recording import attach_recorders, close_recorders
-from bordertwin.runner import run_episode
-from recorders import EPOCH_NS, McapRecorder
+from bordertwin.cli import main
+from recorders import EPOCH_NS, McapRecorder, RecorderError, attach_recorders, close_recorders
 from recorders.schema import decode_step, header_from_json, header_to_json
 from replay import verify
 from replay.reader import read_recording
@@ -118,7 +117,8 @@ def test_mcap_reads_back_with_the_independent_reader(tmp_path):
         back = decode_step(proto)
         np.testing.assert_array_equal(back.pos_m, live.pos_m)
         np.testing.assert_array_equal(back.actions, live.actions)
-        assert list(map(repr, back.events)) == list(map(repr, live.events)) and back.reward_terms.keys() == live.reward_terms.keys()
+        assert list(map(repr, back.events)) == list(map(repr, live.events))
+        assert back.reward_terms.keys() == live.reward_terms.keys()
     # the scene: a static map first, then drones at altitude each step
     t0, first = by_topic["/scene"][0]
     assert t0 == EPOCH_NS and first.entities[0].id == "map" and len(first.entities[0].lines) >= 1
@@ -167,9 +167,12 @@ def test_rrd_file_passes_rerun_verify(tmp_path):
 def test_existing_files_are_not_overwritten_without_force(tmp_path):
     env = twin.make_env("normal", n_drones=4, max_steps=10)
     (tmp_path / "ep.mcap").write_bytes(b"keep")
-    with pytest.raises(CliError, match="exists"):
+    with pytest.raises(RecorderError, match="exists"):
         attach_recorders(env, tmp_path, "ep")
     assert (tmp_path / "ep.mcap").read_bytes() == b"keep"
+    with pytest.raises(RecorderError, match="--rerun"):
+        attach_recorders(env, tmp_path / "new", "ep", rerun="nowhere")
+    assert not (tmp_path / "new").exists()
     recs = attach_recorders(env, tmp_path, "ep", force=True)
     run_episode(env, make_policy("random", env), seed=0)
     close_recorders(env, recs)
@@ -214,7 +217,8 @@ def test_packed_spheres_decode_like_ordinary_protobuf():
 
     xyz = np.array([[0.0, -3.5, 120.25], [4999.75, 1e-7, 0.0]])
     rgb = np.array([[0.2, 0.4, 1.0], [0.0, 0.8, 0.2]])
-    e = SceneEntity.FromString(_SPHERES.encode(x=xyz[:, 0], y=xyz[:, 1], z=xyz[:, 2], r=rgb[:, 0], g=rgb[:, 1], b=rgb[:, 2]))
+    packed = _SPHERES.encode(x=xyz[:, 0], y=xyz[:, 1], z=xyz[:, 2], r=rgb[:, 0], g=rgb[:, 1], b=rgb[:, 2])
+    e = SceneEntity.FromString(packed)
     assert len(e.spheres) == 2
     for s, p, c in zip(e.spheres, xyz, rgb, strict=True):
         assert [s.pose.position.x, s.pose.position.y, s.pose.position.z] == p.tolist()

@@ -15,9 +15,9 @@ import pytest
 from mcap.reader import make_reader
 
 import twin
+from agents.episode import run_episode
 from agents.registry import make_policy
 from bordertwin.cli import main
-from bordertwin.runner import run_episode
 from recorders import McapRecorder
 from replay import audit, read_recording, scan, verify
 from tests.test_recording import WithFrames, record, rrd_verify
@@ -149,7 +149,8 @@ def test_truncated_files_recover_every_complete_chunk(tmp_path, capsys):
         n = len(got.messages)
         assert [m.data for m in got.messages] == [m.data for m in full.messages[:n]]
         last_t = complete[-1]
-        assert sum(m.log_time_ns < last_t for m in full.messages) <= n <= sum(m.log_time_ns <= last_t for m in full.messages)
+        before_last = sum(m.log_time_ns < last_t for m in full.messages)
+        assert before_last <= n <= sum(m.log_time_ns <= last_t for m in full.messages)
         assert f"recovered {n} messages in {len(complete)} complete chunks" in got.note
         r = read_recording(p)
         assert verify(r).ok and verify(r).steps == len(r.steps) > 0

@@ -5,6 +5,7 @@
 
 from twin.config import (
     Curriculum,
+    IsCurriculumError,
     Scenario,
     ScenarioError,
     apply_overrides,
@@ -22,6 +23,7 @@ __all__ = [
     "Curriculum",
     "EpisodeHeader",
     "Event",
+    "IsCurriculumError",
     "OracleView",
     "Scenario",
     "ScenarioError",

@@ -24,10 +24,10 @@ Objects are drawn at their true ground size as anisotropic Gaussians blurred by
 the optics (PSF sigma ``psf_px``), conserving their radiant energy, so they
 shrink to a faint point at high altitude: people (0.5 x 0.3 m, warm),
 vehicles (4.4 x 1.8 m) and decoys (2.0 x 1.0 m warm animals or heat blankets,
-with a person's radiant energy spread over thirteen times the area). At low altitude a decoy is visibly bigger and dimmer than a
-person; from high up both are one faint blob of similar energy, so decoys cause
-false alarms. Forest canopy occludes objects under it by the local canopy
-density. Then, per frame: motion blur along the flight direction
+with a person's radiant energy spread over thirteen times the area). At low
+altitude a decoy is visibly bigger and dimmer than a person; from high up both are
+one faint blob of similar energy, so decoys cause false alarms. Forest canopy
+occludes objects under it by the local canopy density. Then, per frame: motion blur along the flight direction
 (``speed * exposure_s / gsd`` pixels), atmospheric contrast loss over the slant
 range (Koschmieder, ``exp(-3.912 agl / visibility)`` towards a grey airlight),
 sensor noise ``noise_std`` (times ``1 + rain / 10``) from a fixed noise bank at
@@ -45,6 +45,7 @@ import cv2
 import numpy as np
 
 from twin.config import MapConfig, SensorConfig
+from twin.footprint import half_width_m
 from twin.terrain import FOREST, OPEN, ROAD, SETTLEMENT, WATER, BorderMap, build_map
 
 AIRLIGHT = 128.0
@@ -58,11 +59,6 @@ COVER_LEVEL = {OPEN: 110.0, FOREST: 92.0, WATER: 60.0, ROAD: 135.0, SETTLEMENT: 
 COVER_GRAIN = {OPEN: 3.0, FOREST: 2.0, WATER: 1.0, ROAD: 1.5, SETTLEMENT: 7.0}
 CLUTTER_PER_KM2 = 300.0
 NOISE_BANK_PX = 1024
-
-
-def half_width_m(agl_m, fov_deg: float):
-    """Half the side of the square nadir footprint."""
-    return np.maximum(agl_m, 0.0) * np.tan(np.deg2rad(fov_deg) / 2)
 
 
 def gsd_m(agl_m, fov_deg: float, resolution_px: int):

@@ -26,6 +26,7 @@ from typing import Any
 
 __all__ = [
     "ScenarioError",
+    "IsCurriculumError",
     "Scenario",
     "Curriculum",
     "CurriculumStage",
@@ -38,6 +39,10 @@ __all__ = [
 
 class ScenarioError(ValueError):
     """A scenario file (or override) is missing, malformed or out of range."""
+
+
+class IsCurriculumError(ScenarioError):
+    """``load_scenario`` was given a curriculum (a file with ``[[stages]]``): use ``load_curriculum``."""
 
 
 def _f(default, *, lo=None, hi=None, choices=None, doc=""):
@@ -249,7 +254,9 @@ class SensorConfig:
     jam_drop_factor: float = _f(0.5, lo=0.0, hi=1.0, doc="P(frame dropped) / jamming level; others get noise bands")
     detector: str = _f("cnn", choices=("cnn", "classical"), doc="twin.detector implementation")
     weights: str = _f("", doc="CNN weights file; empty: the weights shipped in twin/weights")
-    threshold: float = _f(0.5, lo=0.0, hi=1.0, doc="detector score that makes a detection (CNN: calibrated probability)")
+    threshold: float = _f(
+        0.5, lo=0.0, hi=1.0, doc="detector score that makes a detection (CNN: calibrated probability)"
+    )
     confirm_k: int = _f(1, lo=1, hi=100, doc="detections near one spot within the window to raise an alert")
     confirm_window_s: float = _f(10.0, lo=0.0, doc="confirmation window")
     obs_mode: str = _f("vector", choices=("vector", "pixels"), doc="pixels: add each drone's latest frame")
@@ -533,9 +540,7 @@ def load_scenario(name_or_path: str | Path, **overrides) -> Scenario:
     """
     data, text, label, path = _read(name_or_path)
     if "stages" in data:
-        raise ScenarioError(
-            f"{label}: is a curriculum (has [[stages]]); use twin.load_curriculum or a stage"
-        )
+        raise IsCurriculumError(f"{label}: is a curriculum (has [[stages]]); use twin.load_curriculum or a stage")
     data = _resolve_extends(data, label, path)
     data = _apply_dict_overrides(data, overrides, label)
     return _finish(data, text, label, path)
@@ -601,7 +606,9 @@ def load_curriculum(name_or_path: str | Path = "curriculum") -> Curriculum:
             raise ScenarioError(f"{label}: key '{key}': expected a table")
         for k in st:
             if k not in stage_keys:
-                raise ScenarioError(f"{label}: unknown key '{key}.{k}' (expected one of: {', '.join(sorted(stage_keys))})")
+                raise ScenarioError(
+                    f"{label}: unknown key '{key}.{k}' (expected one of: {', '.join(sorted(stage_keys))})"
+                )
         base = st.get("scenario", "normal")
         ov = st.get("overrides", {})
         if not isinstance(ov, dict):

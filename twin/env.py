@@ -33,7 +33,9 @@ Observation (Box [-1, 1], float32), in this order:
 * meta (3): agent index (-1 .. 1), fraction of the swarm alive, episode time.
 
 ``env.obs_slices`` maps each block's name (own, patch, summary, neighbors,
-threats, meta) to its slice of the vector.
+threats, meta) to its slice of the vector. ``env.obs_codec``
+(:class:`twin.observation.ObservationCodec`) holds this layout and its scales, encodes
+every observation and decodes features back to metres for policies.
 
 With ``sensor.obs_mode = "pixels"`` (needs ``sensor.kind = "camera"``) each
 observation is a dict: ``vector`` (the above) and ``pixels``, the drone's latest
@@ -67,10 +69,11 @@ from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
 from twin.config import Scenario, ScenarioError, apply_overrides, load_scenario
-from twin.records import DRONE_STATUS, EpisodeHeader, StepRecord
+from twin.observation import ObservationCodec, flag, frac_to_unit
+from twin.records import ACTIVE, BATTERY_EMPTY, CRASHED, DRONE_STATUS, EpisodeHeader, StepRecord
 from twin.sensing import detectability
 from twin.terrain import BorderMap, Grid
-from twin.world import ACTIVE, BATTERY_EMPTY, CRASHED, World
+from twin.world import World, WorldStep
 
 ACTION_DIM = 5
 REWARD_TERMS = ("coverage", "redundant", "energy", "detection", "false_alarm", "crash", "no_fly")
@@ -128,18 +131,16 @@ class BorderEnv(ParallelEnv):
         self.agent_index = {a: i for i, a in enumerate(self.possible_agents)}
         self.agents: list[str] = []
         o = sc.observation
-        self._p = o.patch_cells
-        sizes = {"own": 12, "patch": o.patch_cells**2, "summary": o.summary_rows * o.summary_cols,
-                 "neighbors": 5 * o.n_neighbors, "threats": 4 * o.n_threats, "meta": 3}
-        ends = np.cumsum(list(sizes.values()))
-        self.obs_slices = {k: slice(int(e - n), int(e)) for (k, n), e in zip(sizes.items(), ends, strict=True)}
-        self.obs_dim = int(ends[-1])
+        self.obs_codec = ObservationCodec(sc, self.map)  # layout and scaling; policies decode with it
+        self.obs_slices = self.obs_codec.slices
+        self.obs_dim = self.obs_codec.dim
         self.state_dim = o.state_rows * o.state_cols + 7 * n + 2
         self._obs_space = spaces.Box(-1.0, 1.0, (self.obs_dim,), np.float32)
         self.pixels = sc.sensor.obs_mode == "pixels"
         if self.pixels:  # Dict observation: the vector above plus the drone's latest camera frame
             if sc.sensor.kind != "camera":
-                raise ScenarioError(f"{sc.source_path or sc.name}: key 'sensor.obs_mode': 'pixels' needs sensor.kind = 'camera'")
+                raise ScenarioError(f"{sc.source_path or sc.name}: key 'sensor.obs_mode': 'pixels' needs "
+                                    "sensor.kind = 'camera'")
             r = sc.sensor.resolution_px
             self._obs_space = spaces.Dict({"vector": self._obs_space, "pixels": spaces.Box(0, 255, (r, r), np.uint8)})
         self._act_space = spaces.Box(-1.0, 1.0, (ACTION_DIM,), np.float32)
@@ -165,7 +166,8 @@ class BorderEnv(ParallelEnv):
         kx, ky = kg.centers()
         self._summary = self._block_matrix(kx.ravel(), ky.ravel(), cov.k_corridor, o.summary_rows, o.summary_cols)
         gx, gy = self.map.grid.centers()
-        self._state_map = self._block_matrix(gx.ravel(), gy.ravel(), self.map.corridor.ravel(), o.state_rows, o.state_cols)
+        self._state_map = self._block_matrix(gx.ravel(), gy.ravel(), self.map.corridor.ravel(), o.state_rows,
+                                             o.state_cols)
 
     def _block_matrix(self, x, y, mask, rows, cols) -> np.ndarray:
         """(cells, rows*cols) averaging matrix over corridor blocks (along x, across from the border)."""
@@ -221,8 +223,8 @@ class BorderEnv(ParallelEnv):
         if self.pixels and w.sensor.frames is not None:
             self._latest_frames[w.sensor.frame_drones] = w.sensor.frames.images
         terms, rewards = self._rewards(out)
-        alive0 = out["alive_before"]
-        lost = out["lost"]
+        alive0 = out.alive_before
+        lost = out.lost
         trunc = w.step_count >= sc.episode.max_steps
         obs = self._observations(include=alive0)
         rew, term, truncd, infos = {}, {}, {}, {}
@@ -243,25 +245,25 @@ class BorderEnv(ParallelEnv):
                 lis.on_step(rec)
         return obs, rew, term, truncd, infos
 
-    def _coverage_credit(self, out) -> np.ndarray:
+    def _coverage_credit(self, out: WorldStep) -> np.ndarray:
         kind = self.scenario.reward.coverage_credit
         if kind == "new":
-            return out["new_cells"]
+            return out.new_cells
         if kind == "refresh":
-            return out["refresh_cells"]
-        return out["refresh_cells"] * detectability(self.scenario, self.world.agl)  # the AGL it scanned at
+            return out.refresh_cells
+        return out.refresh_cells * detectability(self.scenario, self.world.agl)  # the AGL it scanned at
 
-    def _rewards(self, out):
+    def _rewards(self, out: WorldStep):
         r, w = self.scenario.reward, self.world
-        alive0 = out["alive_before"]
+        alive0 = out.alive_before
         e_hover = w.power.hover_power_w * w.dt_s / 3600.0
-        lost_bad = out["lost"] & np.isin(w.status, (CRASHED, BATTERY_EMPTY))
+        lost_bad = out.lost & np.isin(w.status, (CRASHED, BATTERY_EMPTY))
         terms = {
             "coverage": r.w_coverage * r.coverage_scale * self._coverage_credit(out),
-            "redundant": -r.w_redundant * r.coverage_scale * out["redundant_cells"],
+            "redundant": -r.w_redundant * r.coverage_scale * out.redundant_cells,
             "energy": -r.w_energy * np.maximum(0.0, w.energy_used_wh / e_hover - 1.0) * alive0,
-            "detection": r.w_detection * out["detections"],
-            "false_alarm": -r.w_false_alarm * out["false_alarms"],
+            "detection": r.w_detection * out.detections,
+            "false_alarm": -r.w_false_alarm * out.false_alarms,
             "crash": -r.w_crash * lost_bad,
             "no_fly": -r.w_no_fly * w.in_no_fly,
         }
@@ -283,35 +285,26 @@ class BorderEnv(ParallelEnv):
         return {self.possible_agents[i]: full[k] for k, i in enumerate(idx)}
 
     def _obs_matrix(self, idx: np.ndarray) -> np.ndarray:
-        w, sc, m = self.world, self.scenario, self.map
-        d, o = sc.drone, sc.observation
-        t = w.t_s
-        x0, y0, x1, y1 = m.bounds
+        w, c = self.world, self.obs_codec
         pos = w.pos[idx]
-        # own state
-        own = np.empty((len(idx), 12))
-        own[:, 0] = (pos[:, 0] - x0) / (x1 - x0) * 2 - 1
-        own[:, 1] = (pos[:, 1] - y0) / (y1 - y0) * 2 - 1
-        own[:, 2:4] = w.vel[idx] / d.max_speed_mps
-        own[:, 4] = (w.agl[idx] - d.min_agl_m) / (d.max_agl_m - d.min_agl_m) * 2 - 1
-        own[:, 5] = w.battery_wh[idx] / sc.battery.capacity_wh * 2 - 1
-        rel = m.base_xy[None] - pos[:, None, :]
+        rel = self.map.base_xy[None] - pos[:, None, :]
         bd = np.linalg.norm(rel, axis=2)
         nb = bd.argmin(1)
-        own[:, 6:8] = rel[np.arange(len(idx)), nb] / m.length_m
-        own[:, 8] = bd[np.arange(len(idx)), nb] / m.length_m * 2 - 1
-        own[:, 9] = w.jam[idx] * 2 - 1
-        own[:, 10] = np.where(w.in_no_fly[idx], 1.0, -1.0)
-        own[:, 11] = np.where(w.docked[idx], 1.0, -1.0)
-        # coverage knowledge patch and summary
-        cov = w.coverage
+        rows = np.arange(len(idx))
+        own = c.encode_own(pos, w.vel[idx], w.agl[idx], w.battery_wh[idx], rel[rows, nb], bd[rows, nb], w.jam[idx],
+                           w.in_no_fly[idx], w.docked[idx])
+        patch, summary = self._knowledge_obs(idx, pos)
+        meta = c.encode_meta(idx, w.n, np.count_nonzero(w.alive), w.step_count)
+        return c.assemble(own, patch, summary, self._neighbor_obs(idx, pos), self._threat_obs(idx, pos), meta)
+
+    def _knowledge_obs(self, idx: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Staleness patch around each drone and block summary, from its own coverage knowledge."""
+        cov = self.world.coverage
         kg = cov.kgrid
-        tau = cov.tau_s
-        know = cov.knowledge[idx]
-        stale = np.clip((t - know) / tau, 0.0, 1.0) * 2 - 1
+        stale = self.obs_codec.encode_staleness(self.world.t_s - cov.knowledge[idx])
         stale = np.where(cov.k_corridor[None], stale, -1.0)
         kr, kc = kg.index(pos)
-        half = self._p // 2
+        half = self.obs_codec.patch_cells // 2
         off = np.arange(-half, half + 1)
         rr = kr[:, None, None] + off[None, :, None]
         cc = kc[:, None, None] + off[None, None, :]
@@ -319,63 +312,41 @@ class BorderEnv(ParallelEnv):
         flat = (np.clip(rr, 0, kg.n_rows - 1) * kg.n_cols + np.clip(cc, 0, kg.n_cols - 1)).reshape(len(idx), -1)
         patch = np.take_along_axis(stale, flat, axis=1)
         patch = np.where(valid.reshape(len(idx), -1), patch, -1.0)
-        summary = ((stale + 1) / 2) @ self._summary * 2 - 1
-        # neighbours heard this step
-        k = o.n_neighbors
-        nbr_feat = np.zeros((len(idx), k, 5))
-        if k:
-            nbr = w.nbr[idx][:, : min(k, w.nbr.shape[1])]
-            has = nbr >= 0
-            j = np.maximum(nbr, 0)
-            r = sc.comms.radio_range_m
-            kk = nbr.shape[1]
-            nbr_feat[:, :kk, 0:2] = (w.pos[j] - pos[:, None, :]) / r
-            nbr_feat[:, :kk, 2] = (w.alt_msl[j] - w.alt_msl[idx][:, None]) / 100.0
-            nbr_feat[:, :kk, 3] = w.battery_wh[j] / sc.battery.capacity_wh * 2 - 1
-            nbr_feat[:, :kk, 4] = 1.0
-            nbr_feat[:, :kk] *= has[..., None]
-        # known threats
-        mth = o.n_threats
-        thr = np.zeros((len(idx), mth, 4))
-        if mth and w.alerts_known.shape[1]:
-            fresh = w.alerts_t >= t - sc.comms.alert_ttl_s
-            known = w.alerts_known[idx] & fresh[None]
-            rel = w.alerts_xy[None] - pos[:, None, :]
-            dist = np.where(known, np.linalg.norm(rel, axis=2), np.inf)
-            take = min(mth, dist.shape[1])
-            order = np.argsort(dist, axis=1, kind="stable")[:, :take]
-            dsel = np.take_along_axis(dist, order, axis=1)
-            ok = np.isfinite(dsel)
-            relsel = np.take_along_axis(rel, order[..., None], axis=1)
-            thr[:, :take, 0:2] = relsel / 1000.0
-            thr[:, :take, 2] = (t - w.alerts_t[order]) / sc.comms.alert_ttl_s * 2 - 1
-            thr[:, :take, 3] = 1.0
-            thr[:, :take] *= ok[..., None]
-        meta = np.empty((len(idx), 3))
-        meta[:, 0] = idx / max(w.n - 1, 1) * 2 - 1
-        meta[:, 1] = np.count_nonzero(w.alive) / w.n * 2 - 1
-        meta[:, 2] = w.step_count / sc.episode.max_steps * 2 - 1
-        full = np.concatenate(
-            [own, patch, summary, nbr_feat.reshape(len(idx), -1), thr.reshape(len(idx), -1), meta], axis=1
-        )
-        return np.clip(full, -1.0, 1.0).astype(np.float32)
+        summary = frac_to_unit(((stale + 1) / 2) @ self._summary)
+        return patch, summary
+
+    def _neighbor_obs(self, idx: np.ndarray, pos: np.ndarray) -> np.ndarray:
+        """The peers each drone heard this step, nearest first."""
+        w = self.world
+        nbr = w.nbr[idx][:, : min(self.obs_codec.n_neighbors, w.nbr.shape[1])]
+        j = np.maximum(nbr, 0)
+        return self.obs_codec.encode_neighbors(w.pos[j] - pos[:, None, :], w.alt_msl[j] - w.alt_msl[idx][:, None],
+                                               w.battery_wh[j], nbr >= 0)
+
+    def _threat_obs(self, idx: np.ndarray, pos: np.ndarray) -> np.ndarray:
+        """The nearest fresh alerts each drone knows of."""
+        w, c = self.world, self.obs_codec
+        if not (c.n_threats and w.alerts_known.shape[1]):
+            return c.encode_threats(np.zeros((len(idx), 0, 2)), np.zeros((len(idx), 0)), np.zeros((len(idx), 0), bool))
+        fresh = w.alerts_t >= w.t_s - c.alert_ttl_s
+        known = w.alerts_known[idx] & fresh[None]
+        rel = w.alerts_xy[None] - pos[:, None, :]
+        dist = np.where(known, np.linalg.norm(rel, axis=2), np.inf)
+        order = np.argsort(dist, axis=1, kind="stable")[:, : min(c.n_threats, dist.shape[1])]
+        ok = np.isfinite(np.take_along_axis(dist, order, axis=1))
+        relsel = np.take_along_axis(rel, order[..., None], axis=1)
+        return c.encode_threats(relsel, w.t_s - w.alerts_t[order], ok)
 
     def state(self) -> np.ndarray:
-        w, sc, m = self.world, self.scenario, self.map
-        d = sc.drone
+        w, sc = self.world, self.scenario
         cov = w.coverage
         stale = np.clip((w.t_s - cov.last_seen.ravel()) / cov.tau_s, 0.0, 1.0).astype(np.float32)
-        cmap = stale @ self._state_map * 2 - 1
-        x0, y0, x1, y1 = m.bounds
+        cmap = frac_to_unit(stale @ self._state_map)
         per = np.zeros((w.n, 7))
-        per[:, 0] = (w.pos[:, 0] - x0) / (x1 - x0) * 2 - 1
-        per[:, 1] = (w.pos[:, 1] - y0) / (y1 - y0) * 2 - 1
-        per[:, 2:4] = w.vel / d.max_speed_mps
-        per[:, 4] = (w.agl - d.min_agl_m) / (d.max_agl_m - d.min_agl_m) * 2 - 1
-        per[:, 5] = w.battery_wh / sc.battery.capacity_wh * 2 - 1
-        per[:, 6] = np.where(w.alive, 1.0, -1.0)
+        per[:, 0:6] = self.obs_codec.encode_kinematics(w.pos, w.vel, w.agl, w.battery_wh)
+        per[:, 6] = flag(w.alive)
         per[~w.alive, :6] = 0.0
-        tail = [w.step_count / sc.episode.max_steps * 2 - 1, np.count_nonzero(w.alive) / w.n * 2 - 1]
+        tail = [frac_to_unit(w.step_count / sc.episode.max_steps), frac_to_unit(np.count_nonzero(w.alive) / w.n)]
         return np.clip(np.concatenate([cmap, per.ravel(), tail]), -1, 1).astype(np.float32)
 
     def oracle(self) -> OracleView:
@@ -431,13 +402,12 @@ class BorderEnv(ParallelEnv):
             battery_capacity_wh=sc.battery.capacity_wh,
         )
 
-    def _record(self, out, rewards, terms) -> StepRecord:
+    def _record(self, out: WorldStep, rewards, terms) -> StepRecord:
         w = self.world
         act = np.nonzero(w.intruders.active)[0]
-        a_xy, a_drone, a_match, a_first = out["alerts"]
         idle_mean, idle_max = w.coverage.idleness_s(w.t_s)
         want_grid = any(getattr(lis, "wants_coverage_grid", False) for lis in self._listeners)
-        events = tuple(self._pending_events) + tuple(out["events"])
+        events = tuple(self._pending_events) + tuple(out.events)
         self._pending_events = []
         return StepRecord(
             step=w.step_count,
@@ -453,19 +423,19 @@ class BorderEnv(ParallelEnv):
             broadcasting=w.broadcasting.copy(),
             docked=w.docked.copy(),
             jammed=w.jam.copy(),
-            actions=out["actions"].copy(),
+            actions=out.actions.copy(),
             rewards=np.asarray(rewards, dtype=np.float64).copy(),
             reward_terms={k: np.asarray(v, dtype=np.float64).copy() for k, v in terms.items()},
             intruder_id=act.copy(),
             intruder_xy=w.intruders.xy[act].copy(),
             intruder_kind=w.intruders.kind[act].copy(),
             intruder_detected=w.intruders.detected[act].copy(),
-            alert_xy=a_xy.copy(),
-            alert_drone=a_drone.copy(),
-            alert_intruder=a_match.copy(),
-            alert_first=a_first.copy(),
+            alert_xy=out.alert_xy_m.copy(),
+            alert_drone=out.alert_drone.copy(),
+            alert_intruder=out.alert_intruder.copy(),
+            alert_first=out.alert_first.copy(),
             coverage_frac=w.coverage.covered_fraction(w.t_s),
-            new_cells=int(out["new_cells"].sum()),
+            new_cells=int(out.new_cells.sum()),
             idleness_mean_s=idle_mean,
             idleness_max_s=idle_max,
             events=events,

@@ -47,7 +47,7 @@ import math
 
 import numpy as np
 
-from twin.records import EpisodeHeader, StepRecord
+from twin.records import ACTIVE, EpisodeHeader, StepRecord
 
 
 class EpisodeMetrics:
@@ -130,7 +130,7 @@ class EpisodeMetrics:
         matched = rec.alert_intruder >= 0
         self.alerts_true += int(matched.sum())
         self.alerts_false += int((~matched).sum())
-        airborne = (rec.status == 0) & ~rec.docked
+        airborne = (rec.status == ACTIVE) & ~rec.docked
         self.agl_sum += float(rec.agl_m[airborne].sum())
         self.agl_count += int(airborne.sum())
         self._observe_crossings(rec)

@@ -29,7 +29,9 @@ EVENT_KINDS = (
     "no_fly_enter",
 )
 
-DRONE_STATUS = ("active", "failed", "battery_empty", "crashed")
+ACTIVE, FAILED, BATTERY_EMPTY, CRASHED = 0, 1, 2, 3  # values of StepRecord.status
+DRONE_STATUS = ("active", "failed", "battery_empty", "crashed")  # their names, by value
+NEVER_S = -1e9  # last-seen time of a cell never seen (coverage grids and knowledge)
 
 
 @dataclass(frozen=True)

@@ -1,8 +1,9 @@
 """Coverage bookkeeping, the analytic detection sensor and the camera sensor.
 
 Coverage truth is a grid of last-seen times over the corridor. A scanning drone's
-nadir footprint is the square of half-width agl * tan(fov / 2) around it; every
-corridor cell whose centre is inside is seen now. Per drone and step:
+nadir footprint is the square of half-width agl * tan(fov / 2) around it
+(:func:`twin.footprint.half_width_m`); every corridor cell whose centre is inside
+is seen now. Per drone and step:
 
 * new cells: not covered before (last seen longer ago than the revisit window tau);
 * redundant cells: seen again although still fresher than ``redundant_window_s``,
@@ -40,9 +41,9 @@ from __future__ import annotations
 import numpy as np
 
 from twin.config import Scenario, SensorConfig, WeatherConfig
+from twin.footprint import half_width_m
+from twin.records import NEVER_S
 from twin.terrain import FOREST, SETTLEMENT, BorderMap, Grid
-
-NEVER_S = -1e9
 
 
 class Coverage:
@@ -51,7 +52,7 @@ class Coverage:
         self.tau_s = scenario.coverage.revisit_window_s
         self.redundant_s = scenario.coverage.redundant_window_s
         self.dt_s = scenario.episode.control_dt_s
-        self.tan_half_fov = float(np.tan(np.deg2rad(scenario.sensor.fov_deg) / 2))
+        self.fov_deg = scenario.sensor.fov_deg
         g = border_map.grid
         self.corridor = border_map.corridor
         self.n_cells = int(self.corridor.sum())
@@ -68,7 +69,7 @@ class Coverage:
         self.knowledge = np.full((n_drones, self.kgrid.n_rows * self.kgrid.n_cols), NEVER_S)
 
     def half_width_m(self, agl_m: np.ndarray) -> np.ndarray:
-        return np.maximum(agl_m, 0.0) * self.tan_half_fov
+        return half_width_m(agl_m, self.fov_deg)
 
     def scan(self, t_s: float, xy: np.ndarray, agl_m: np.ndarray, scanning: np.ndarray):
         """Mark footprints; return per-drone new and redundant cell counts and refresh."""
@@ -117,15 +118,21 @@ class Coverage:
         return float(idle.mean()), float(idle.max())
 
 
-def altitude_factor(cfg: SensorConfig, agl_m: np.ndarray) -> np.ndarray:
+def altitude_curve(agl_m: np.ndarray, best_agl_m: float, agl_scale_m: float) -> np.ndarray:
     """a(agl) of the analytic model: 1 up to best_agl_m, then exp(-((agl - best) / scale)^2)."""
-    over = np.maximum(agl_m - cfg.best_agl_m, 0.0) / cfg.agl_scale_m
+    over = np.maximum(agl_m - best_agl_m, 0.0) / agl_scale_m
     return np.exp(-(over**2))
+
+
+def altitude_factor(cfg: SensorConfig, agl_m: np.ndarray) -> np.ndarray:
+    """:func:`altitude_curve` with the sensor's ``best_agl_m`` and ``agl_scale_m``."""
+    return altitude_curve(agl_m, cfg.best_agl_m, cfg.agl_scale_m)
 
 
 def weather_factor(cfg: SensorConfig, weather: WeatherConfig, agl_m: np.ndarray) -> np.ndarray:
     """Contrast left by fog over the slant range, and the rain penalty, per drone."""
-    return np.exp(-cfg.fog_extinction * np.maximum(agl_m, 0.0) / weather.visibility_m) / (1.0 + weather.rain_mm_per_h / 10.0)
+    fog = np.exp(-cfg.fog_extinction * np.maximum(agl_m, 0.0) / weather.visibility_m)
+    return fog / (1.0 + weather.rain_mm_per_h / 10.0)
 
 
 def detectability(scenario: Scenario, agl_m: np.ndarray) -> np.ndarray:
@@ -183,7 +190,8 @@ class AnalyticSensor:
             di, oi = np.nonzero(hit)
             drones.append(idx[di])
             points.append(objs[oi] + rng.normal(0.0, 1.0, (len(di), 2)) * noise_std[di, None])
-        n_clutter = rng.poisson(c.clutter_per_frame * (1.0 - altitude_factor(c, sagl)) * weather_factor(c, self.weather, sagl))
+        lam_clutter = c.clutter_per_frame * (1.0 - altitude_factor(c, sagl)) * weather_factor(c, self.weather, sagl)
+        n_clutter = rng.poisson(lam_clutter)
         if n_clutter.any():
             di = np.repeat(np.arange(len(idx)), n_clutter)
             off = rng.uniform(-1.0, 1.0, (len(di), 2)) * shalf[di, None]

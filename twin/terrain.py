@@ -156,33 +156,55 @@ def _rasterize_line(mask: np.ndarray, grid: Grid, pts: np.ndarray, width_m: floa
                 mask[np.clip(r + dr, 0, grid.n_rows - 1), np.clip(c + dc, 0, grid.n_cols - 1)] = True
 
 
-def build_map(cfg: MapConfig, label: str = "scenario") -> BorderMap:
-    """Generate the static map for a scenario's [map] table."""
-    rng = np.random.default_rng(cfg.terrain_seed)
-    border = _border_polyline(cfg, rng)
+def _bounding_box(cfg: MapConfig, border: np.ndarray) -> tuple[float, float, float, float]:
+    """(x_lo, y_lo, x_hi, y_hi): the border and the corridor behind it, with two cells to spare north and south."""
     y0 = float(border[:, 1].min()) - 2 * cfg.cell_m
     y1 = float(border[:, 1].max()) + cfg.depth_m + 2 * cfg.cell_m
-    grid = Grid(0.0, y0, cfg.cell_m, int(np.ceil((y1 - y0) / cfg.cell_m)), int(np.ceil(cfg.length_m / cfg.cell_m)))
-    cx, cy = grid.centers()
-    by = np.interp(cx, border[:, 0], border[:, 1])
-    corridor = (cy >= by) & (cy <= by + cfg.depth_m)
+    return 0.0, y0, cfg.length_m, y1
 
+
+def _grid_over(cfg: MapConfig, bounds: tuple[float, float, float, float]) -> Grid:
+    _, y0, _, y1 = bounds
+    return Grid(0.0, y0, cfg.cell_m, int(np.ceil((y1 - y0) / cfg.cell_m)), int(np.ceil(cfg.length_m / cfg.cell_m)))
+
+
+def _elevation(cfg: MapConfig, rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
+    """Smooth random relief, 0 .. terrain_relief_m, with hills about 250 m across."""
     sigma = max(1.0, 250.0 / cfg.cell_m)
-    elevation = (_smooth_noise(rng, corridor.shape, sigma) * cfg.terrain_relief_m).astype(np.float32)
-    cover = np.zeros(corridor.shape, dtype=np.uint8)
-    forest_noise = _smooth_noise(rng, corridor.shape, max(1.0, 120.0 / cfg.cell_m))
+    return (_smooth_noise(rng, shape, sigma) * cfg.terrain_relief_m).astype(np.float32)
+
+
+def _forest_cover(cfg: MapConfig, rng: np.random.Generator, shape: tuple[int, int]) -> np.ndarray:
+    """Land cover that is OPEN except for forest_fraction of the cells, in clumps about 120 m across."""
+    cover = np.zeros(shape, dtype=np.uint8)
+    forest_noise = _smooth_noise(rng, shape, max(1.0, 120.0 / cfg.cell_m))
     if cfg.forest_fraction > 0:
         cover[forest_noise > np.quantile(forest_noise, 1.0 - cfg.forest_fraction)] = FOREST
+    return cover
+
+
+def _flood_river(cfg: MapConfig, cover: np.ndarray, elevation: np.ndarray, cy: np.ndarray, by: np.ndarray) -> None:
+    """On a river border, turn the cells along the border line into water at elevation 0."""
     if cfg.border_shape == "river":
         water = np.abs(cy - by) <= max(cfg.cell_m, 30.0)
         cover[water] = WATER
         elevation[water] = 0.0
+
+
+def _add_settlements(
+    cfg: MapConfig, rng: np.random.Generator, cover: np.ndarray, border: np.ndarray, cx: np.ndarray, cy: np.ndarray
+) -> None:
+    """Stamp settlement_count round settlements, 80-160 m in radius, into the corridor's rear two thirds."""
     for _ in range(cfg.settlement_count):
         sx, sy = rng.uniform(0.1, 0.9) * cfg.length_m, rng.uniform(0.3, 0.9)
         sy = float(np.interp(sx, border[:, 0], border[:, 1])) + sy * cfg.depth_m
         rad = rng.uniform(80.0, 160.0)
         cover[(cx - sx) ** 2 + (cy - sy) ** 2 <= rad**2] = SETTLEMENT
-    road = np.zeros(corridor.shape, dtype=bool)
+
+
+def _add_roads(cfg: MapConfig, rng: np.random.Generator, cover: np.ndarray, grid: Grid, border: np.ndarray) -> None:
+    """Draw road_count bent roads, 8 m wide, across the whole corridor; they bridge water but never replace it."""
+    road = np.zeros(cover.shape, dtype=bool)
     for _ in range(cfg.road_count):
         xa, xb = rng.uniform(0, cfg.length_m, 2)
         ya = float(np.interp(xa, border[:, 0], border[:, 1])) - 50.0
@@ -191,16 +213,28 @@ def build_map(cfg: MapConfig, label: str = "scenario") -> BorderMap:
         _rasterize_line(road, grid, np.array([[xa, ya], mid, [xb, yb]]), 8.0)
     cover[road & (cover != WATER)] = ROAD
 
+
+def _no_fly(cfg: MapConfig, cx: np.ndarray, cy: np.ndarray) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+    """The no-fly polygons and the mask of cells whose centre lies in any of them."""
     polys = tuple(np.asarray(z.polygon, dtype=float) for z in cfg.no_fly)
-    no_fly = np.zeros(corridor.shape, dtype=bool)
+    no_fly = np.zeros(cx.shape, dtype=bool)
     for p in polys:
         no_fly |= points_in_polygon(cx, cy, p)
+    return polys, no_fly
 
+
+def _entry_points(cfg: MapConfig, rng: np.random.Generator, label: str) -> tuple[np.ndarray, np.ndarray]:
+    """Crossing hot-spots (x along the border, weight summing to 1): the configured ones, then the random ones.
+
+    With none at all, a single hot-spot at the middle of the border.
+    """
     entry_x = [e.x_m for e in cfg.entry_points]
     entry_w = [e.weight for e in cfg.entry_points]
     for i, e in enumerate(cfg.entry_points):
         if not 0.0 <= e.x_m <= cfg.length_m:
-            raise ScenarioError(f"{label}: key 'map.entry_points[{i}].x_m': expected within [0, {cfg.length_m}], got {e.x_m}")
+            raise ScenarioError(
+                f"{label}: key 'map.entry_points[{i}].x_m': expected within [0, {cfg.length_m}], got {e.x_m}"
+            )
     entry_x += list(rng.uniform(0.05, 0.95, cfg.n_random_entry_points) * cfg.length_m)
     entry_w += list(rng.uniform(0.5, 1.5, cfg.n_random_entry_points))
     if not entry_x:
@@ -208,7 +242,11 @@ def build_map(cfg: MapConfig, label: str = "scenario") -> BorderMap:
     ew = np.asarray(entry_w, dtype=float)
     if ew.sum() <= 0:
         raise ScenarioError(f"{label}: key 'map.entry_points': expected a positive total weight")
+    return np.asarray(entry_x, dtype=float), ew / ew.sum()
 
+
+def _bases(cfg: MapConfig, border: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Base centres and radii: the configured ones, else one 40 m base per ~2.5 km, 80 % of the way back."""
     if cfg.bases:
         base_xy = np.array([b.position for b in cfg.bases], dtype=float)
         base_r = np.array([b.radius_m for b in cfg.bases], dtype=float)
@@ -217,22 +255,57 @@ def build_map(cfg: MapConfig, label: str = "scenario") -> BorderMap:
         bx = (np.arange(n_b) + 0.5) * cfg.length_m / n_b
         base_xy = np.stack([bx, np.interp(bx, border[:, 0], border[:, 1]) + 0.8 * cfg.depth_m], 1)
         base_r = np.full(n_b, 40.0)
-    x_lo, y_lo, x_hi, y_hi = 0.0, y0, cfg.length_m, y1
+    return base_xy, base_r
+
+
+def _check_inside_map(
+    cfg: MapConfig, base_xy: np.ndarray, bounds: tuple[float, float, float, float], label: str
+) -> None:
+    """Raise ScenarioError for the first base or obstacle point outside the map's bounding box."""
+    x_lo, y_lo, x_hi, y_hi = bounds
 
     def inside(pt, key):
         if not (x_lo <= pt[0] <= x_hi and y_lo <= pt[1] <= y_hi):
-            raise ScenarioError(f"{label}: key '{key}': point {tuple(pt)} is outside the map "
-                                f"[{x_lo:.0f}, {x_hi:.0f}] x [{y_lo:.0f}, {y_hi:.0f}]")
+            raise ScenarioError(
+                f"{label}: key '{key}': point {tuple(pt)} is outside the map "
+                f"[{x_lo:.0f}, {x_hi:.0f}] x [{y_lo:.0f}, {y_hi:.0f}]"
+            )
 
     for i, b in enumerate(base_xy):
         inside(b, f"map.bases[{i}].position")
-    masts = [o for o in cfg.obstacles if o.kind == "mast"]
-    ridges = []
     for i, o in enumerate(cfg.obstacles):
         for p in o.points:
             inside(p, f"map.obstacles[{i}].points")
-        if o.kind == "ridge":
-            ridges.append((np.asarray(o.points, dtype=float), o.radius_m, o.height_m))
+
+
+def build_map(cfg: MapConfig, label: str = "scenario") -> BorderMap:
+    """Generate the static map for a scenario's [map] table.
+
+    Every random draw comes from one Generator seeded with ``terrain_seed``, in this order: border, elevation,
+    forest, settlements, roads, random entry points. Reordering them changes every scenario's ground.
+    """
+    rng = np.random.default_rng(cfg.terrain_seed)
+    border = _border_polyline(cfg, rng)
+    bounds = _bounding_box(cfg, border)
+    grid = _grid_over(cfg, bounds)
+    cx, cy = grid.centers()
+    by = np.interp(cx, border[:, 0], border[:, 1])
+    corridor = (cy >= by) & (cy <= by + cfg.depth_m)
+
+    elevation = _elevation(cfg, rng, corridor.shape)
+    cover = _forest_cover(cfg, rng, corridor.shape)
+    _flood_river(cfg, cover, elevation, cy, by)
+    _add_settlements(cfg, rng, cover, border, cx, cy)
+    _add_roads(cfg, rng, cover, grid, border)
+    polys, no_fly = _no_fly(cfg, cx, cy)
+    entry_x, entry_weight = _entry_points(cfg, rng, label)
+    base_xy, base_r = _bases(cfg, border)
+    _check_inside_map(cfg, base_xy, bounds, label)
+
+    masts = [o for o in cfg.obstacles if o.kind == "mast"]
+    ridges = tuple(
+        (np.asarray(o.points, dtype=float), o.radius_m, o.height_m) for o in cfg.obstacles if o.kind == "ridge"
+    )
     return BorderMap(
         length_m=cfg.length_m,
         depth_m=cfg.depth_m,
@@ -243,8 +316,8 @@ def build_map(cfg: MapConfig, label: str = "scenario") -> BorderMap:
         land_cover=cover,
         no_fly=no_fly,
         no_fly_polygons=polys,
-        entry_x_m=np.asarray(entry_x, dtype=float),
-        entry_weight=ew / ew.sum(),
+        entry_x_m=entry_x,
+        entry_weight=entry_weight,
         jam_center=np.array([z.center for z in cfg.jamming], dtype=float).reshape(-1, 2),
         jam_radius_m=np.array([z.radius_m for z in cfg.jamming], dtype=float),
         jam_strength=np.array([z.strength for z in cfg.jamming], dtype=float),
@@ -253,5 +326,5 @@ def build_map(cfg: MapConfig, label: str = "scenario") -> BorderMap:
         mast_xy=np.array([o.points[0] for o in masts], dtype=float).reshape(-1, 2),
         mast_radius_m=np.array([o.radius_m for o in masts], dtype=float),
         mast_height_m=np.array([o.height_m for o in masts], dtype=float),
-        ridges=tuple(ridges),
+        ridges=ridges,
     )

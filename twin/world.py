@@ -20,6 +20,8 @@ Time is simulation time; everything random comes from the generator handed to
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 import pymunk
 import pymunk.batch as pb
@@ -29,16 +31,37 @@ from twin.comms import Comms
 from twin.config import Scenario
 from twin.energy import GRAVITY_MPS2, RotorPowerModel
 from twin.intruders import Decoys, Intruders
-from twin.records import Event
+from twin.records import ACTIVE, BATTERY_EMPTY, CRASHED, FAILED, Event
 from twin.sensing import Coverage, make_sensor, match_alerts, repeat_alerts
 from twin.terrain import BorderMap, build_map
 from twin.wind import WindField
 
-ACTIVE, FAILED, BATTERY_EMPTY, CRASHED = 0, 1, 2, 3
 DRONE_CT, OBSTACLE_CT = 1, 2
 DOCK_AGL_M = 0.5
 _PV_LAYOUT = pb.get_body_layout(pb.BodyFields.POSITION | pb.BodyFields.VELOCITY)
 _AP_LAYOUT = pb.get_body_layout(pb.BodyFields.ANGLE | pb.BodyFields.POSITION)
+
+
+@dataclass(frozen=True)
+class WorldStep:
+    """What one :meth:`World.step` did, beyond the world's own state after it.
+
+    Per-drone arrays are (N,), indexed like the world's drones; alert arrays are (A,),
+    one row per alert kept this step (repeats of a recent alert are merged away)."""
+
+    alive_before: np.ndarray  # (N,) bool, active at the start of the step
+    lost: np.ndarray  # (N,) bool, lost during the step (its status says why)
+    new_cells: np.ndarray  # (N,) int, corridor cells scanned that were unseen for the revisit window
+    redundant_cells: np.ndarray  # (N,) int, corridor cells rescanned within the redundant window
+    refresh_cells: np.ndarray  # (N,) float, scanned cells weighted min(age / revisit window, 1)
+    detections: np.ndarray  # (N,) float, first true alerts on an intruder raised by the drone
+    false_alarms: np.ndarray  # (N,) float, alerts that matched no intruder and repeated no recent alert
+    alert_xy_m: np.ndarray  # (A, 2) ground position of each alert
+    alert_drone: np.ndarray  # (A,) int, the drone that raised it
+    alert_intruder: np.ndarray  # (A,) int, matched intruder id or -1 (false alarm)
+    alert_first: np.ndarray  # (A,) bool, first true alert on that intruder
+    events: list[Event]  # in the order they happened
+    actions: np.ndarray  # (N, 5) float32, the clipped actions applied (zeros for drones not active)
 
 
 class World:
@@ -86,7 +109,7 @@ class World:
         cap = sc.battery.capacity_wh
         frac = sc.battery.initial_fraction - rng.uniform(0, sc.battery.initial_spread, n)
         self.battery_wh = np.clip(frac, 0.0, 1.0) * cap
-        self.status = np.zeros(n, dtype=np.int8)
+        self.status = np.full(n, ACTIVE, dtype=np.int8)
         self.scanning = np.zeros(n, dtype=bool)
         self.broadcasting = np.zeros(n, dtype=bool)
         self.docked = np.zeros(n, dtype=bool)
@@ -225,9 +248,46 @@ class World:
         self._crashed_now.update(a[hit].tolist())
         self._crashed_now.update(b[hit].tolist())
 
-    def step(self, actions: np.ndarray) -> dict:
-        """Advance one control step. ``actions``: (N, 5) in [-1, 1]; rows of lost drones ignored."""
-        sc, m, d = self.sc, self.map, self.sc.drone
+    def step(self, actions: np.ndarray) -> WorldStep:
+        """Advance one control step. ``actions``: (N, 5) in [-1, 1]; rows of lost drones ignored.
+
+        Phases in order: actuate, physics substeps, docking and losses, zones, intruders,
+        coverage and sensing, comms."""
+        alive0, a, v_cmd, climb_cmd = self._actuate(actions)
+        over_base = self._physics(alive0, v_cmd, climb_cmd)
+        self.t_s = self.t_s + self.dt_s
+        self.step_count += 1
+        t = self.t_s
+        events: list[Event] = []
+        self._dock(t, alive0, over_base, events)
+        lost = self._losses(t, alive0, events)
+        alive = self.alive
+        self._zones(t, alive, events)
+        self._move_intruders(t, alive, events)
+        new, red, refresh = self.coverage.scan(t, self.pos, self.agl, self.scanning)
+        detections, false_alarms, (a_xy, a_drone, a_match, a_first) = self._detect(t, events)
+        self._comms(t, alive, events)
+        return WorldStep(
+            alive_before=alive0,
+            lost=lost,
+            new_cells=new,
+            redundant_cells=red,
+            refresh_cells=refresh,
+            detections=detections,
+            false_alarms=false_alarms,
+            alert_xy_m=a_xy,
+            alert_drone=a_drone,
+            alert_intruder=a_match,
+            alert_first=a_first,
+            events=events,
+            actions=a.astype(np.float32),
+        )
+
+    def _actuate(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Clip the actions and turn them into commands: (alive before the step, clipped
+        actions, horizontal velocity command (N, 2) m/s, climb command (N,) m/s).
+        Sets the scanning and broadcasting switches."""
+        d = self.sc.drone
         alive0 = self.alive.copy()
         a = np.clip(np.nan_to_num(actions, nan=0.0), -1.0, 1.0)
         a[~alive0] = 0.0
@@ -237,79 +297,86 @@ class World:
         climb_cmd = a[:, 2] * d.max_climb_mps
         self.scanning = alive0 & (a[:, 3] > 0)
         self.broadcasting = alive0 & (a[:, 4] > 0)
-        events: list[Event] = []
-        t0 = self.t_s
+        return alive0, a, v_cmd, climb_cmd
+
+    def _physics(self, alive0: np.ndarray, v_cmd: np.ndarray, climb_cmd: np.ndarray) -> np.ndarray:
+        """Run the physics substeps of one control step; return which drones end it over a base."""
         h = self.dt_s / self.sub
         self.energy_used_wh = np.zeros(self.n)
         over_base = np.zeros(self.n, dtype=bool)
         self._get_bodies()
         for _ in range(self.sub):
-            db2 = ((self.pos[:, None, :] - m.base_xy[None]) ** 2).sum(-1)
-            over_base = (db2 <= m.base_radius_m[None] ** 2).any(1)
-            floor = np.where(over_base, 0.0, d.min_agl_m)
-            lo = np.clip((floor - self.agl) / h, -d.max_climb_mps, d.max_climb_mps)
-            hi = np.clip((d.max_agl_m - self.agl) / h, -d.max_climb_mps, d.max_climb_mps)
-            self.vz = np.where(alive0, np.clip(climb_cmd, lo, np.maximum(lo, hi)), 0.0)
-            grounded = alive0 & over_base & (self.agl <= DOCK_AGL_M) & (self.vz <= 0.0)
-            wind = self.wind.at(self.pos)
-            air = self.vel - wind
-            air_speed = np.linalg.norm(air, axis=1)
-            f_ctrl = d.mass_kg * (v_cmd - self.vel) / d.velocity_time_constant_s
-            fn = np.linalg.norm(f_ctrl, axis=1, keepdims=True)
-            f_ctrl = np.where(fn > self.max_force_n, f_ctrl / np.maximum(fn, 1e-9) * self.max_force_n, f_ctrl)
-            f_drag = -self.power.parasite_coeff * air_speed[:, None] * air
-            force = f_ctrl + f_drag
-            force[grounded] = -d.mass_kg * self.vel[grounded] / h  # on the pad: held in place
-            force[~alive0] = 0.0
-            self._set_forces(force)
-            p_prev = self.pos.copy()
-            self.space.step(h)
-            self._get_bodies()
-            self._geofence()
-            self._swept_contacts(p_prev, alive0)
-            self.wind.step(h, self.rng_wind)
-            self.alt_msl = self.alt_msl + self.vz * h
-            p_air = self.power.battery_power_w(air_speed, self.vz, self.scanning, self.broadcasting)
-            p = np.where(grounded, self.power.avionics_w, p_air) * alive0
-            charge = np.where(grounded, sc.battery.charge_w, 0.0)
-            self.energy_used_wh += p * h / 3600.0
-            self.battery_wh = np.minimum(self.battery_wh + (charge - p) * h / 3600.0, sc.battery.capacity_wh)
-            elev = m.elevation_at(self.pos)
-            ground_ok = over_base & (self.alt_msl < elev)
-            self.alt_msl = np.where(ground_ok, elev, self.alt_msl)
-            self.agl = self.alt_msl - elev
+            over_base = self._substep(h, alive0, v_cmd, climb_cmd)
         self.total_energy_wh += self.energy_used_wh
-        self.t_s = t0 + self.dt_s
-        self.step_count += 1
-        t = self.t_s
+        return over_base
 
+    def _substep(self, h: float, alive0: np.ndarray, v_cmd: np.ndarray, climb_cmd: np.ndarray) -> np.ndarray:
+        """One physics substep of ``h`` seconds; return which drones are over a base."""
+        over_base, grounded = self._climb(h, alive0, climb_cmd)
+        air_speed = self._apply_forces(h, alive0, v_cmd, grounded)
+        p_prev = self.pos.copy()
+        self.space.step(h)
+        self._get_bodies()
+        self._geofence()
+        self._swept_contacts(p_prev, alive0)
+        self.wind.step(h, self.rng_wind)
+        self.alt_msl = self.alt_msl + self.vz * h
+        self._draw_energy(h, alive0, grounded, air_speed)
+        elev = self.map.elevation_at(self.pos)
+        ground_ok = over_base & (self.alt_msl < elev)
+        self.alt_msl = np.where(ground_ok, elev, self.alt_msl)
+        self.agl = self.alt_msl - elev
+        return over_base
+
+    def _climb(self, h: float, alive0: np.ndarray, climb_cmd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Autopilot climb rate within the AGL band (down to the ground over a base); set ``vz``
+        and return (over a base, grounded on a pad)."""
+        d, m = self.sc.drone, self.map
+        db2 = ((self.pos[:, None, :] - m.base_xy[None]) ** 2).sum(-1)
+        over_base = (db2 <= m.base_radius_m[None] ** 2).any(1)
+        floor = np.where(over_base, 0.0, d.min_agl_m)
+        lo = np.clip((floor - self.agl) / h, -d.max_climb_mps, d.max_climb_mps)
+        hi = np.clip((d.max_agl_m - self.agl) / h, -d.max_climb_mps, d.max_climb_mps)
+        self.vz = np.where(alive0, np.clip(climb_cmd, lo, np.maximum(lo, hi)), 0.0)
+        grounded = alive0 & over_base & (self.agl <= DOCK_AGL_M) & (self.vz <= 0.0)
+        return over_base, grounded
+
+    def _apply_forces(self, h: float, alive0: np.ndarray, v_cmd: np.ndarray, grounded: np.ndarray) -> np.ndarray:
+        """Set the speed loop's thrust plus drag on each body; return the airspeed (N,) m/s."""
+        d = self.sc.drone
+        wind = self.wind.at(self.pos)
+        air = self.vel - wind
+        air_speed = np.linalg.norm(air, axis=1)
+        f_ctrl = d.mass_kg * (v_cmd - self.vel) / d.velocity_time_constant_s
+        fn = np.linalg.norm(f_ctrl, axis=1, keepdims=True)
+        f_ctrl = np.where(fn > self.max_force_n, f_ctrl / np.maximum(fn, 1e-9) * self.max_force_n, f_ctrl)
+        f_drag = -self.power.parasite_coeff * air_speed[:, None] * air
+        force = f_ctrl + f_drag
+        force[grounded] = -d.mass_kg * self.vel[grounded] / h  # on the pad: held in place
+        force[~alive0] = 0.0
+        self._set_forces(force)
+        return air_speed
+
+    def _draw_energy(self, h: float, alive0: np.ndarray, grounded: np.ndarray, air_speed: np.ndarray) -> None:
+        """Battery drain over ``h`` seconds (avionics only on a pad, which also charges)."""
+        bat = self.sc.battery
+        p_air = self.power.battery_power_w(air_speed, self.vz, self.scanning, self.broadcasting)
+        p = np.where(grounded, self.power.avionics_w, p_air) * alive0
+        charge = np.where(grounded, bat.charge_w, 0.0)
+        self.energy_used_wh += p * h / 3600.0
+        self.battery_wh = np.minimum(self.battery_wh + (charge - p) * h / 3600.0, bat.capacity_wh)
+
+    def _dock(self, t: float, alive0: np.ndarray, over_base: np.ndarray, events: list[Event]) -> None:
+        """Drones on a pad dock (and stop scanning); events for the ones that docked or left."""
         docked_now = alive0 & over_base & (self.agl <= DOCK_AGL_M)
         for i in np.nonzero(docked_now != self.docked)[0]:
             events.append(Event(t, "dock" if docked_now[i] else "undock", drone=int(i)))
         self.docked = docked_now
         self.scanning &= ~self.docked
 
-        # losses: crashes, terrain, battery, failures
-        lost_reason = np.full(self.n, -1, dtype=np.int8)
-        terrain = alive0 & (self.agl < -1e-6)
-        for i in sorted(self._crashed_now | set(np.nonzero(terrain)[0].tolist())):
-            if alive0[i]:
-                lost_reason[i] = CRASHED
-        self._crashed_now = set()
-        flat = alive0 & (self.battery_wh <= 0.0) & (lost_reason < 0)
-        lost_reason[flat] = BATTERY_EMPTY
-        fail = np.zeros(self.n, dtype=bool)
-        for k, ev in enumerate(sc.failures.scheduled):
-            if not self._failures_done[k] and t >= ev.time_s:
-                self._failures_done[k] = True
-                cand = np.nonzero(alive0 & (lost_reason < 0))[0]
-                n_fail = int(round(ev.fraction * np.count_nonzero(alive0)))
-                if n_fail and len(cand):
-                    fail[self.rng_failures.choice(cand, size=min(n_fail, len(cand)), replace=False)] = True
-        if sc.failures.random_rate_per_h > 0:
-            p_fail = 1.0 - np.exp(-sc.failures.random_rate_per_h * self.dt_s / 3600.0)
-            fail |= alive0 & (self.rng_failures.random(self.n) < p_fail) & (lost_reason < 0)
-        lost_reason[fail & (lost_reason < 0)] = FAILED
+    def _losses(self, t: float, alive0: np.ndarray, events: list[Event]) -> np.ndarray:
+        """Retire the drones lost this step (crashes, terrain, battery, failures); return them (N,) bool."""
+        lost_reason = self._loss_reasons(t, alive0)
         lost = lost_reason >= 0
         kinds = {CRASHED: "crash", BATTERY_EMPTY: "battery_empty", FAILED: "failure"}
         for i in np.nonzero(lost)[0]:
@@ -325,8 +392,42 @@ class World:
         self.vel[~alive] = 0.0
         self.scanning &= alive
         self.broadcasting &= alive
+        return lost
 
-        # zones
+    def _loss_reasons(self, t: float, alive0: np.ndarray) -> np.ndarray:
+        """Per drone the status it is lost with this step, or -1; a crash wins over an empty battery,
+        which wins over a failure."""
+        lost_reason = np.full(self.n, -1, dtype=np.int8)
+        terrain = alive0 & (self.agl < -1e-6)
+        for i in sorted(self._crashed_now | set(np.nonzero(terrain)[0].tolist())):
+            if alive0[i]:
+                lost_reason[i] = CRASHED
+        self._crashed_now = set()
+        flat = alive0 & (self.battery_wh <= 0.0) & (lost_reason < 0)
+        lost_reason[flat] = BATTERY_EMPTY
+        fail = self._failures(t, alive0, lost_reason)
+        lost_reason[fail & (lost_reason < 0)] = FAILED
+        return lost_reason
+
+    def _failures(self, t: float, alive0: np.ndarray, lost_reason: np.ndarray) -> np.ndarray:
+        """Drones hit by a scheduled failure due by ``t`` or by a random one this step, (N,) bool."""
+        sc = self.sc
+        fail = np.zeros(self.n, dtype=bool)
+        for k, ev in enumerate(sc.failures.scheduled):
+            if not self._failures_done[k] and t >= ev.time_s:
+                self._failures_done[k] = True
+                cand = np.nonzero(alive0 & (lost_reason < 0))[0]
+                n_fail = int(round(ev.fraction * np.count_nonzero(alive0)))
+                if n_fail and len(cand):
+                    fail[self.rng_failures.choice(cand, size=min(n_fail, len(cand)), replace=False)] = True
+        if sc.failures.random_rate_per_h > 0:
+            p_fail = 1.0 - np.exp(-sc.failures.random_rate_per_h * self.dt_s / 3600.0)
+            fail |= alive0 & (self.rng_failures.random(self.n) < p_fail) & (lost_reason < 0)
+        return fail
+
+    def _zones(self, t: float, alive: np.ndarray, events: list[Event]) -> None:
+        """Jamming and no-fly state of the drones, with enter/leave events."""
+        m = self.map
         self.jam = m.jamming_at(self.pos) * alive
         jammed = self.jam > 0
         for i in np.nonzero(alive & (jammed != self.was_jammed))[0]:
@@ -337,25 +438,41 @@ class World:
             events.append(Event(t, "no_fly_enter", drone=int(i)))
         self.in_no_fly = nf
 
-        # intruders move; sensing; alerts
-        spawned, exited = self.intruders.step(t, self.dt_s, self.pos[alive], self.rng_intruders)
+    def _move_intruders(self, t: float, alive: np.ndarray, events: list[Event]) -> None:
+        """Intruders move (and new ones spawn); spawn and exit events."""
+        it = self.intruders
+        spawned, exited = it.step(t, self.dt_s, self.pos[alive], self.rng_intruders)
         for i in spawned:
-            events.append(Event(t, "spawn", intruder=i, x_m=float(self.intruders.xy[i, 0]), y_m=float(self.intruders.xy[i, 1])))
+            events.append(Event(t, "spawn", intruder=i, x_m=float(it.xy[i, 0]), y_m=float(it.xy[i, 1])))
         for i in exited:
-            events.append(Event(t, "exit", intruder=i, text="detected" if self.intruders.detected[i] else "missed"))
-        new, red, refresh = self.coverage.scan(t, self.pos, self.agl, self.scanning)
+            events.append(Event(t, "exit", intruder=i, text="detected" if it.detected[i] else "missed"))
+
+    def _detect(self, t: float, events: list[Event]) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, ...]]:
+        """Sensing: alerts from the scanning drones, matched to intruders and merged with recent ones.
+        Returns per-drone detections and false alarms, and the kept alerts (xy, drone, intruder, first)."""
+        sc, it = self.sc, self.intruders
         half = self.coverage.half_width_m(self.agl)
-        act = np.nonzero(self.intruders.active)[0]
-        a_drone, a_xy = self.sensor.detect(self.pos, self.agl, half, self.scanning, self.intruders.xy[act],
+        act = np.nonzero(it.active)[0]
+        a_drone, a_xy = self.sensor.detect(self.pos, self.agl, half, self.scanning, it.xy[act],
                                            self.decoys.xy, self.decoys.emitter_xy, self.rng_sensor, vel_mps=self.vel,
-                                           jam=self.jam, intruder_ids=act, intruder_kind=self.intruders.kind[act],
-                                           t_s=t)
-        a_match = match_alerts(a_xy, self.intruders.xy[act], act, sc.sensor.match_radius_m)
-        a_first = np.zeros(len(a_xy), dtype=bool)
+                                           jam=self.jam, intruder_ids=act, intruder_kind=it.kind[act], t_s=t)
+        a_match = match_alerts(a_xy, it.xy[act], act, sc.sensor.match_radius_m)
         merged = np.zeros(len(a_xy), dtype=bool)
         if sc.sensor.alert_merge_s > 0:
             recent = self.alerts_xy[self.alerts_t > t - sc.sensor.alert_merge_s]
             merged = repeat_alerts(a_xy, recent, sc.sensor.match_radius_m)
+        detections, false_alarms, a_first = self._score_alerts(t, a_xy, a_drone, a_match, merged, events)
+        keep = ~merged | a_first
+        a_xy, a_drone, a_match, a_first = a_xy[keep], a_drone[keep], a_match[keep], a_first[keep]
+        self._add_alerts(t, a_xy, a_drone)
+        return detections, false_alarms, (a_xy, a_drone, a_match, a_first)
+
+    def _score_alerts(self, t: float, a_xy: np.ndarray, a_drone: np.ndarray, a_match: np.ndarray,
+                      merged: np.ndarray, events: list[Event]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Credit each alert: a first true alert is a detection, an unmatched one that repeats no
+        recent alert a false alarm. Returns (detections (N,), false alarms (N,), first (A,) bool)."""
+        it = self.intruders
+        a_first = np.zeros(len(a_xy), dtype=bool)
         detections = np.zeros(self.n)
         false_alarms = np.zeros(self.n)
         for k in range(len(a_xy)):
@@ -365,18 +482,17 @@ class World:
                     continue
                 false_alarms[i] += 1
                 events.append(Event(t, "false_alarm", drone=i, x_m=float(a_xy[k, 0]), y_m=float(a_xy[k, 1])))
-            elif not self.intruders.detected[j]:
-                self.intruders.detected[j] = True
-                self.intruders.detect_t[j] = t
+            elif not it.detected[j]:
+                it.detected[j] = True
+                it.detect_t[j] = t
                 a_first[k] = True
                 detections[i] += 1
                 events.append(Event(t, "detection", drone=i, intruder=j, x_m=float(a_xy[k, 0]), y_m=float(a_xy[k, 1]),
-                                    text=f"time to detect {t - self.intruders.spawn_t[j]:.0f} s"))
-        keep = ~merged | a_first
-        a_xy, a_drone, a_match, a_first = a_xy[keep], a_drone[keep], a_match[keep], a_first[keep]
-        self._add_alerts(t, a_xy, a_drone)
+                                    text=f"time to detect {t - it.spawn_t[j]:.0f} s"))
+        return detections, false_alarms, a_first
 
-        # comms: links, knowledge and alert sharing, orders from bases
+    def _comms(self, t: float, alive: np.ndarray, events: list[Event]) -> None:
+        """Links, knowledge and alert sharing, and orders from the bases."""
         self.nbr, in_range = self.comms.links(self.pos, alive, self.broadcasting, self.jam, self.rng_comms)
         heard = (self.nbr >= 0).any(1)
         for i in np.nonzero(alive & self.broadcasting & in_range & ~heard & self.had_links)[0]:
@@ -386,19 +502,6 @@ class World:
         if self.alerts_known.shape[1]:
             self.alerts_known = self.comms.merge(self.alerts_known, self.nbr, op=np.logical_or)
         self.command_ok = self.comms.command_link(self.pos, alive, self.jam, self.rng_comms)
-
-        return {
-            "alive_before": alive0,
-            "lost": lost,
-            "new_cells": new,
-            "redundant_cells": red,
-            "refresh_cells": refresh,
-            "detections": detections,
-            "false_alarms": false_alarms,
-            "alerts": (a_xy, a_drone, a_match, a_first),
-            "events": events,
-            "actions": a.astype(np.float32),
-        }
 
     def _add_alerts(self, t: float, xy: np.ndarray, drone: np.ndarray) -> None:
         keep = self.alerts_t >= t - self.sc.comms.alert_ttl_s

@@ -68,14 +68,8 @@ def run_train(args) -> int:
     from tqdm import tqdm
 
     from bordertwin.cli import CliError
-    from twin.detector import (
-        CNNDetector,
-        TrainConfig,
-        evaluate,
-        sample_frames,
-        save_weights,
-        train_cnn,
-    )
+    from twin.detector import CNNDetector
+    from twin.detector_training import TrainConfig, evaluate, sample_frames, save_weights, train_cnn
 
     if args.steps < 1 or args.batch < 1 or args.heldout < 0:
         raise CliError("--steps and --batch must be >= 1, --heldout >= 0")
@@ -126,7 +120,8 @@ def print_tables(results: dict, frames: int, seed: int, threshold: float) -> Non
             cells = ""
             for n in names:
                 r = results[n]["overall"] if section == "overall" else results[n][section][key]
-                cells += f"  {_fmt(r['recall']):>8} {_fmt(r['precision']):>8} {_fmt(r['false_alarms_per_100_frames'], False):>8}"
+                fa = _fmt(r["false_alarms_per_100_frames"], False)
+                cells += f"  {_fmt(r['recall']):>8} {_fmt(r['precision']):>8} {fa:>8}"
             print(f"  {key:<16}{rows[key]['frames']:>7}{rows[key]['intruders']:>7}{cells}")
     print("\nR recall, P precision, FA false alarms per 100 frames; truth: intruders in view")
     for n in names:
@@ -161,13 +156,8 @@ def run_eval(args) -> int:
     import numpy as np
 
     from bordertwin.cli import CliError
-    from twin.detector import (
-        ClassicalDetector,
-        CNNDetector,
-        average_precision,
-        evaluate,
-        sample_frames,
-    )
+    from twin.detector import ClassicalDetector, CNNDetector
+    from twin.detector_training import average_precision, evaluate, sample_frames
 
     if args.frames < 1:
         raise CliError("--frames must be >= 1")
@@ -203,7 +193,8 @@ def run_calibrate(args) -> int:
     import numpy as np
 
     from bordertwin.cli import CliError
-    from twin.detector import CALIBRATED_KEYS, CNNDetector, calibrate_analytic
+    from twin.detector import CNNDetector
+    from twin.detector_training import CALIBRATED_KEYS, calibrate_analytic
 
     if args.frames_per_bin < 10:
         raise CliError("--frames-per-bin must be >= 10")

@@ -32,7 +32,8 @@ from bordertwin.evaluation import (
     run_grid,
     write_outputs,
 )
-from bordertwin.evaluation.grid import parse_value, set_policy_params, split_overrides
+from bordertwin.evaluation.grid import set_policy_params, split_overrides
+from bordertwin.keyvalues import parse_value, split_key_value
 from twin.config import apply_overrides, load_scenario
 from twin.env import make_env
 
@@ -45,8 +46,10 @@ def register(sub) -> None:
                        description=__doc__.split("\n\n")[0].strip("`"))
     p.add_argument("--policies", default=BASELINES,
                    help=f"comma list of {', '.join(policy_names())} or .pt checkpoints (default: {BASELINES})")
-    p.add_argument("--scenarios", default=SCENARIOS, help=f"comma list of built-ins or .toml paths (default: {SCENARIOS})")
-    p.add_argument("--seeds", default="10", help="a count N (seeds 0..N-1) or a comma list such as 7,19,23 (default: 10)")
+    p.add_argument("--scenarios", default=SCENARIOS,
+                   help=f"comma list of built-ins or .toml paths (default: {SCENARIOS})")
+    p.add_argument("--seeds", default="10",
+                   help="a count N (seeds 0..N-1) or a comma list such as 7,19,23 (default: 10)")
     p.add_argument("--drones", default="20", help="comma list of swarm sizes (default: 20)")
     p.add_argument("--steps", type=int, default=0, help="override the episode length in control steps")
     p.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2",
@@ -84,10 +87,8 @@ def parse_seeds(text: str) -> list[int]:
 def parse_sweeps(items: list[str]) -> list[list[tuple[str, object]]]:
     axes = []
     for item in items:
-        if "=" not in item:
-            raise CliError(f"--sweep {item}: expected KEY=V1,V2,...")
-        key, vals = item.split("=", 1)
-        axes.append([(key.strip(), parse_value(v)) for v in _list(vals, "sweep")])
+        key, vals = split_key_value(item, "--sweep")
+        axes.append([(key, parse_value(v)) for v in _list(vals, "sweep")])
     return [list(c) for c in itertools.product(*axes)] if axes else [[]]
 
 
@@ -138,10 +139,6 @@ def run(args) -> int:
     out = Path(args.out)
     record_dir = ""
     if args.record:
-        try:
-            import bordertwin.recording  # noqa: F401
-        except ImportError as e:
-            raise CliError(f"--record needs the recording module, not available in this build: {e}") from None
         record_dir = str(out / "recordings")
     spec = EvalSpec(policies=_list(args.policies, "policies"), scenarios=scenarios, seeds=parse_seeds(args.seeds),
                     drones=drones, sweeps=parse_sweeps(args.sweep), steps=args.steps, record_dir=record_dir)

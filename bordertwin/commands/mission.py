@@ -6,8 +6,7 @@ recorded, and its metrics are printed beside the baselines' on the same seed.
 
 The learned policy's episode is recorded to ``OUT/<scenario>-marl-seed<S>.mcap`` and
 ``.rrd`` (``OUT`` defaults to a new ``runs/mission-NNN``); the baselines fly the same
-scenario and seed unrecorded. Baselines that are not available in this build are
-skipped with a note. ``--policy`` flies another policy (a name or a ``.pt``) instead.
+scenario and seed unrecorded. ``--policy`` flies another policy (a name or a ``.pt``) instead.
 """
 
 from __future__ import annotations
@@ -16,9 +15,11 @@ import math
 import time
 from pathlib import Path
 
-from agents.registry import PolicyError, make_policy
-from bordertwin.cli import add_set_option, key_values
-from bordertwin.runner import run_episode
+from agents.episode import run_episode
+from agents.registry import make_policy
+from bordertwin.cli import add_set_option, new_run_dir
+from bordertwin.keyvalues import parse_key_values
+from recorders import attach_recorders, close_recorders
 from twin.env import make_env
 
 COLUMNS = (
@@ -44,7 +45,8 @@ def register(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--baselines", default="random,rule,central,idleness",
                    help="comma-separated policies to compare against (default: random,rule,central,idleness)")
-    p.add_argument("--out", metavar="DIR", default=None, help="folder for the recording (default: a new runs/mission-NNN)")
+    p.add_argument("--out", metavar="DIR", default=None,
+                   help="folder for the recording (default: a new runs/mission-NNN)")
     p.add_argument("--no-record", action="store_true", help="do not record the episode")
     p.add_argument("--force", action="store_true", help="overwrite existing recordings in --out")
     p.set_defaults(func=run)
@@ -54,7 +56,7 @@ def _env(args):
     overrides = {"max_steps": args.steps}
     if args.drones is not None:
         overrides["n_drones"] = args.drones
-    return make_env(args.scenario, **{**key_values(args.set), **overrides})
+    return make_env(args.scenario, **{**parse_key_values(args.set, "--set"), **overrides})
 
 
 def _fmt(v: float, spec: str) -> str:
@@ -64,13 +66,13 @@ def _fmt(v: float, spec: str) -> str:
 def run(args) -> int:
     env = _env(args)
     policy = make_policy(args.policy, env)
+    names = [b.strip() for b in args.baselines.split(",") if b.strip() and b.strip() != args.policy]
+    baselines = {name: (benv, make_policy(name, benv)) for name, benv in ((b, _env(args)) for b in names)}
     n = len(env.possible_agents)
     print(f"mission: '{args.policy}' on {env.scenario.name}, {n} drones, {args.steps} steps "
           f"({args.steps * env.scenario.episode.control_dt_s / 60:.0f} min simulated), seed {args.seed}")
     paths, recorders = [], []
     if not args.no_record:
-        from bordertwin.recording import attach_recorders, close_recorders, new_run_dir
-
         out = Path(args.out) if args.out else new_run_dir("mission")
         name = f"{env.scenario.name}-{Path(args.policy).stem}-seed{args.seed}"
         recorders = attach_recorders(env, out, name, rrd=True, policy_name=args.policy, force=args.force)
@@ -82,16 +84,7 @@ def run(args) -> int:
         if recorders:
             close_recorders(env, recorders)
     print(f"  flown in {time.perf_counter() - t0:.1f} s wall")
-    skipped = []
-    for name in [b.strip() for b in args.baselines.split(",") if b.strip()]:
-        if name == args.policy:
-            continue
-        benv = _env(args)
-        try:
-            pol = make_policy(name, benv)
-        except PolicyError as e:
-            skipped.append(f"{name} ({e})")
-            continue
+    for name, (benv, pol) in baselines.items():
         rows[name] = run_episode(benv, pol, seed=args.seed)
     width = max(len(k) for k in rows)
     print()
@@ -103,8 +96,6 @@ def run(args) -> int:
         d = rows[args.policy]["coverage_pct"] - rows[best]["coverage_pct"]
         print(f"\n  coverage: {args.policy} {rows[args.policy]['coverage_pct']:.1f} % vs best baseline "
               f"{best} {rows[best]['coverage_pct']:.1f} % ({d:+.1f} points, one episode, seed {args.seed})")
-    for s in skipped:
-        print(f"  skipped: {s}")
     if paths:
         print("\nrecorded:")
         for p in paths:

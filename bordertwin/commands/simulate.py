@@ -12,10 +12,11 @@ import hashlib
 import json
 from pathlib import Path
 
+from agents.episode import run_episode
 from agents.registry import make_policy, policy_names
-from bordertwin.cli import CliError, add_set_option, key_values
-from bordertwin.recording import attach_recorders, close_recorders, new_run_dir
-from bordertwin.runner import run_episode
+from bordertwin.cli import CliError, add_set_option, new_run_dir
+from bordertwin.keyvalues import parse_key_values
+from recorders import attach_recorders, close_recorders
 from twin.env import make_env
 
 
@@ -30,7 +31,8 @@ def register(sub) -> None:
     p.add_argument("--steps", type=int, default=None, help="override the episode length in control steps")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
-    p.add_argument("--out", metavar="DIR", default=None, help="run folder for the recording (default: a new runs/simulate-NNN)")
+    p.add_argument("--out", metavar="DIR", default=None,
+                   help="run folder for the recording (default: a new runs/simulate-NNN)")
     p.add_argument("--rrd", action="store_true", help="also write a Rerun .rrd beside the .mcap")
     p.add_argument("--rerun", choices=("spawn", "connect"), default=None,
                    help="stream live to Rerun: spawn a viewer or connect to a running one")
@@ -46,7 +48,7 @@ def build_env(args):
         overrides["n_drones"] = args.drones
     if args.steps is not None:
         overrides["max_steps"] = args.steps
-    return make_env(args.scenario, **{**key_values(args.set), **overrides})
+    return make_env(args.scenario, **{**parse_key_values(args.set, "--set"), **overrides})
 
 
 def print_table(title: str, metrics: dict[str, float]) -> None:

@@ -1,105 +1,140 @@
-"""``bordertwin train``: train MAPPO, MADDPG or QMIX on a scenario or the curriculum.
+"""``bordertwin train``: train MAPPO, MADDPG or QMIX (or clone a baseline, ``bc``).
 
     bordertwin train --algo mappo --scenario curriculum --steps 4000000 --seed 0 --out runs/mappo
     bordertwin train --algo mappo --out runs/mappo --steps 6000000 --resume   # continue that run
+    bordertwin train --algo qmix --help                                       # every field of QMIX
     tensorboard --logdir runs/mappo/tb
 
-Steps are agent-steps (one drone acting once). The run folder gets TensorBoard
-logs (``tb/<algo>_<scenario>_s<seed>``), ``checkpoints/last.pt`` every
-``--checkpoint-every`` steps, recorded evaluation episodes under ``eval/`` every
-``--eval-every`` steps, and the final ``policy.pt`` (usable as
-``--policy runs/NAME/policy.pt``). ``--resume`` reloads ``checkpoints/last.pt``
-(weights, optimizer, normalizer, RNG, step counter, curriculum stage) and
-continues the same run up to ``--steps``; episodes in flight at the checkpoint
-are restarted. ``--set KEY=VALUE`` applies dotted scenario overrides to every
-stage (e.g. ``--set reward.w_redundant=0.1``). ``--algo bc`` distils a baseline
-into the MAPPO actor by behaviour cloning with DAgger (``agents/bc.py``;
-``--hp teacher=idleness``), a warm start for ``--algo mappo --hp init_actor=...``.
+The options are generated (tyro) from the dataclasses: the run options below, the
+shared experiment config (``agents.experiment.ExperimentConfig``: scenario, steps,
+seed, env copies, evaluation and checkpoint cadence) and the algorithm's own config
+(``MAPPOConfig``, ``MADDPGConfig``, ``QMIXConfig``, ``BCConfig``), so ``--help`` lists
+every field with its type, default and doc, and a bad value exits 2 naming it.
+Steps are agent-steps (one drone acting once). ``--set KEY=VALUE`` applies dotted
+scenario overrides to every stage (e.g. ``--set reward.w_redundant=0.1``).
+
+``--resume`` reloads ``OUT/checkpoints/last.pt`` (weights, optimizer, normalizer, RNG,
+step counter, curriculum stage) and continues the run with the settings it was started
+with; options given with it may only change ``agents.experiment.RESUMABLE_CHANGES``
+(e.g. a larger ``--steps``): any other differing setting is refused, by name. Episodes
+in flight at the checkpoint are restarted. ``--algo bc`` distils a baseline into the
+MAPPO actor (``agents/bc.py``; ``--teacher idleness``), a warm start for ``--algo mappo
+--init-actor PATH``.
 """
 
 from __future__ import annotations
 
+import argparse
+import contextlib
 import dataclasses
-import importlib
+import io
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Annotated, Literal
 
-from bordertwin.cli import CliError, key_values
+import tyro
 
-ALGOS = {
-    "mappo": ("agents.mappo", "MAPPOConfig"),
-    "maddpg": ("agents.maddpg", "MADDPGConfig"),
-    "qmix": ("agents.qmix", "QMIXConfig"),
-    "bc": ("agents.bc", "BCConfig"),
-}
+from agents import bc, checkpoint, maddpg, mappo, qmix
+from agents.experiment import ConfigError, ExperimentConfig, split_config
+from agents.scaffold import train
+from bordertwin.cli import CliError
+from bordertwin.keyvalues import parse_key_values
+
+ALGOS = {"mappo": mappo, "maddpg": maddpg, "qmix": qmix, "bc": bc}
+
+
+@dataclass(frozen=True)
+class RunOptions:
+    algo: Literal["mappo", "maddpg", "qmix", "bc"] = "mappo"
+    """the algorithm (its options are listed under its config; see --algo NAME --help)"""
+    out: str = ""
+    """run folder (default: runs/<algo>-<scenario>-s<seed>)"""
+    resume: bool = False
+    """continue the run in --out from its checkpoints/last.pt"""
+    set: Annotated[tuple[str, ...], tyro.conf.UseAppendAction] = ()
+    """dotted scenario override for every stage, KEY=VALUE"""
+    record: bool = True
+    """record the evaluation episodes (MCAP under OUT/eval)"""
+    progress: bool = True
+    """show a progress bar"""
 
 
 def register(sub) -> None:
-    p = sub.add_parser("train", help="train a MARL policy (MAPPO, MADDPG, QMIX; bc: imitate a baseline)",
-                       description="Train a MARL policy with TensorBoard logs, checkpoints, recorded evaluations and a final policy.pt.")
-    p.add_argument("--algo", choices=list(ALGOS), default="mappo")
-    p.add_argument("--scenario", default="curriculum", help="built-in name, .toml path, or 'curriculum' (default)")
-    p.add_argument("--steps", type=int, default=None, help="agent-steps to train for (default: the algorithm's)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", default=None, help="run folder (default: runs/<algo>-<scenario>-s<seed>)")
-    p.add_argument("--resume", action="store_true", help="continue from OUT/checkpoints/last.pt")
-    p.add_argument("--drones", type=int, default=None, help="override every stage's swarm size")
-    p.add_argument("--episode-steps", type=int, default=None, help="override every stage's episode length")
-    p.add_argument("--envs", type=int, default=None, help="env copies in subprocesses (default 2)")
-    p.add_argument("--inline", action="store_true", help="run env copies in this process (no subprocesses)")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="dotted scenario override for every stage (repeatable)")
-    p.add_argument("--hp", action="append", default=[], metavar="NAME=VALUE",
-                   help="hyperparameter of the algorithm's config dataclass (repeatable), e.g. lr=5e-4")
-    p.add_argument("--stage-budget", type=int, default=None, help="curriculum: agent-steps before a stage is promoted anyway")
-    p.add_argument("--eval-every", type=int, default=None, help="agent-steps between recorded evaluation episodes (0: none)")
-    p.add_argument("--checkpoint-every", type=int, default=None, help="agent-steps between checkpoints")
-    p.add_argument("--no-record", action="store_true", help="do not record the evaluation episodes")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p = sub.add_parser("train", add_help=False, prefix_chars="\0",
+                       help="train a MARL policy (MAPPO, MADDPG, QMIX; bc: imitate a baseline)",
+                       description="Train a MARL policy; see bordertwin train --help.")
+    p.add_argument("argv", nargs="*")
     p.set_defaults(func=run)
 
 
-def build_config(args):
-    module, cls_name = ALGOS[args.algo]
+def _pre_parse(argv: list[str]) -> argparse.Namespace:
+    pre = argparse.ArgumentParser(add_help=False, exit_on_error=False)
+    pre.add_argument("--algo", choices=list(ALGOS), default="mappo")
+    pre.add_argument("--out", default="")
+    pre.add_argument("--resume", action="store_true")
+    pre.add_argument("--scenario", default=None)
+    pre.add_argument("--seed", type=int, default=None)
     try:
-        mod = importlib.import_module(module)
-    except ImportError as e:
-        raise CliError(f"algorithm {args.algo} is not available in this build: {e}") from None
-    cls = getattr(mod, cls_name)
-    names = {f.name for f in dataclasses.fields(cls)}
-    values = {"scenario": args.scenario, "seed": args.seed, "n_drones": args.drones,
-              "episode_steps": args.episode_steps, "overrides": key_values(args.set, "--set")}
-    for key, val in (("total_steps", args.steps), ("n_envs", args.envs), ("stage_budget", args.stage_budget),
-                     ("eval_every", args.eval_every), ("checkpoint_every", args.checkpoint_every)):
-        if val is not None:
-            values[key] = val
-    if args.inline:
-        values["subprocess"] = False
-    for k, v in key_values(args.hp, "--hp").items():
-        if k not in names:
-            raise CliError(f"--hp {k}: not a {cls_name} field (one of: {', '.join(sorted(names))})")
-        values[k] = v
-    values = {k: v for k, v in values.items() if k in names}
-    return mod, cls(**values)
+        return pre.parse_known_args(argv)[0]
+    except argparse.ArgumentError as e:
+        raise CliError(str(e)) from None
 
 
-def resume_config(mod, cfg, last: Path, steps: int | None):
-    """The config the run was started with (from its checkpoint), with a new --steps if given."""
-    from agents import checkpoint
+def _tyro_message(text: str) -> str:
+    """The first message of a tyro error box, on one line."""
+    lines = [ln.strip().strip("│╭╮╰╯|").strip() for ln in text.splitlines()]
+    body = [ln for ln in lines[1:] if ln]
+    out = []
+    for ln in body:
+        if set(ln) <= set("─-"):
+            if out:
+                break
+            continue
+        out.append(ln)
+    return " ".join(out) or "invalid arguments (see bordertwin train --help)"
 
-    data = checkpoint.load(last)
-    names = {f.name for f in dataclasses.fields(type(cfg))}
-    saved = {k: v for k, v in data["config"].items() if k in names}
-    if steps is not None:
-        saved["total_steps"] = steps
-    return type(cfg)(**saved)
+
+def parse_args(argv: list[str]) -> tuple[RunOptions, ExperimentConfig, object]:
+    """The run options and both configs; on --resume the saved run's settings are the defaults."""
+    pre = _pre_parse(argv)
+    mod = ALGOS[pre.algo]
+    cfg_cls = mod.Learner.Config
+    exp0, cfg0 = mod.EXPERIMENT, cfg_cls()
+    if pre.resume:
+        out = run_folder(pre.out, pre.algo, pre.scenario or exp0.scenario, exp0.seed if pre.seed is None else pre.seed)
+        last = out / "checkpoints" / "last.pt"
+        if not last.is_file():
+            raise CliError(f"--resume: {last} does not exist")
+        exp0, cfg0 = split_config(checkpoint.load(last)["config"], cfg_cls)
+    args_cls = dataclasses.make_dataclass("TrainArgs", [("run", RunOptions), ("experiment", ExperimentConfig),
+                                                        ("algorithm", cfg_cls)], frozen=True)
+    default = args_cls(RunOptions(algo=pre.algo), exp0, cfg0)
+    if any(a in ("-h", "--help") for a in argv):
+        tyro.cli(args_cls, args=argv, default=default, prog="bordertwin train", config=(tyro.conf.OmitArgPrefixes,))
+    buf = io.StringIO()
+    try:
+        with contextlib.redirect_stderr(buf), contextlib.redirect_stdout(buf):
+            got = tyro.cli(args_cls, args=argv, default=default, prog="bordertwin train",
+                           config=(tyro.conf.OmitArgPrefixes,))
+    except SystemExit as e:
+        if e.code:
+            raise CliError(_tyro_message(buf.getvalue())) from None
+        raise
+    except ConfigError as e:
+        raise CliError(str(e)) from None
+    exp = got.experiment
+    if got.run.set:
+        exp = dataclasses.replace(exp, overrides={**exp.overrides, **parse_key_values(got.run.set, "--set")})
+    return got.run, exp, got.algorithm
+
+
+def run_folder(out: str, algo: str, scenario: str, seed: int) -> Path:
+    return Path(out or f"runs/{algo}-{Path(scenario).stem}-s{seed}")
 
 
 def eval_recorder(policy_name: str):
-    """Recorders for training evaluation episodes, when ``bordertwin.recording`` is available."""
-    try:
-        from bordertwin.recording import attach_recorders, close_recorders
-    except ImportError:
-        return None
+    """``attach(env, folder, name)``: records a training evaluation episode, returns the function that finishes it."""
+    from recorders import attach_recorders, close_recorders
 
     def attach(env, folder, name):
         recs = attach_recorders(env, folder, name, policy_name=policy_name, images=False, force=True)
@@ -109,17 +144,14 @@ def eval_recorder(policy_name: str):
 
 
 def run(args) -> int:
-    mod, cfg = build_config(args)
-    out = Path(args.out or f"runs/{args.algo}-{Path(args.scenario).stem}-s{args.seed}")
+    opts, exp, cfg = parse_args(list(args.argv))
+    out = run_folder(opts.out, opts.algo, exp.scenario, exp.seed)
     last = out / "checkpoints" / "last.pt"
-    if args.resume and not last.is_file():
-        raise CliError(f"--resume: {last} does not exist")
-    if not args.resume and last.is_file():
+    if not opts.resume and last.is_file():
         raise CliError(f"{out} already holds a run (use --resume to continue it, or another --out)")
-    if args.resume:
-        cfg = resume_config(mod, cfg, last, args.steps)
-    rec = None if args.no_record else eval_recorder(args.algo)
-    path = mod.train(cfg, out, resume=args.resume, progress=not args.no_progress, eval_recorder=rec)
+    rec = eval_recorder(opts.algo) if opts.record else None
+    mod = ALGOS[opts.algo]
+    path = train(mod.Learner, exp, cfg, out, resume=opts.resume, progress=opts.progress, eval_recorder=rec)
     print(f"policy: {path}")
     print(f"logs:   tensorboard --logdir {out / 'tb'}")
     print(f"use:    bordertwin simulate --policy {path}   |   bordertwin eval --policies rule,{path}")

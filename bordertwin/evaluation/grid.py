@@ -1,7 +1,7 @@
 """The evaluation grid: what to run (:class:`EvalSpec`), one cell of it (:class:`EpisodeKey`),
 and :func:`run_one`, which flies one episode in whatever process it is sent to.
 
-Every episode goes through :func:`bordertwin.runner.run_episode`, so metrics are
+Every episode goes through :func:`agents.episode.run_episode`, so metrics are
 computed one way everywhere. Seeds are paired: episode (scenario, n_drones, seed,
 sweep) is the same world for every policy.
 """
@@ -14,8 +14,9 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
+from agents.episode import run_episode
 from agents.registry import make_policy
-from bordertwin.runner import run_episode
+from bordertwin.keyvalues import parse_key_values
 from twin.env import make_env
 
 CURVE_EVERY_S = 10.0  # coverage-over-time samples kept per episode
@@ -61,23 +62,9 @@ def format_sweep(setting: list[tuple[str, object]]) -> str:
     return ";".join(f"{k}={v}" for k, v in setting)
 
 
-def parse_value(text: str):
-    """'3' -> 3, '0.5' -> 0.5, 'true' -> True, anything else stays a string."""
-    low = text.strip().lower()
-    if low in ("true", "false"):
-        return low == "true"
-    for kind in (int, float):
-        try:
-            return kind(text)
-        except ValueError:
-            pass
-    return text.strip()
-
-
 def parse_sweep_string(sweep: str) -> list[tuple[str, object]]:
-    if not sweep:
-        return []
-    return [(k, parse_value(v)) for k, v in (item.split("=", 1) for item in sweep.split(";"))]
+    """The setting of an :attr:`EpisodeKey.sweep` string back (the inverse of :func:`format_sweep`)."""
+    return list(parse_key_values(sweep.split(";"), "--sweep").items()) if sweep else []
 
 
 def split_overrides(setting: list[tuple[str, object]]) -> tuple[dict, dict]:
@@ -160,7 +147,8 @@ def run_one(key: EpisodeKey, record_dir: str = "") -> dict:
     curve = _CoverageCurve()
     recs = []
     if record_dir:
-        from bordertwin.recording import attach_recorders, close_recorders
+        from recorders import attach_recorders, close_recorders  # rerun is slow to import: only when recording
+
         name = f"{key.policy.replace('/', '_')}-{key.scenario.replace('/', '_')}-n{key.n_drones}-s{key.seed}"
         if key.sweep:
             name += "-" + "".join(c if c.isalnum() or c in ".=_" else "_" for c in key.sweep)

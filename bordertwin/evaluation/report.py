@@ -224,12 +224,13 @@ def write_plots(out_dir: str | Path, records: list[dict]) -> list[Path]:
     save(fig, "scalability.png")
 
     fig, ax = plt.subplots(figsize=(6.5, 3.4))
-    loss_sc = [sc for sc in scenarios if values([r for r in base if r["scenario"] == sc], "resilience_coverage_pct").size]
+    metric = "resilience_coverage_pct"
+    loss_sc = [sc for sc in scenarios if values([r for r in base if r["scenario"] == sc], metric).size]
     width = 0.8 / max(len(policies), 1)
     for j, p in enumerate(policies):
         ms, hs = [], []
         for sc in loss_sc:
-            m, h = mean_ci(values([r for r in base if r["scenario"] == sc and r["policy"] == p], "resilience_coverage_pct"))
+            m, h = mean_ci(values([r for r in base if r["scenario"] == sc and r["policy"] == p], metric))
             ms.append(m)
             hs.append(0.0 if math.isnan(h) else h)
         ax.bar(np.arange(len(loss_sc)) + j * width, ms, width, yerr=hs, capsize=3, label=p)

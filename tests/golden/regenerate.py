@@ -20,10 +20,9 @@ from pathlib import Path
 
 from google.protobuf.json_format import MessageToDict
 
+from agents.episode import run_episode
 from agents.registry import make_policy
-from bordertwin.recording import attach_recorders, close_recorders
-from bordertwin.runner import run_episode
-from recorders import EPOCH_NS
+from recorders import EPOCH_NS, attach_recorders, close_recorders
 from replay.reader import decoder_for_scan, scan
 from twin.env import make_env
 
@@ -95,7 +94,8 @@ def first_difference(a, b, where: str = "") -> str | None:
             if d:
                 return d
         return None
-    if isinstance(a, float | int) and isinstance(b, float | int) and not isinstance(a, bool) and not isinstance(b, bool):
+    numbers = isinstance(a, float | int) and isinstance(b, float | int)
+    if numbers and not isinstance(a, bool) and not isinstance(b, bool):
         if a == b or (math.isnan(a) and math.isnan(b)) or math.isclose(a, b, rel_tol=REL_TOL, abs_tol=ABS_TOL):
             return None
         return f"{where}: golden {a!r} vs now {b!r}"
