@@ -29,7 +29,7 @@ import torch
 from torch import nn
 
 from agents.experiment import ExperimentConfig, require
-from agents.marl_policy import DeterministicActor, MarlPolicy, mlp
+from agents.marl_policy import DeterministicActor, MarlPolicy, mlp, polyak
 from agents.vec import VecEnv
 from twin import make_env
 
@@ -140,12 +140,6 @@ class Replay:
         own = kin[s, e, i][:, None]
         rel = np.concatenate([rows[..., :2] - own[..., :2], rows[..., 2:]], -1)
         return torch.from_numpy(rel), idx, torch.from_numpy((idx >= 0).astype(np.float32))
-
-
-def polyak(net: nn.Module, target: nn.Module, tau: float) -> None:
-    with torch.no_grad():
-        for p, pt in zip(net.parameters(), target.parameters(), strict=True):
-            pt.mul_(1 - tau).add_(tau * p)
 
 
 class Learner:

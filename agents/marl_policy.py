@@ -8,7 +8,8 @@ observation only (the agent index and swarm fraction in the observation are its
 role features), so a policy trained at one swarm size flies any other.
 
 Actions are deterministic: the MAPPO Gaussian's mean, the MADDPG actor, or
-QMIX's greedy Q-value mapped through ``twin.wrappers.action_table``.
+QMIX's greedy Q-value mapped through ``twin.wrappers.action_table`` (all 27 rows, or
+the 9 that hold altitude: :func:`discrete_rows`).
 """
 
 from __future__ import annotations
@@ -37,6 +38,13 @@ def mlp(n_in: int, hidden: int, n_out: int, out_gain: float = 1.0) -> nn.Sequent
             nn.init.orthogonal_(layer.weight, np.sqrt(2) if layer is not net[-1] else out_gain)
             nn.init.zeros_(layer.bias)
     return net
+
+
+def polyak(net: nn.Module, target: nn.Module, tau: float) -> None:
+    """target <- (1 - tau) target + tau net, parameter by parameter (soft target update)."""
+    with torch.no_grad():
+        for p, pt in zip(net.parameters(), target.parameters(), strict=True):
+            pt.mul_(1 - tau).add_(tau * p)
 
 
 class GaussianActor(nn.Module):
@@ -83,13 +91,25 @@ class QNetwork(nn.Module):
         return self.net(obs)
 
 
-def build_actor(algo: str, obs_dim: int, hidden: int) -> nn.Module:
+DISCRETE_ACTIONS = {"discrete27": np.arange(27), "discrete9": np.arange(0, 27, 3)}
+"""Rows of ``twin.wrappers.action_table`` a discrete actor chooses from: all, or the hold-altitude ones
+(the table has (hold, climb, descend) for each of its 9 directions)."""
+
+
+def discrete_rows(action: str) -> np.ndarray:
+    if action not in DISCRETE_ACTIONS:
+        raise PolicyError(f"unknown discrete action set {action!r} (one of {', '.join(DISCRETE_ACTIONS)})")
+    return DISCRETE_ACTIONS[action]
+
+
+def build_actor(algo: str, obs_dim: int, hidden: int, action: str = "discrete27") -> nn.Module:
+    """A fresh actor of ``algo``; ``action`` (the checkpoint spec's) sets QMIX's number of outputs."""
     if algo == "mappo":
         return GaussianActor(obs_dim, 5, hidden)
     if algo == "maddpg":
         return DeterministicActor(obs_dim, 5, hidden)
     if algo == "qmix":
-        return QNetwork(obs_dim, len(action_table()), hidden)
+        return QNetwork(obs_dim, len(discrete_rows(action)), hidden)
     raise ValueError(f"unknown algorithm {algo!r}")
 
 
@@ -112,11 +132,11 @@ class MarlPolicy:
     uses_global_state = False
 
     def __init__(self, algo: str, actor: nn.Module, name: str = "marl", separation_m: float = 15.0,
-                 geofence_m: float = 30.0):
+                 geofence_m: float = 30.0, action: str = "discrete27"):
         self.algo, self.actor, self.name = algo, actor.eval(), name
         self.separation_m = float(separation_m)
         self.geofence_m = float(geofence_m)
-        self.table = torch.from_numpy(action_table())
+        self.table = torch.from_numpy(action_table()[discrete_rows(action)]) if algo == "qmix" else None
         self._codec, self._polygons, self._max_speed = None, (), 0.0
 
     def reset(self, env, seed: int | None = None) -> None:
@@ -193,9 +213,10 @@ def load_checkpoint(path: Path | str, env=None, name: str | None = None) -> Marl
     if have is not None and int(data["spec"]["obs_dim"]) != have:
         raise checkpoint.CheckpointError(f"{path}: trained for obs_dim={data['spec']['obs_dim']}, "
                                          f"but this env has obs_dim={have}")
-    actor = build_actor(data["algo"], int(data["spec"]["obs_dim"]), int(data["config"]["hidden"]))
+    spec = data["spec"]
+    actor = build_actor(data["algo"], int(spec["obs_dim"]), int(data["config"]["hidden"]), spec["action"])
     actor.load_state_dict(data["models"]["actor"])
-    return MarlPolicy(data["algo"], actor, name or str(path))
+    return MarlPolicy(data["algo"], actor, name or str(path), action=spec["action"])
 
 
 def shipped_path() -> Path:

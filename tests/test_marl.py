@@ -212,6 +212,39 @@ def test_maddpg_target_bootstraps_through_a_time_limit_but_not_through_a_death()
     assert lost.item() == pytest.approx(1.0)
 
 
+def test_qmix_target_bootstraps_through_a_time_limit_but_not_through_a_death():
+    from agents import qmix
+
+    exp = tiny_experiment(total_steps=10)
+    lr = qmix.Learner(exp, qmix.QMIXConfig(), Schedule.from_arg("normal", **exp.scenario_overrides()))
+    n, disc = lr.n, lr.cfg.gamma**2  # a 2-step return: bootstrap with gamma^2
+    t = {"rew": torch.ones(1), "disc": torch.full((1,), disc), "next_obs": torch.rand(1, n, lr.obs_dim),
+         "next_state": torch.rand(1, lr.state_dim), "next_alive": torch.ones(1, n), "terminated": torch.zeros(1)}
+    with torch.no_grad():
+        greedy = lr.qnet(t["next_obs"][0]).argmax(-1)
+        q_next = lr.qnet_t(t["next_obs"][0]).gather(-1, greedy[:, None]).squeeze(-1)
+        q_tot = lr.mixer_t(q_next[None], lr.mixer_state(t["next_state"])).item()
+    assert lr.td_target(t).item() == pytest.approx(1.0 + disc * q_tot, rel=1e-5)  # truncated: bootstrapped
+    assert lr.td_target({**t, "terminated": torch.ones(1)}).item() == pytest.approx(1.0)  # every drone lost
+
+
+def test_qmix_n_step_returns_stop_at_the_episode_end():
+    from agents.qmix import Replay
+
+    buf = Replay(cap=8, n_envs=1, n=1, obs_dim=1, state_dim=1)
+    for k, ended in enumerate([0, 0, 1, 0, 0]):
+        buf.add(rew=np.array([1.0 + k]), ended=np.array([float(ended)]), next_state=np.array([[10.0 + k]]),
+                terminated=np.array([0.0]))
+    t = buf.sample(np.random.default_rng(0), 64, n_step=3, gamma=0.5)
+    # rows are picked by start step: identify them through the return they sum
+    rows = zip(t["rew"], t["disc"], t["next_state"][:, 0], strict=True)
+    by_ret = {round(float(r), 4): (float(d), float(s)) for r, d, s in rows}
+    assert by_ret[round(1 + 0.5 * 2 + 0.25 * 3, 4)] == (0.125, 12.0)  # from step 0: 3 rewards, then step 2's next
+    assert by_ret[round(2 + 0.5 * 3, 4)] == (0.25, 12.0)  # from step 1: stops at the end of the episode (step 2)
+    assert by_ret[round(3.0, 4)] == (0.5, 12.0)  # from step 2: the last step of its episode
+    assert len(by_ret) == 3, "steps 3 and 4 have no 2 stored successors yet"
+
+
 def test_curriculum_promotes_on_metric_and_budget():
     sched = Schedule.from_arg("curriculum", stage_budget=1000, max_stages=3)
     assert [s.name for s in sched.stages] == ["coverage", "intrusions", "wind"]
