@@ -131,7 +131,7 @@ class Scaffold:
         sps = (step - self.step0) / max(now - self.t0, 1e-9)
         self.bar.update(step - self.bar.n)
         self.bar.set_postfix(sps=f"{sps:,.0f}", reward=f"{self.last_reward:.2f}", cov=f"{self.last_coverage:.1f}")
-        self.log({"charts/agent_steps_per_s": sps}, step)
+        self.log({"charts/agent_steps_per_s": sps, "curriculum/stage": self.schedule.index}, step)
 
     def save(self, path: Path | None = None) -> Path:
         lr = self.learner
@@ -190,13 +190,13 @@ class Scaffold:
         if reason:
             self.write(f"curriculum: promoted to stage {self.schedule.index} '{self.schedule.stage.name}' "
                        f"by {reason} at step {self.global_step}")
+            self.log({"curriculum/stage": self.schedule.index})
             self.learner.stop()
             self.learner.start(self.schedule.stage.scenario)
 
     def run(self, eval_recorder=None) -> Path:
         exp = self.exp
-        every = (exp.eval_every or math.inf, exp.checkpoint_every or math.inf)
-        next_eval, next_ckpt = ((self.global_step // e + 1) * e if e != math.inf else e for e in every)
+        next_eval, next_ckpt = _next(self.global_step, exp.eval_every), _next(self.global_step, exp.checkpoint_every)
         self.open_logs()
         try:
             self.learner.start(self.schedule.stage.scenario)
@@ -204,14 +204,13 @@ class Scaffold:
                 n = self.learner.iterate(self)
                 self.global_step += n
                 self.schedule.add_steps(n)
-                self.log({"curriculum/stage": self.schedule.index})
                 self.advance(self.global_step)
                 self._promote()
                 if self.global_step >= next_eval:
-                    next_eval += exp.eval_every
+                    next_eval = _next(self.global_step, exp.eval_every)
                     self.evaluate(eval_recorder)
                 if self.global_step >= next_ckpt:
-                    next_ckpt += exp.checkpoint_every
+                    next_ckpt = _next(self.global_step, exp.checkpoint_every)
                     self.save()
             if exp.eval_every and self.last_eval_step != self.global_step:
                 self.evaluate(eval_recorder)
@@ -220,6 +219,11 @@ class Scaffold:
             self.close_logs()
         self.save()
         return checkpoint.export_policy(self.checkpoint_path, self.policy_path)
+
+
+def _next(step: int, every: int) -> float:
+    """The first multiple of ``every`` after ``step`` (never, for 0)."""
+    return (step // every + 1) * every if every else math.inf
 
 
 def train(learner_cls, exp: ExperimentConfig, cfg, out_dir: Path | str, resume: bool = False,

@@ -1,4 +1,4 @@
-"""``KEY=VALUE`` arguments: the one parser behind ``--set``, ``--hp``, ``--sweep`` and policy parameters.
+"""``KEY=VALUE`` arguments: the one parser behind ``--set``, ``--sweep`` and policy parameters.
 
     parse_key_values(["sensor.kind=analytic", "n_drones=8"], "--set")  # {"sensor.kind": "analytic", "n_drones": 8}
     split_key_value("wind.mean_speed_mps=2,6", "--sweep")               # ("wind.mean_speed_mps", "2,6")

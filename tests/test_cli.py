@@ -72,8 +72,8 @@ def test_key_value_parser_splits_and_rejects_bad_items():
         "sensor.kind": "analytic", "n_drones": 9, "x": "a=b"}
     assert split_key_value("wind.mean_speed_mps=2,6", "--sweep") == ("wind.mean_speed_mps", "2,6")
     for bad in ("sensor.kind", "=3", "  =3"):
-        with pytest.raises(KeyValueError, match="--hp"):
-            parse_key_values([bad], "--hp")
+        with pytest.raises(KeyValueError, match="--set"):
+            parse_key_values([bad], "--set")
 
 
 def test_simulate_unknown_policy_exits_2(capsys):

@@ -150,6 +150,20 @@ def test_subprocess_rollouts_match_inline():
             np.testing.assert_array_equal(xa, xb)
 
 
+def test_a_failing_env_worker_raises_its_traceback_instead_of_hanging():
+    from agents.vec import WorkerError
+
+    vec = VecEnv(tiny_scenario(), 1, seed=0, subprocess=True)
+    procs = list(vec.procs)
+    try:
+        vec.reset()
+        with pytest.raises(WorkerError, match="worker 0 raised"):
+            vec.step(np.zeros((1, 3, 2), np.float32))  # 2 action dims instead of 5
+    finally:
+        vec.close()
+    assert procs and not any(p.is_alive() for p in procs)
+
+
 def test_vec_keeps_time_limits_apart_from_deaths_with_the_real_final_observation():
     sc = twin.apply_overrides(tiny_scenario(), max_steps=5)
     vec = VecEnv(sc, 2, seed=0)
