@@ -19,7 +19,8 @@
   sampling whole episodes. n-step double-Q targets: up to ``n_step`` team rewards
   summed (not past the episode's end), then gamma^m Q_tot' from the real next
   observation and state. Polyak-averaged target networks (agents and mixer; hard
-  copies every ``target_every`` updates with ``tau = 0``).
+  copies every ``target_every`` updates with ``tau = 0``); Huber TD loss (squared
+  error with ``huber=False``).
 * The mixer's hypernetworks read the swarm-size independent part of ``env.state()``
   (coverage map, time, alive fraction: MAPPO's critic input) unless
   ``compact_state=False`` gives them all of it.
@@ -85,6 +86,8 @@ class QMIXConfig:
     """units in the agent network's hidden layers"""
     mixer_embed: int = 32
     """mixing network hidden width"""
+    huber: bool = True
+    """Huber (smooth L1, unit threshold) TD loss (False: the squared error)"""
 
     def __post_init__(self):
         require(self, 1, "buffer_steps", "batch_size", "train_every", "target_every", "hidden", "mixer_embed")
@@ -285,7 +288,8 @@ class Learner:
         t = self.buf.sample(self.rng, cfg.batch_size, cfg.n_step, cfg.gamma)
         q = self.qnet(t["obs"].reshape(cfg.batch_size * n, -1)).reshape(cfg.batch_size, n, self.n_act)
         q_taken = q.gather(-1, t["act"][..., None]).squeeze(-1) * t["alive"]
-        loss = ((self.mixer(q_taken, self.mixer_state(t["state"])) - self.td_target(t)) ** 2).mean()
+        err = self.mixer(q_taken, self.mixer_state(t["state"])) - self.td_target(t)
+        loss = nn.functional.smooth_l1_loss(err, torch.zeros_like(err)) if cfg.huber else (err ** 2).mean()
         self.opt.zero_grad()
         loss.backward()
         nn.utils.clip_grad_norm_(self.params, 10.0)
