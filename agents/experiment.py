@@ -11,6 +11,7 @@ Steps are agent-steps: one drone acting once.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from dataclasses import dataclass, field
 from typing import Annotated
@@ -117,8 +118,6 @@ def split_config(flat: dict, algo_cls) -> tuple[ExperimentConfig, object]:
 
 def config_changes(saved: dict, now: dict) -> dict[str, tuple]:
     """``{key: (saved, now)}`` for every key whose value differs (JSON-normalised)."""
-    import json
-
     def norm(v):
         return json.loads(json.dumps(v, default=str))
 

@@ -203,11 +203,13 @@ class Learner:
         a = np.clip(a + self.rng.normal(0.0, cfg.noise_std, a.shape), -1, 1).astype(np.float32)
         st = self.vec.step(a)
         next_kin, _ = kinematics(st.next_state, self.n, self.map_cells)
+        next_nbr = nearest(next_kin, st.next_alive, k)
         self.buf.add(obs=obs, next_obs=st.next_obs, act=a, kin=kin, next_kin=next_kin, nbr=nbr,
-                     next_nbr=nearest(next_kin, st.next_alive, k), alive=alive, rew=st.reward,
-                     terminated=st.terminated.astype(np.float32))
-        cur_kin, _ = kinematics(st.state, self.n, self.map_cells)
-        self.cur = (st.obs, st.alive, cur_kin, nearest(cur_kin, st.alive, k))
+                     next_nbr=next_nbr, alive=alive, rew=st.reward, terminated=st.terminated.astype(np.float32))
+        if any(st.infos):  # an episode ended and its copy reset: the next step starts from the reset state
+            next_kin, _ = kinematics(st.state, self.n, self.map_cells)
+            next_nbr = nearest(next_kin, st.alive, k)
+        self.cur = (st.obs, st.alive, next_kin, next_nbr)
         n_new = int(alive.sum())
         self.joint_steps += 1
         self.collected += 1
