@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import pkgutil
 import sys
 from pathlib import Path
@@ -12,6 +13,7 @@ from pathlib import Path
 import bordertwin
 import bordertwin.commands
 from bordertwin.keyvalues import KeyValueError
+from bordertwin.outputs import OutputError
 
 
 class CliError(Exception):
@@ -63,12 +65,26 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         return int(args.func(args) or 0)
-    except (CliError, KeyValueError, RecorderError, ScenarioError, PolicyError) as e:
+    except (CliError, KeyValueError, OutputError, RecorderError, ScenarioError, PolicyError) as e:
         print(f"bordertwin {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except BrokenPipeError:
+        _silence_stdout()
+        return 1
+    except OSError as e:
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"bordertwin {args.command}: error: {where}{e.strerror or e}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"bordertwin {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+def _silence_stdout() -> None:
+    """The reader of our stdout went away (``| head``): stop quietly, as Python's docs advise
+    (point stdout at /dev/null so the flush at exit does not raise again)."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
 
 
 if __name__ == "__main__":
