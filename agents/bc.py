@@ -43,7 +43,7 @@ import numpy as np
 import torch
 
 from agents.episode import run_episode
-from agents.experiment import ExperimentConfig, require
+from agents.experiment import MAX_HIDDEN, ExperimentConfig, require
 from agents.marl_policy import GaussianActor, MarlPolicy
 from agents.registry import make_policy
 from twin import make_env
@@ -76,7 +76,8 @@ class BCConfig:
     """floor of the fitted action standard deviation"""
 
     def __post_init__(self):
-        require(self, 1, "epochs", "minibatch_size", "hidden")
+        require(self, 1, "epochs", "minibatch_size")
+        require(self, 1, "hidden", at_most=MAX_HIDDEN)
         require(self, 0, "dagger_rounds", "lr", "min_std")
         require(self, 0, "beta", at_most=1)
 

@@ -36,9 +36,15 @@ def require(cfg, at_least: float, *names: str, at_most: float | None = None) -> 
         ok = isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) and v >= at_least
         if ok and (at_most is None or v <= at_most):
             continue
-        hi = "" if at_most is None else f" and <= {at_most:g}"
+        hi = "" if at_most is None else f" and <= {at_most:d}" if isinstance(at_most, int) else f" and <= {at_most:g}"
         raise ConfigError(f"{type(cfg).__name__}.{name}: expected a number >= {at_least:g}{hi}, got {v!r}")
 
+
+MAX_HIDDEN = 4096
+"""Widest hidden layer a config accepts (a hidden x hidden layer of 4096 is 64 MB; wider is a typo)."""
+
+SEED_MAX = 2**32 - 1
+"""Largest seed any command accepts (seeds are 0..SEED_MAX: what every generator and env reset takes)."""
 
 EVAL_SEED_OFFSET = 10_000
 """Evaluation episodes use ``seed + EVAL_SEED_OFFSET``: seeds no training episode draws first."""
@@ -74,7 +80,8 @@ class ExperimentConfig:
 
     def __post_init__(self):
         require(self, 1, "n_envs", "n_drones", "episode_steps")
-        require(self, 0, "total_steps", "seed", "stage_budget", "curriculum_stages", "eval_every", "checkpoint_every")
+        require(self, 0, "total_steps", "stage_budget", "curriculum_stages", "eval_every", "checkpoint_every")
+        require(self, 0, "seed", at_most=SEED_MAX)
 
     @property
     def eval_seed(self) -> int:

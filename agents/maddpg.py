@@ -28,7 +28,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from agents.experiment import ExperimentConfig, require
+from agents.experiment import MAX_HIDDEN, ExperimentConfig, require
 from agents.marl_policy import DeterministicActor, MarlPolicy, mlp, polyak
 from agents.vec import VecEnv
 from twin import make_env
@@ -65,7 +65,8 @@ class MADDPGConfig:
     """units in each of the two hidden layers"""
 
     def __post_init__(self):
-        require(self, 1, "buffer_steps", "batch_size", "train_every", "gradient_steps", "k_neighbors", "hidden")
+        require(self, 1, "buffer_steps", "batch_size", "train_every", "gradient_steps", "k_neighbors")
+        require(self, 1, "hidden", at_most=MAX_HIDDEN)
         require(self, 0, "learning_starts", "actor_lr", "critic_lr", "noise_std")
         require(self, 0, "gamma", "tau", at_most=1)
 

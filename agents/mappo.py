@@ -34,7 +34,7 @@ import torch
 from torch import nn
 
 from agents import checkpoint
-from agents.experiment import ExperimentConfig, require
+from agents.experiment import MAX_HIDDEN, ExperimentConfig, require
 from agents.marl_policy import GaussianActor, MarlPolicy, mlp
 from agents.vec import VecEnv
 from twin import make_env
@@ -83,7 +83,8 @@ class MAPPOConfig:
     a warm-started actor is not pushed around by a fresh critic's advantages"""
 
     def __post_init__(self):
-        require(self, 1, "rollout_steps", "update_epochs", "minibatch_size", "hidden")
+        require(self, 1, "rollout_steps", "update_epochs", "minibatch_size")
+        require(self, 1, "hidden", at_most=MAX_HIDDEN)
         require(self, 0, "lr", "ent_coef", "vf_coef", "max_grad_norm", "clip_coef", "critic_warmup_steps")
         require(self, 0, "gamma", "gae_lambda", at_most=1)
 
@@ -189,10 +190,11 @@ class Learner:
 
     def _warm_start(self, path: str) -> None:
         warm = checkpoint.load(path)
-        if warm["algo"] != "mappo" or int(warm["spec"]["obs_dim"]) != self.obs_dim:
-            raise checkpoint.CheckpointError(f"{path}: a {warm['algo']} actor for obs_dim={warm['spec']['obs_dim']}, "
+        obs_dim = checkpoint.spec_value(path, warm, "spec", "obs_dim")
+        if warm["algo"] != "mappo" or obs_dim != self.obs_dim:
+            raise checkpoint.CheckpointError(f"{path}: a {warm['algo']} actor for obs_dim={obs_dim}, "
                                              f"not a mappo actor for obs_dim={self.obs_dim}")
-        self.actor.load_state_dict(warm["models"]["actor"])
+        checkpoint.load_state(self.actor, warm["models"], path, "actor")
 
     def modules(self) -> dict:
         return {"actor": self.actor, "critic": self.critic}

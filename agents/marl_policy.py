@@ -22,12 +22,14 @@ import torch
 from torch import nn
 
 from agents import checkpoint
+from agents.experiment import MAX_HIDDEN
 from agents.policy import PolicyError
 from twin.wrappers import action_table
 
 SHIPPED = "marl_mappo.pt"
 SEPARATION_ALT_M = 10.0  # peers further apart vertically than this are not a collision risk
 GEOFENCE_LOOKAHEAD_S = 3.0  # how far ahead a command is checked against the no-fly boxes
+MAX_OBS_DIM = 1 << 16  # largest observation size a checkpoint may declare (a damaged one is not allocated)
 
 
 def mlp(n_in: int, hidden: int, n_out: int, out_gain: float = 1.0) -> nn.Sequential:
@@ -110,7 +112,7 @@ def build_actor(algo: str, obs_dim: int, hidden: int, action: str = "discrete27"
         return DeterministicActor(obs_dim, 5, hidden)
     if algo == "qmix":
         return QNetwork(obs_dim, len(discrete_rows(action)), hidden)
-    raise ValueError(f"unknown algorithm {algo!r}")
+    raise PolicyError(f"unknown algorithm {algo!r} (one of mappo, maddpg, qmix)")
 
 
 class MarlPolicy:
@@ -138,8 +140,10 @@ class MarlPolicy:
         self.geofence_m = float(geofence_m)
         self.table = torch.from_numpy(action_table()[discrete_rows(action)]) if algo == "qmix" else None
         self._codec, self._polygons, self._max_speed = None, (), 0.0
+        self._step = 0  # control steps acted since reset (named when the actor's output is not finite)
 
     def reset(self, env, seed: int | None = None) -> None:
+        self._step = 0
         base = getattr(env, "unwrapped", env)
         self._codec = base.obs_codec  # decodes the own position and the neighbours from an observation
         self._max_speed = base.scenario.drone.max_speed_mps
@@ -202,21 +206,40 @@ class MarlPolicy:
             return {}
         names = list(obs)
         x = np.stack([obs[k] for k in names])
-        a = self.shield(x, self.act_array(x))
+        raw = self.act_array(x)
+        if not np.isfinite(raw).all():
+            self._non_finite(names, x, raw)
+        self._step += 1
+        a = self.shield(x, raw)
         return {k: a[i] for i, k in enumerate(names)}
 
+    def _non_finite(self, names: list[str], x: np.ndarray, raw: np.ndarray) -> None:
+        bad = np.nonzero(~np.isfinite(raw).all(axis=1))[0]
+        i = int(bad[0])
+        cause = "its observation is finite" if np.isfinite(x[i]).all() else "its observation holds NaN or inf"
+        raise PolicyError(f"policy {self.name}: NaN or infinite action for {names[i]} at step {self._step} "
+                          f"({len(bad)} of {len(names)} drones; {cause})")
 
-def load_checkpoint(path: Path | str, env=None, name: str | None = None) -> MarlPolicy:
-    """A ``policy.pt`` or training checkpoint as a policy; with ``env``, its observation size is checked."""
-    data = checkpoint.load(path)
+
+def load_checkpoint(path: Path | str, env=None, name: str | None = None, shipped: bool = False) -> MarlPolicy:
+    """A ``policy.pt`` or training checkpoint as a policy; with ``env``, its observation size is checked.
+    ``shipped``: the file must be listed in its folder's ``SHA256SUMS`` (it is checked whenever it is listed)."""
+    data = checkpoint.load(path, digest_required=shipped)
+    obs_dim = checkpoint.spec_value(path, data, "spec", "obs_dim")
+    action = checkpoint.spec_value(path, data, "spec", "action", str)
+    hidden = checkpoint.spec_value(path, data, "config", "hidden")
     have = None if env is None else int(getattr(env, "unwrapped", env).obs_dim)
-    if have is not None and int(data["spec"]["obs_dim"]) != have:
-        raise checkpoint.CheckpointError(f"{path}: trained for obs_dim={data['spec']['obs_dim']}, "
-                                         f"but this env has obs_dim={have}")
-    spec = data["spec"]
-    actor = build_actor(data["algo"], int(spec["obs_dim"]), int(data["config"]["hidden"]), spec["action"])
-    actor.load_state_dict(data["models"]["actor"])
-    return MarlPolicy(data["algo"], actor, name or str(path), action=spec["action"])
+    if have is not None and obs_dim != have:
+        raise checkpoint.CheckpointError(f"{path}: trained for obs_dim={obs_dim}, but this env has obs_dim={have}")
+    if not (0 < obs_dim <= MAX_OBS_DIM and 0 < hidden <= MAX_HIDDEN):
+        raise checkpoint.CheckpointError(f"{path}: obs_dim={obs_dim} (1..{MAX_OBS_DIM}) or hidden={hidden} "
+                                         f"(1..{MAX_HIDDEN}) out of range")
+    try:
+        actor = build_actor(data["algo"], obs_dim, hidden, action)
+    except PolicyError as e:
+        raise checkpoint.CheckpointError(f"{path}: {e}") from None
+    checkpoint.load_state(actor, data["models"], path, "actor")
+    return MarlPolicy(data["algo"], actor, name or str(path), action=action)
 
 
 def shipped_path() -> Path:
@@ -227,4 +250,4 @@ def load_shipped(env=None) -> MarlPolicy:
     p = shipped_path()
     if not p.is_file():
         raise PolicyError(f"the shipped MARL weights are missing ({p})")
-    return load_checkpoint(p, env, name="marl")
+    return load_checkpoint(p, env, name="marl", shipped=True)

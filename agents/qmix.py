@@ -43,7 +43,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from agents.experiment import ExperimentConfig, require
+from agents.experiment import MAX_HIDDEN, ExperimentConfig, require
 from agents.marl_policy import MarlPolicy, QNetwork, discrete_rows, polyak
 from agents.vec import VecEnv
 from twin import ScenarioError, make_env
@@ -90,7 +90,8 @@ class QMIXConfig:
     """Huber (smooth L1, unit threshold) TD loss (False: the squared error)"""
 
     def __post_init__(self):
-        require(self, 1, "buffer_steps", "batch_size", "train_every", "target_every", "hidden", "mixer_embed")
+        require(self, 1, "buffer_steps", "batch_size", "train_every", "target_every")
+        require(self, 1, "hidden", "mixer_embed", at_most=MAX_HIDDEN)
         require(self, 1, "n_step", at_most=self.buffer_steps // 2)
         require(self, 0, "learning_starts", "lr")
         require(self, 0, "gamma", "tau", "eps_start", "eps_end", "eps_fraction", at_most=1)

@@ -36,6 +36,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import torch
@@ -69,8 +70,9 @@ class Scaffold:
     """One training run of one learner: owns the step counter, the logs and the files."""
 
     def __init__(self, out_dir: Path | str, learner, exp: ExperimentConfig, cfg, schedule: Schedule,
-                 progress: bool = True):
+                 progress: bool = True, prepare_out: Callable[[Path], object] | None = None):
         self.out = Path(out_dir)
+        self.prepare_out = prepare_out or _make_folder
         self.learner, self.exp, self.cfg, self.schedule = learner, exp, cfg, schedule
         self.progress = progress
         self.global_step = 0
@@ -89,7 +91,7 @@ class Scaffold:
     def open_logs(self) -> None:
         from torch.utils.tensorboard import SummaryWriter
 
-        self.out.mkdir(parents=True, exist_ok=True)
+        self.prepare_out(self.out)
         name = f"{self.learner.name}_{Path(str(self.exp.scenario)).stem}_s{self.exp.seed}"
         self.writer = SummaryWriter(str(self.out / "tb" / name), purge_step=self.global_step or None)
         self.bar = tqdm(total=self.exp.total_steps, initial=self.global_step, unit="step", unit_scale=True,
@@ -152,10 +154,11 @@ class Scaffold:
         """Load ``checkpoints/last.pt`` into the learner; returns the applied setting changes."""
         path, lr = self.checkpoint_path, self.learner
         data = checkpoint.load(path)
-        trainer = data["extra"].get("trainer", data["algo"])
-        if trainer != lr.name or data["spec"] != lr.spec:
-            raise checkpoint.CheckpointError(f"{path}: a {trainer} run for {data['spec']}, "
-                                             f"not {lr.name} for {lr.spec}")
+        extra = data["extra"] if isinstance(data.get("extra"), dict) else {}
+        trainer = extra.get("trainer", data["algo"])
+        if trainer != lr.name or data["algo"] != lr.algo or data["spec"] != lr.spec:
+            raise checkpoint.CheckpointError(f"{path}: a {trainer} run ({data['algo']} actor) for {data['spec']}, "
+                                             f"not {lr.name} ({lr.algo} actor) for {lr.spec}")
         changes = config_changes(data["config"], flat_config(self.exp, self.cfg))
         refused = {k: v for k, v in changes.items() if k not in RESUMABLE_CHANGES}
         if refused:
@@ -163,13 +166,9 @@ class Scaffold:
             raise checkpoint.CheckpointError(f"{path}: --resume with settings that differ from the saved run "
                                              f"({listed}); start a new run (another --out) to change them")
         for name, mod in lr.modules().items():
-            mod.load_state_dict(data["models"][name])
-        for name, opt in lr.optimizers().items():
-            opt.load_state_dict(data["optim"][name])
-        lr.load_state_dict(data["extra"])
-        self.schedule.load_state_dict(data["extra"]["schedule"])
-        self.global_step = int(data["extra"]["global_step"])
-        checkpoint.restore_rng(data, lr.rng)
+            checkpoint.load_state(mod, data["models"], path, name)
+        _restore_state(path, data, lr, self.schedule)
+        self.global_step = checkpoint.spec_value(path, data, "extra", "global_step")
         return changes
 
     def evaluate(self, eval_recorder=None) -> dict:
@@ -221,20 +220,48 @@ class Scaffold:
         return checkpoint.export_policy(self.checkpoint_path, self.policy_path)
 
 
+def _restore_state(path: Path, data: dict, learner, schedule: Schedule) -> None:
+    """The optimizers, counters, curriculum and RNG of a run checkpoint into ``learner`` and ``schedule``:
+    an entry that is missing or does not fit is a CheckpointError naming the file and the entry."""
+    for key in ("optim", "extra", "rng"):
+        if not isinstance(data.get(key), dict):
+            raise checkpoint.CheckpointError(f"{path}: no '{key}' entry: not a run checkpoint (a policy file?), "
+                                             "nothing to resume from")
+    where = "optim"
+    try:
+        for name, opt in learner.optimizers().items():
+            where = f"optim.{name}"
+            opt.load_state_dict(data["optim"][name])
+        where = "extra"
+        learner.load_state_dict(data["extra"])
+        schedule.load_state_dict(data["extra"]["schedule"])
+        where = "rng"
+        checkpoint.restore_rng(data, learner.rng)
+    except (KeyError, TypeError, ValueError, RuntimeError) as e:
+        why = f"no entry {e}" if isinstance(e, KeyError) else f"{type(e).__name__}: {e}"
+        raise checkpoint.CheckpointError(f"{path}: its {where} state does not fit this run ({why})") from None
+
+
+def _make_folder(path: Path) -> None:
+    path.mkdir(parents=True, exist_ok=True)
+
+
 def _next(step: int, every: int) -> float:
     """The first multiple of ``every`` after ``step`` (never, for 0)."""
     return (step // every + 1) * every if every else math.inf
 
 
 def train(learner_cls, exp: ExperimentConfig, cfg, out_dir: Path | str, resume: bool = False,
-          progress: bool = True, eval_recorder=None) -> Path:
+          progress: bool = True, eval_recorder=None, prepare_out: Callable[[Path], object] | None = None) -> Path:
     """Train ``learner_cls(exp, cfg, schedule)``; write checkpoints, logs and ``policy.pt`` under
     ``out_dir``; return the path of policy.pt. ``eval_recorder(env, folder, name)`` may attach
-    recorders to each evaluation episode and return the function that finishes them."""
+    recorders to each evaluation episode and return the function that finishes them.
+    ``prepare_out(out_dir)`` creates the folder (default: mkdir) once the learner is built and any
+    checkpoint restored, before anything is written: a caller's output-path checks go there."""
     torch.set_num_threads(1)
     torch.manual_seed(exp.seed)
     schedule = Schedule.from_arg(exp.scenario, exp.stage_budget, exp.curriculum_stages, **exp.scenario_overrides())
-    run = Scaffold(out_dir, learner_cls(exp, cfg, schedule), exp, cfg, schedule, progress)
+    run = Scaffold(out_dir, learner_cls(exp, cfg, schedule), exp, cfg, schedule, progress, prepare_out)
     if resume:
         for k, (a, b) in run.restore().items():
             print(f"resume: {k} {a!r} -> {b!r}")

@@ -21,20 +21,29 @@ metrics (``twin.metrics.EpisodeMetrics.summary()``) and team reward, and
 and the actions, not on timing, so subprocess and inline runs give the same data.
 A worker that raises sends its traceback back; ``step``/``reset`` re-raise it as
 :class:`WorkerError` instead of hanging.
+
+``n_envs`` must be a positive int and ``seed`` a non-negative int. ``step`` checks the
+whole batch before any copy moves, so a refused call leaves every copy as it was: actions
+of shape (E, N, 5), numbers, finite on the rows of drones flying (``alive``; finite values
+outside [-1, 1] are clipped), or with ``discrete=True`` (E, N) ints in [0, 27) on those
+rows; rows of drones not flying are ignored. A refusal, and ``step`` before ``reset``,
+raise :class:`twin.env.EnvUsageError` naming the copy and the drone.
 """
 
 from __future__ import annotations
 
 import multiprocessing as mp
+import numbers
 import os
 import traceback
 from typing import NamedTuple
 
 import numpy as np
 
-from twin import REWARD_TERMS, make_env
+from twin import ACTION_DIM, REWARD_TERMS, make_env
+from twin.env import EnvUsageError, check_seed
 from twin.metrics import EpisodeMetrics
-from twin.wrappers import DiscreteActions
+from twin.wrappers import DiscreteActions, action_table
 
 
 class WorkerError(RuntimeError):
@@ -141,10 +150,17 @@ class VecEnv:
     """``n_envs`` copies of one scenario; ``subprocess=True`` runs each in its own process."""
 
     def __init__(self, scenario, n_envs: int, seed: int, discrete: bool = False, subprocess: bool = False):
-        self.n_envs = n_envs
+        if isinstance(n_envs, bool) or not isinstance(n_envs, numbers.Integral) or n_envs < 1:
+            raise EnvUsageError(f"VecEnv: n_envs must be a positive int, got {n_envs!r:.40} ({type(n_envs).__name__})")
+        self.n_envs = n_envs = int(n_envs)
+        seed = check_seed(seed, "VecEnv", optional=False)
         seeds = [int(s) for s in np.random.SeedSequence(seed).generate_state(n_envs)]
         probe = make_env(scenario)
+        self.agent_names = list(probe.possible_agents)
         self.n_agents = len(probe.possible_agents)
+        self.discrete = discrete
+        self.n_actions = len(action_table())
+        self._alive = None
         self.obs_dim = probe.obs_dim
         self.state_dim = probe.state_dim
         self.scenario = probe.scenario
@@ -189,11 +205,38 @@ class VecEnv:
 
     def reset(self):
         res = self._call("reset", [None] * self.n_envs)
-        return tuple(np.stack(x) for x in zip(*res, strict=True))
+        out = tuple(np.stack(x) for x in zip(*res, strict=True))
+        self._alive = out[1]
+        return out
+
+    def _checked_actions(self, actions) -> np.ndarray:
+        """``actions`` as an array once the whole batch passes, or EnvUsageError (no copy has moved)."""
+        if self._alive is None:
+            raise EnvUsageError("VecEnv.step: call reset() before step()")
+        try:
+            a = np.asarray(actions)
+        except (ValueError, TypeError) as e:
+            raise EnvUsageError(f"VecEnv.step: actions are not an array ({type(actions).__name__}: {e})") from None
+        if self.discrete:
+            want, kinds, what = (self.n_envs, self.n_agents), "biu", f"ints in [0, {self.n_actions})"
+        else:
+            want, kinds, what = (self.n_envs, self.n_agents, ACTION_DIM), "biuf", "finite numbers"
+        if a.shape != want or a.dtype.kind not in kinds:
+            raise EnvUsageError(f"VecEnv.step: actions have shape {a.shape} and dtype {a.dtype}, "
+                                f"expected {want} {what}")
+        live = a[self._alive]
+        bad = (live < 0) | (live >= self.n_actions) if self.discrete else ~np.isfinite(live)
+        if bad.any():
+            row = int(np.argmax(bad.reshape(len(live), -1).any(1)))
+            e, i = np.argwhere(self._alive)[row]
+            raise EnvUsageError(f"VecEnv.step: action for {self.agent_names[i]!r} in env copy {e} is {a[e, i]}, "
+                                f"expected {what}")
+        return a
 
     def step(self, actions: np.ndarray) -> VecStep:
-        res = self._call("step", list(actions))
+        res = self._call("step", list(self._checked_actions(actions)))
         cur = [np.stack(x) for x in zip(*[r[0] for r in res], strict=True)]
+        self._alive = cur[1]
         alive, rew, term, trunc, nobs, nstate, infos = zip(*[r[1] for r in res], strict=True)
         return VecStep(*cur, np.stack(alive), np.stack(rew), np.stack(term), np.stack(trunc),
                        np.stack(nobs), np.stack(nstate), list(infos))

@@ -35,13 +35,34 @@ def new_run_dir(prefix: str, root: str | Path = RUNS_DIR) -> Path:
     return out
 
 
+def seed_arg(text: str) -> int:
+    """An argparse ``type`` for ``--seed``: an integer in [0, SEED_MAX] (argparse names the option on error)."""
+    from agents.experiment import SEED_MAX
+
+    try:
+        seed = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer in [0, {SEED_MAX}], not {text!r:.40}") from None
+    if not 0 <= seed <= SEED_MAX:
+        raise argparse.ArgumentTypeError(f"expected an integer in [0, {SEED_MAX}], not {text:.40}")
+    return seed
+
+
 def add_set_option(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="dotted scenario override, repeatable (e.g. sensor.kind=analytic)")
 
 
+class Parser(argparse.ArgumentParser):
+    """argparse whose errors are one line, ``PROG: error: MESSAGE`` (no usage block), exit status 2;
+    the subcommands' parsers are of this class too."""
+
+    def error(self, message: str):
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="bordertwin",
         description="Drone swarms that learn to guard a border, inside a recorded digital twin.",
     )
@@ -57,6 +78,7 @@ def main(argv: list[str] | None = None) -> int:
     from agents.registry import PolicyError
     from recorders import RecorderError
     from twin.config import ScenarioError
+    from twin.env import EnvUsageError
 
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -65,7 +87,7 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     try:
         return int(args.func(args) or 0)
-    except (CliError, KeyValueError, OutputError, RecorderError, ScenarioError, PolicyError) as e:
+    except (CliError, KeyValueError, OutputError, RecorderError, ScenarioError, PolicyError, EnvUsageError) as e:
         print(f"bordertwin {args.command}: error: {e}", file=sys.stderr)
         return 2
     except BrokenPipeError:
@@ -87,5 +109,7 @@ def _silence_stdout() -> None:
     os.dup2(devnull, sys.stdout.fileno())
 
 
-if __name__ == "__main__":
-    sys.exit(main())
+if __name__ == "__main__":  # python -m bordertwin.cli: run the imported module's main, whose error classes
+    from bordertwin.cli import main as _main  # are the ones the commands raise (not this __main__ copy's)
+
+    sys.exit(_main())

@@ -28,6 +28,8 @@ def parse_value(text: str) -> object:
         return json.loads(t)
     except json.JSONDecodeError:
         pass
+    except RecursionError:
+        raise KeyValueError(f"{t[:40]}...: nested too deeply") from None
     if t.lower() in ("true", "false"):
         return t.lower() == "true"
     for kind in (int, float):

@@ -1,7 +1,8 @@
 """Episode recorders: env listeners that see the twin only through ``twin.records``.
 
 * :class:`McapRecorder` (``recorders.mcap_recorder``): one MCAP file per episode,
-  Foxglove schemas plus the exact state needed to re-simulate;
+  Foxglove schemas plus the exact state needed to re-simulate, per-channel sequence numbers
+  and an episode-end record with a digest (``recorders.integrity``);
 * :class:`RerunRecorder` (``recorders.rerun_recorder``): a Rerun recording, to ``.rrd``
   and/or a live viewer.
 

@@ -27,8 +27,11 @@ File layout (zstd chunks, Foxglove protobuf schemas; log times are simulation ti
   state carries the cells seen each step, from which readers rebuild the truth
   coverage grid of every step.
 
-A recorder killed mid-episode leaves a file without summary; readers keep every
-complete chunk (``replay.reader``). The file is flushed after every finished chunk.
+Every message's ``sequence`` counts 1, 2, ... per channel; ``close`` writes the episode-end
+metadata record ``bordertwin.end`` (step and message counts, sha256 digest; see
+``recorders.integrity``). A recorder killed mid-episode leaves a file without summary and
+without that record (*incomplete*); readers keep every complete chunk (``replay.reader``).
+The file is flushed after every finished chunk.
 If the same recorder sees a second ``on_reset`` it closes the first file and writes
 the next episode to ``<stem>-1.mcap``, ``<stem>-2.mcap``, ...
 """
@@ -36,6 +39,7 @@ the next episode to ``<stem>-1.mcap``, ``<stem>-2.mcap``, ...
 from __future__ import annotations
 
 import importlib.metadata
+import re
 from pathlib import Path
 
 import numpy as np
@@ -51,6 +55,7 @@ from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
 
+from recorders.integrity import END_METADATA_NAME, Digest, end_record
 from recorders.schema import (
     METRICS_TOPIC,
     STATE_TOPIC,
@@ -97,79 +102,48 @@ _SPHERES = PackedItems(SceneEntity, "spheres", SpherePrimitive(
     {"x": 1.0e9 + 1, "y": 1.0e9 + 2, "z": 1.0e9 + 3, "r": 1e9 + 4, "g": 1e9 + 5, "b": 1e9 + 6})
 
 
-class McapRecorder:
-    """Env listener writing one MCAP file per episode."""
+def image_topic(drone: int) -> str:
+    return f"/drones/drone_{drone}/image"
 
-    def __init__(self, path: str | Path, *, metadata: dict[str, str] | None = None, images: bool = True,
-                 chunk_size: int = 256 * 1024):
-        self.path = Path(path)  # file of the first episode
-        self.metadata = dict(metadata or {})  # extra metadata: policy, checkpoint_hash, scenario_resolved...
-        self.images = images  # write camera frames when records carry them
-        self.wants_camera_frames = images  # ask the env for them (camera sensor only)
-        self.chunk_size = chunk_size  # bytes of messages per zstd chunk (what a hard kill can lose)
-        self.wants_coverage_grid = True  # record the cells seen each step (needs the env's grid)
-        self.paths: list[Path] = []  # every file written, in order
-        self._writer: Writer | None = None
 
-    def on_reset(self, header: EpisodeHeader) -> None:
-        self.close()
-        k = len(self.paths)
-        path = self.path if k == 0 else self.path.with_name(f"{self.path.stem}-{k}{self.path.suffix}")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self.paths.append(path)
-        self._file = open(path, "wb")  # noqa: SIM115 - closed in close()
-        self._writer = w = Writer(self._file, chunk_size=self.chunk_size, compression=CompressionType.ZSTD)
-        w.start(profile="", library="bordertwin")
-        meta = {"scenario_name": header.scenario_name, "scenario_text": header.scenario_text,
-                "scenario_path": header.scenario_path, "seed": str(header.seed),
-                "bordertwin_version": _version(), "epoch_ns": str(EPOCH_NS),
-                "header": header_to_json(header), "policy": "", "checkpoint_hash": ""}
-        meta.update({k: str(v) for k, v in self.metadata.items()})
-        w.add_metadata(METADATA_NAME, meta)
-        self._file.flush()
-        self._channels: dict[str, int] = {}
-        self._schemas: dict[str, int] = {}
-        self._header = header
+TOPIC_CLASSES = {SCENE_TOPIC: SceneUpdate, EVENTS_TOPIC: Log, METRICS_TOPIC: Metrics, STATE_TOPIC: StepState}
+IMAGE_TOPIC_RE = re.compile(r"/drones/drone_(\d+)/image")
+
+
+def topic_class(topic: str):
+    """The protobuf class of a topic the recorder writes, or None for a topic it never writes."""
+    if IMAGE_TOPIC_RE.fullmatch(topic):
+        return CompressedImage
+    return TOPIC_CLASSES.get(topic)
+
+
+class EpisodeEncoder:
+    """The messages of an episode, (topic, protobuf class, serialized bytes, log time ns), in write
+    order: what :class:`McapRecorder` writes and what ``replay.verify`` re-creates to compare."""
+
+    def __init__(self, images: bool = True):
+        self.images = images
+
+    def start(self, header: EpisodeHeader) -> list[tuple]:
         self._detections = self._false_alarms = 0
-        self._pos = self._file.tell()
-        self._write(SCENE_TOPIC, self._static_scene(header), EPOCH_NS)
+        return [(SCENE_TOPIC, SceneUpdate, self._static_scene(header).SerializeToString(), EPOCH_NS)]
 
-    def _channel(self, topic: str, cls) -> int:
-        ch = self._channels.get(topic)
-        if ch is None:
-            name = cls.DESCRIPTOR.full_name
-            if name not in self._schemas:
-                self._schemas[name] = register_schema(self._writer, cls)
-            ch = self._channels[topic] = self._writer.register_channel(topic, "protobuf", self._schemas[name])
-        return ch
-
-    def _write(self, topic: str, msg, t_ns: int) -> None:
-        self._write_bytes(topic, type(msg), msg.SerializeToString(), t_ns)
-
-    def _write_bytes(self, topic: str, cls, data: bytes, t_ns: int) -> None:
-        self._writer.add_message(self._channel(topic, cls), log_time=t_ns, data=data, publish_time=t_ns)
-
-    def on_step(self, rec: StepRecord) -> None:
-        if self._writer is None:
-            return
+    def step(self, rec: StepRecord) -> list[tuple]:
         t_ns = sim_ns(rec.t_s)
-        self._write_bytes(STATE_TOPIC, StepState, encode_step(rec), t_ns)
-        self._write_bytes(SCENE_TOPIC, SceneUpdate, self._scene(rec, t_ns), t_ns)
-        self._write(METRICS_TOPIC, self._metrics(rec), t_ns)
+        out = [(STATE_TOPIC, StepState, encode_step(rec), t_ns),
+               (SCENE_TOPIC, SceneUpdate, self._scene(rec, t_ns), t_ns),
+               (METRICS_TOPIC, Metrics, self._metrics(rec).SerializeToString(), t_ns)]
         for ev in rec.events:
             log = Log(level=LEVELS.get(ev.kind, Log.INFO), message=event_text(ev), name=ev.kind, file="twin")
             log.timestamp.FromNanoseconds(sim_ns(ev.t_s))
-            self._write(EVENTS_TOPIC, log, t_ns)
+            out.append((EVENTS_TOPIC, Log, log.SerializeToString(), t_ns))
         frames = getattr(rec, "camera_frames", None)
         if self.images and frames:
             for i, frame in frames.items():
                 img = CompressedImage(frame_id=f"drone_{i}_camera", format="jpeg", data=encode_jpeg(frame))
                 img.timestamp.FromNanoseconds(t_ns)
-                self._write(f"/drones/drone_{i}/image", img, t_ns)
-        pos = self._file.tell()
-        if pos != self._pos:  # a chunk was written: make it durable
-            self._file.flush()
-            self._pos = pos
+                out.append((image_topic(i), CompressedImage, img.SerializeToString(), t_ns))
+        return out
 
     def _metrics(self, rec: StepRecord) -> Metrics:
         alive = rec.status == ACTIVE
@@ -246,9 +220,79 @@ class McapRecorder:
                 _rgba(c.color, *rgba)
         return up
 
+
+class McapRecorder:
+    """Env listener writing one MCAP file per episode."""
+
+    def __init__(self, path: str | Path, *, metadata: dict[str, str] | None = None, images: bool = True,
+                 chunk_size: int = 256 * 1024):
+        self.path = Path(path)  # file of the first episode
+        self.metadata = dict(metadata or {})  # extra metadata: policy, checkpoint_hash, scenario_resolved...
+        self.images = images  # write camera frames when records carry them
+        self.wants_camera_frames = images  # ask the env for them (camera sensor only)
+        self.chunk_size = chunk_size  # bytes of messages per zstd chunk (what a hard kill can lose)
+        self.wants_coverage_grid = True  # record the cells seen each step (needs the env's grid)
+        self.paths: list[Path] = []  # every file written, in order
+        self._writer: Writer | None = None
+
+    def on_reset(self, header: EpisodeHeader) -> None:
+        self.close()
+        k = len(self.paths)
+        path = self.path if k == 0 else self.path.with_name(f"{self.path.stem}-{k}{self.path.suffix}")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        self.paths.append(path)
+        self._file = open(path, "wb")  # noqa: SIM115 - closed in close()
+        self._writer = w = Writer(self._file, chunk_size=self.chunk_size, compression=CompressionType.ZSTD)
+        w.start(profile="", library="bordertwin")
+        meta = {"scenario_name": header.scenario_name, "scenario_text": header.scenario_text,
+                "scenario_path": header.scenario_path, "seed": str(header.seed),
+                "bordertwin_version": _version(), "epoch_ns": str(EPOCH_NS),
+                "header": header_to_json(header), "policy": "", "checkpoint_hash": ""}
+        meta.update({k: str(v) for k, v in self.metadata.items()})
+        w.add_metadata(METADATA_NAME, meta)
+        self._file.flush()
+        self._channels: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
+        self._counts: dict[str, int] = {}
+        self._digest = Digest(meta)
+        self._header = header
+        self._steps, self._ended = 0, False
+        self._encoder = EpisodeEncoder(self.images)
+        self._pos = self._file.tell()
+        self._write_all(self._encoder.start(header))
+
+    def _channel(self, topic: str, cls) -> int:
+        ch = self._channels.get(topic)
+        if ch is None:
+            name = cls.DESCRIPTOR.full_name
+            if name not in self._schemas:
+                self._schemas[name] = register_schema(self._writer, cls)
+            ch = self._channels[topic] = self._writer.register_channel(topic, "protobuf", self._schemas[name])
+        return ch
+
+    def _write_all(self, messages) -> None:
+        for topic, cls, data, t_ns in messages:
+            seq = self._counts[topic] = self._counts.get(topic, 0) + 1
+            self._writer.add_message(self._channel(topic, cls), log_time=t_ns, data=data, publish_time=t_ns,
+                                     sequence=seq)
+            self._digest.add(topic, seq, t_ns, data)
+
+    def on_step(self, rec: StepRecord) -> None:
+        if self._writer is None:
+            return
+        self._write_all(self._encoder.step(rec))
+        self._steps += 1
+        self._ended = rec.step >= self._header.max_steps or not (rec.status == ACTIVE).any()
+        pos = self._file.tell()
+        if pos != self._pos:  # a chunk was written: make it durable
+            self._file.flush()
+            self._pos = pos
+
     def close(self) -> None:
         """Finish the current file (summary, footer); safe to call twice."""
         if self._writer is not None:
+            self._writer.add_metadata(END_METADATA_NAME, end_record(self._steps, self._ended, self._counts,
+                                                                   self._digest))
             self._writer.finish()
             self._file.close()
             self._writer = None

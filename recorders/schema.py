@@ -209,10 +209,55 @@ def header_to_json(header: EpisodeHeader) -> str:
     return json.dumps({f.name: _plain(getattr(header, f.name)) for f in dataclasses.fields(header)})
 
 
+# EpisodeHeader fields a reader relies on: (kind, low, high); "xy" is an (n, 2) array of finite floats
+HEADER_CHECKS = {
+    "scenario_name": ("str",), "scenario_text": ("str",), "scenario_path": ("str",),
+    "seed": ("int", 0, 2**63 - 1), "n_drones": ("int", 1, 5000), "physics_substeps": ("int", 1, 100),
+    "max_steps": ("int", 1, 10_000_000), "corridor_cells": ("int", 0, 10**9),
+    "control_dt_s": ("float", 1e-6, 60.0), "cell_m": ("float", 1e-6, 1e6), "corridor_area_km2": ("float", 1e-9, 1e9),
+    "revisit_window_s": ("float", 1e-6, 1e9), "hover_power_w": ("float", 0.0, 1e9),
+    "battery_capacity_wh": ("float", 1e-6, 1e9),
+    "border_xy": ("xy",), "base_xy": ("xy",), "jam_center": ("xy",), "decoy_xy": ("xy",), "emitter_xy": ("xy",),
+}
+
+
+def _check_header_field(name: str, v, check: tuple) -> None:
+    kind = check[0]
+    if kind == "str":
+        ok = isinstance(v, str)
+    elif kind == "xy":
+        a = np.asarray(v) if isinstance(v, np.ndarray) else None
+        ok = a is not None and a.dtype.kind in "fi" and a.ndim == 2 and a.shape[1] == 2 and bool(np.isfinite(a).all())
+    else:
+        number = isinstance(v, int | float) and not isinstance(v, bool) and (kind == "float" or isinstance(v, int))
+        ok = number and check[1] <= v <= check[2]
+    if not ok:
+        raise ValueError(f"field {name} is {str(v)[:40]!r}, not a valid {kind}")
+
+
 def header_from_json(text: str) -> EpisodeHeader:
+    """The EpisodeHeader of :func:`header_to_json`; ValueError naming the field that is missing or
+    malformed (wrong type, out of range, arrays of the wrong shape)."""
     data = json.loads(text)
+    if not isinstance(data, dict):
+        raise ValueError("not a JSON object")
     names = {f.name for f in dataclasses.fields(EpisodeHeader)}
-    return EpisodeHeader(**{k: _unplain(v) for k, v in data.items() if k in names})
+    kw = {k: _unplain(v) for k, v in data.items() if k in names}
+    for name, check in HEADER_CHECKS.items():
+        _check_header_field(name, kw.get(name), check)
+    bounds = np.asarray(kw.get("bounds_m"), dtype=object)
+    if bounds.shape != (4,) or not all(isinstance(b, int | float) and np.isfinite(b) for b in bounds):
+        raise ValueError("field bounds_m is not 4 finite numbers")
+    if not (bounds[2] > bounds[0] and bounds[3] > bounds[1]) or np.asarray(kw["border_xy"]).ndim != 2:
+        raise ValueError("field bounds_m or border_xy does not describe a corridor")
+    polys = kw.get("no_fly_polygons")
+    if not isinstance(polys, tuple) or not all(isinstance(q, np.ndarray) and q.ndim == 2 and q.shape[1:] == (2,)
+                                               and q.dtype.kind in "fi" for q in polys):
+        raise ValueError("field no_fly_polygons is not a list of (n, 2) arrays")
+    radius = np.asarray(kw.get("jam_radius_m"))
+    if radius.dtype.kind not in "fi" or radius.ndim != 1 or len(radius) != len(kw["jam_center"]):
+        raise ValueError("field jam_radius_m does not match jam_center")
+    return EpisodeHeader(**kw)
 
 
 def event_text(ev: Event) -> str:

@@ -11,7 +11,8 @@ and training call.
 returns them; pass them to ``close_recorders`` when the episode ends (it finishes
 the files and detaches them). ``rerun`` streams live: ``"spawn"`` starts a viewer, ``"connect"``
 connects to a running one (``rerun`` on the default port). Existing files are never
-overwritten unless ``force=True``: :class:`RecorderError` otherwise, before anything is written.
+overwritten unless ``force=True``, and ``episode_name`` must be a plain file name (no folder, ``..``
+or absolute path): :class:`RecorderError` otherwise, before anything is written.
 """
 
 from __future__ import annotations
@@ -27,7 +28,17 @@ LIVE_MODES = ("spawn", "connect")
 
 
 class RecorderError(ValueError):
-    """Recorders that cannot start (a file exists without ``force``, an unknown live mode); one line."""
+    """Recorders that cannot start (a file exists without ``force``, an unknown live mode, an episode
+    name that is not a plain file name); one line."""
+
+
+def _check_episode_name(name) -> None:
+    """``name`` must be a plain file name: the recorders write ``out_dir/name.mcap`` and nothing else."""
+    text = str(name)
+    if (not text.strip() or text in (".", "..") or "/" in text or "\\" in text or "\0" in text
+            or Path(text).is_absolute() or Path(text).name != text):
+        raise RecorderError(f"episode name {text!r} is not a plain file name (no folders, '..' or "
+                            f"absolute paths): it names the file written in the output folder")
 
 
 def attach_recorders(env, out_dir: str | Path, episode_name: str, *, rrd: bool = False,
@@ -35,6 +46,7 @@ def attach_recorders(env, out_dir: str | Path, episode_name: str, *, rrd: bool =
                      checkpoint_hash: str = "", force: bool = False, mcap: bool = True) -> list:
     """Record the env's next episode to ``out_dir/episode_name.mcap`` (and ``.rrd`` with
     ``rrd=True``; live Rerun with ``rerun="spawn"|"connect"``). Returns the listeners."""
+    _check_episode_name(episode_name)
     out = Path(out_dir)
     mcap_path, rrd_path = out / f"{episode_name}.mcap", out / f"{episode_name}.rrd"
     for p, wanted in ((mcap_path, mcap), (rrd_path, rrd)):

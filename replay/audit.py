@@ -15,7 +15,11 @@ The summary rebuilds what it needs from the recorded step states:
 * ``coverage``: (t_s, coverage_pct) sampled at up to ``COVERAGE_SAMPLES`` points;
 * ``metrics``: :class:`twin.metrics.EpisodeMetrics` fed the recorded steps, so its
   definitions (coverage %, detection accuracy, TTD, false alarms/h ...) are the
-  same as live.
+  same as live;
+* ``problems``: the integrity problems of the file (``replay.integrity``: cut off,
+  incomplete, chunks missing / duplicated / reordered, counts or digest not matching
+  the episode-end record, metadata contradicting the header); ``incomplete``: no
+  episode-end record. The summary covers what was recovered.
 """
 
 from __future__ import annotations
@@ -76,7 +80,9 @@ def audit(rec: Recording) -> dict:
         "steps": len(steps),
         "duration_s": steps[-1].t_s if steps else 0.0,
         "truncated": rec.truncated,
+        "incomplete": rec.incomplete,
         "note": rec.note,
+        "problems": list(rec.problems),
         "timeline": [{"t_s": ev.t_s, "kind": ev.kind, "drone": ev.drone, "intruder": ev.intruder,
                       "x_m": _num(ev.x_m), "y_m": _num(ev.y_m), "text": ev.text} for ev in events],
         "intrusions": intrusions,
@@ -107,8 +113,7 @@ def format_audit(a: dict) -> str:
     """The audit as plain text: header, timeline, summary."""
     out = [f"{a['file']}: {a['scenario']}, seed {a['seed']}, policy {a['policy'] or '?'}, {a['n_drones']} drones, "
            f"{a['steps']} steps ({a['duration_s']:.0f} s)"]
-    if a["truncated"]:
-        out.append(a["note"])
+    out += [p if p.startswith(a["file"]) else f"{a['file']}: {p}" for p in a["problems"]]
     out.append("")
     out.append("timeline")
     for e in a["timeline"]:

@@ -15,7 +15,7 @@ import time
 from collections import defaultdict
 from pathlib import Path
 
-from recorders.mcap_recorder import sim_ns
+from recorders.mcap_recorder import IMAGE_TOPIC_RE, sim_ns
 from recorders.rerun_recorder import HEATMAP_EVERY, RerunRecorder
 from replay.reader import Recording, decoder_for_scan
 
@@ -34,18 +34,28 @@ def _frames_by_time(rec: Recording) -> dict[int, dict[int, bytes]]:
     out: dict[int, dict[int, bytes]] = defaultdict(dict)
     decode = decoder_for_scan(rec.scan)
     for m in rec.scan.messages:
-        if m.topic.startswith("/drones/") and m.topic.endswith("/image"):
-            drone = int(m.topic.split("/")[2].removeprefix("drone_"))
-            out[m.log_time_ns][drone] = decode(m).data
+        match = IMAGE_TOPIC_RE.fullmatch(m.topic)
+        if match and int(match[1]) < rec.header.n_drones:
+            out[m.log_time_ns][int(match[1])] = decode(m).data
     return out
+
+
+def _camera(meta: dict[str, str]) -> tuple[float, int]:
+    """Camera field of view and resolution from the resolved scenario; the defaults where it has none
+    (or is damaged: replay draws what was recovered)."""
+    try:
+        sensor = json.loads(meta.get("scenario_resolved", "{}")).get("sensor", {})
+        fov, px = float(sensor.get("fov_deg", 70.0)), int(sensor.get("resolution_px", 128))
+    except (ValueError, TypeError, AttributeError):
+        return 70.0, 128
+    return (fov, px) if 0 < fov < 180 and 0 < px <= 8192 else (70.0, 128)
 
 
 def replay_to_rerun(rec: Recording, rrd_path: str | Path | None = None, *, spawn: bool = False,
                     images: bool = True) -> dict[str, float]:
     """Write ``rrd_path`` and/or stream to a spawned viewer; returns steps, sim and wall seconds."""
     t0 = time.perf_counter()
-    sensor = json.loads(rec.metadata.get("scenario_resolved", "{}")).get("sensor", {})
-    fov, px = float(sensor.get("fov_deg", 70.0)), int(sensor.get("resolution_px", 128))
+    fov, px = _camera(rec.metadata)
     rr_rec = RerunRecorder(rrd_path, live="spawn" if spawn else None, images=images,
                            name=f"{rec.header.scenario_name} {rec.path.stem} (replay)",
                            heatmap_every=HEATMAP_EVERY if rec.has_coverage else 0, camera_fov_deg=fov,

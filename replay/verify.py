@@ -1,7 +1,11 @@
-"""Re-simulate a recorded episode and compare every recorded state exactly.
+"""Re-simulate a recorded episode and compare every recorded message exactly.
 
     result = replay.verify_recording("runs/x/episode_0000.mcap")
     result.ok, result.steps, result.divergence   # Divergence(step, entity, field, recorded, replayed)
+    result.problems, result.matches              # integrity problems; re-simulation agrees
+
+``ok`` needs all three: no integrity problem (``replay.integrity``: an incomplete,
+cut, damaged or naively edited file is never OK), at least one step, and no divergence.
 
 The scenario is rebuilt from the ``scenario_resolved`` metadata (the fully resolved
 scenario, overrides included; files without it fall back to the scenario text plus
@@ -11,7 +15,12 @@ the re-simulated :class:`twin.records.StepRecord` must equal the recorded one
 bit for bit (NaN equals NaN): every array and scalar field, the reward terms, the
 events, and the truth coverage grid (rebuilt from the recorded seen cells). The first
 difference is reported with the step, the entity (``drone_<i>``, ``intruder_<id>``,
-``alert_<k>``, ``event_<k>``, ``cell (r, c)`` or ``episode``) and the field.
+``alert_<k>``, ``event_<k>``, ``cell (r, c)`` or ``episode``) and the field. Every other
+recorded message (``/scene`` with the static map, ``/bordertwin/metrics``, ``/events``,
+camera images) must equal what :class:`recorders.mcap_recorder.EpisodeEncoder` makes of the
+re-simulated step; a difference names the topic and the field path of the decoded message,
+a missing or extra message the topic. If the episode-end record says the episode ended,
+the re-simulated episode must end there too.
 """
 
 from __future__ import annotations
@@ -19,15 +28,19 @@ from __future__ import annotations
 import dataclasses
 import json
 import tempfile
+from collections import defaultdict
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from google.protobuf.json_format import MessageToDict
 
-from recorders.schema import ARRAY_FIELDS, SCALAR_FIELDS, header_to_json
-from replay.reader import Recording, RecordingError, read_recording
+from recorders.mcap_recorder import EPOCH_NS, EpisodeEncoder, sim_ns, topic_class
+from recorders.schema import ARRAY_FIELDS, SCALAR_FIELDS, STATE_TOPIC, header_to_json
+from replay.reader import RawMessage, Recording, RecordingError, decoder_for_scan, first_line, read_recording
 from twin.config import Scenario, ScenarioError, apply_overrides, load_scenario, scenario_to_dict
-from twin.env import BorderEnv
+from twin.env import BorderEnv, EnvUsageError
 from twin.records import StepRecord
 
 DRONE_FIELDS = {n for n, *_ in ARRAY_FIELDS if not n.startswith(("intruder_", "alert_"))}
@@ -51,10 +64,18 @@ class VerifyResult:
     steps: int  # recorded steps compared
     divergence: Divergence | None
     truncated: bool
+    problems: tuple[str, ...] = ()  # integrity problems (replay.integrity) and "no steps"
+    notes: tuple[str, ...] = ()  # facts that are not problems (an episode stopped before its end)
+
+    @property
+    def matches(self) -> bool:
+        """Re-simulation reproduces every recovered message (true also of an incomplete recording)."""
+        return self.divergence is None
 
     @property
     def ok(self) -> bool:
-        return self.divergence is None
+        """The recording is whole and re-simulation reproduces all of it."""
+        return self.divergence is None and not self.problems
 
 
 def _from_text(meta: dict[str, str], header, label: str) -> Scenario:
@@ -70,7 +91,7 @@ def _from_text(meta: dict[str, str], header, label: str) -> Scenario:
             sc = load_scenario(p, n_drones=header.n_drones, max_steps=header.max_steps,
                                control_dt_s=header.control_dt_s, physics_substeps=header.physics_substeps)
         except ScenarioError as e:
-            raise RecordingError(f"{label}: recorded scenario text no longer loads: {e}") from None
+            raise RecordingError(f"{label}: recorded scenario text no longer loads: {first_line(e)}") from None
     return dataclasses.replace(sc, source_text=text, source_path=meta.get("scenario_path", ""))
 
 
@@ -79,11 +100,16 @@ def scenario_from_metadata(meta: dict[str, str], label: str, header=None) -> Sce
     without it, from the scenario text and the header's overrides)."""
     if "scenario_resolved" not in meta:
         return _from_text(meta, header, label)
-    resolved = json.loads(meta["scenario_resolved"])
+    try:
+        resolved = json.loads(meta["scenario_resolved"])
+    except ValueError as e:
+        raise RecordingError(f"{label}: metadata scenario_resolved is not valid JSON ({first_line(e)})") from None
+    if not isinstance(resolved, dict):
+        raise RecordingError(f"{label}: metadata scenario_resolved is not a scenario (a JSON object of sections)")
     try:
         sc = apply_overrides(Scenario(), **resolved)
-    except ScenarioError as e:
-        raise RecordingError(f"{label}: recorded scenario no longer loads: {e}") from None
+    except (ScenarioError, TypeError) as e:
+        raise RecordingError(f"{label}: recorded scenario no longer loads: {first_line(e)}") from None
     bad = _changed_key(resolved, json.loads(json.dumps(scenario_to_dict(sc))))
     if bad:
         raise RecordingError(f"{label}: recorded scenario key '{bad}' does not load back the same")
@@ -104,8 +130,9 @@ def _changed_key(recorded, rebuilt, prefix: str = "") -> str | None:
 
 
 class _Collector:
-    def __init__(self, want_grid: bool):
+    def __init__(self, want_grid: bool, want_frames: bool = False):
         self.wants_coverage_grid = want_grid
+        self.wants_camera_frames = want_frames
         self.header = None
         self.last: StepRecord | None = None
 
@@ -182,29 +209,128 @@ def _short(v):
     return v if len(text) <= 80 else text[:77] + "..."
 
 
-def verify(recording: Recording) -> VerifyResult:
-    """Re-simulate ``recording`` and compare; see the module docstring."""
+def _groups(recording: Recording) -> dict[int, list[RawMessage]]:
+    out: dict[int, list[RawMessage]] = defaultdict(list)
+    for m in recording.scan.messages:
+        out[m.log_time_ns].append(m)
+    return out
+
+
+def _first_diff(a, b, where: str = ""):
+    """(path, recorded, replayed) of the first difference of two decoded messages as dicts, or None."""
+    if isinstance(a, dict) and isinstance(b, dict):
+        for k in [*a, *(k for k in b if k not in a)]:
+            d = _first_diff(a.get(k), b.get(k), f"{where}.{k}" if where else k)
+            if d:
+                return d
+        return None
+    if isinstance(a, list) and isinstance(b, list):
+        if len(a) != len(b):
+            return f"{where} (count)", len(a), len(b)
+        for i, (x, y) in enumerate(zip(a, b, strict=True)):
+            d = _first_diff(x, y, f"{where}[{i}]")
+            if d:
+                return d
+        return None
+    return None if a == b else (where or "message", _short(a), _short(b))
+
+
+def _message_diff(decode, m: RawMessage, expected: tuple):
+    """Where a recorded message differs from the re-simulated one, or None if they decode the same."""
+    try:
+        got = decode(m)
+    except RecordingError:
+        return "(bytes)", "does not decode", "a valid message"
+    opts = {"preserving_proto_field_name": True, "always_print_fields_with_no_presence": True}
+    return _first_diff(MessageToDict(got, **opts), MessageToDict(expected[1].FromString(expected[2]), **opts))
+
+
+def compare_messages(step: int, recorded: list[RawMessage], expected: list[tuple], decode,
+                     partial: bool = False) -> Divergence | None:
+    """First difference between a step's recorded messages and the re-simulated ones, topic by topic
+    (the step state is compared field by field by :func:`compare_steps`). ``partial``: the file was cut
+    inside this step, so a topic may hold fewer messages than re-simulation made."""
+    rec_by, exp_by = defaultdict(list), defaultdict(list)
+    for m in recorded:
+        rec_by[m.topic].append(m)
+    for e in expected:
+        exp_by[e[0]].append(e)
+    for topic in sorted(set(rec_by) | set(exp_by)):
+        rs, es = rec_by[topic], exp_by[topic]
+        if topic != STATE_TOPIC and len(rs) != len(es) and not (partial and len(rs) < len(es)):
+            return Divergence(step, topic, "messages", len(rs), len(es))
+        for k, (m, e) in enumerate(zip(rs, es, strict=False)):
+            if topic == STATE_TOPIC or m.data == e[2]:
+                continue
+            d = _message_diff(decode, m, e)
+            if d:
+                return Divergence(step, topic if len(es) == 1 else f"{topic} #{k}", *d)
+    return None
+
+
+def _prepare(recording: Recording):
+    """The env reset as recorded, its collector and encoder, or a Divergence if the header differs."""
     label = str(recording.path)
     sc = scenario_from_metadata(recording.metadata, label, recording.header)
     env = BorderEnv(sc)
-    col = _Collector(recording.has_coverage)
+    images = any(topic_class(t) is CompressedImage for t in recording.topics)
+    col = _Collector(recording.has_coverage, images)
     env.add_listener(col)
     env.reset(seed=recording.header.seed)
     a, b = json.loads(header_to_json(recording.header)), json.loads(header_to_json(col.header))
     for name in a:
         if a[name] != b.get(name) and name not in ("scenario_text", "scenario_path"):
-            return VerifyResult(0, Divergence(0, "episode", f"header.{name}", _short(a[name]), _short(b.get(name))),
-                                recording.truncated)
+            return env, col, None, Divergence(0, "episode", f"header.{name}", _short(a[name]), _short(b.get(name)))
+    return env, col, EpisodeEncoder(images), None
+
+
+def _resimulate(recording: Recording) -> tuple[int, Divergence | None, object]:
+    """Re-simulate and compare every recorded message: (steps compared, first divergence, env)."""
+    env, col, encoder, div = _prepare(recording)
+    if div is not None:
+        return 0, div, env
+    groups, decode = _groups(recording), decoder_for_scan(recording.scan)
+    div = compare_messages(0, groups.pop(EPOCH_NS, []), encoder.start(col.header), decode)
+    if div is not None:
+        return 0, div, env
+    last = len(recording.steps) - 1
     for n_done, rec in enumerate(recording.iter_steps()):
         if not env.agents:
-            ended = Divergence(rec.step, "episode", "episode ended", "more steps", "no agents left")
-            return VerifyResult(n_done, ended, recording.truncated)
-        actions = {a: rec.actions[env.agent_index[a]] for a in env.agents}
-        env.step(actions)
-        div = compare_steps(rec, col.last)
+            return n_done, Divergence(rec.step, "episode", "episode ended", "more steps", "no agents left"), env
+        try:
+            env.step({a: rec.actions[env.agent_index[a]] for a in env.agents})
+        except EnvUsageError as e:  # a forged file's actions (NaN, inf): the recorder stores clipped ones
+            return n_done, Divergence(rec.step, "episode", "recorded actions", str(e), "actions the env accepts"), env
+        div = compare_steps(rec, col.last) or compare_messages(
+            rec.step, groups.pop(sim_ns(rec.t_s), []), encoder.step(col.last), decode,
+            partial=recording.truncated and n_done == last)
         if div is not None:
-            return VerifyResult(n_done, div, recording.truncated)
-    return VerifyResult(len(recording.steps), None, recording.truncated)
+            return n_done, div, env
+    if groups:  # messages at a time no recorded step has
+        t_ns, ms = min(groups.items())
+        step = recording.steps[-1].step if recording.steps else 0
+        return len(recording.steps), Divergence(step, ms[0].topic, "unexpected messages",
+                                                f"{len(ms)} at t = {(t_ns - EPOCH_NS) / 1e9:g} s",
+                                                "none (no step at that time)"), env
+    return len(recording.steps), None, env
+
+
+def verify(recording: Recording) -> VerifyResult:
+    """Check the recording's integrity, re-simulate it and compare; see the module docstring."""
+    problems = list(recording.problems)
+    if not recording.steps:
+        problems.append("no steps recorded: nothing to re-simulate")
+    n, div, env = _resimulate(recording)
+    notes = []
+    end = recording.end
+    if div is None and end is not None and recording.steps:
+        last = recording.steps[-1].step
+        if end.ended and env.agents:
+            div = Divergence(last, "episode", "episode end", "ended", "still running")
+        elif not end.ended:
+            notes.append(f"the episode was stopped at step {last} before its end (max_steps "
+                         f"{recording.header.max_steps})")
+    return VerifyResult(n, div, recording.truncated, tuple(problems), tuple(notes))
 
 
 def verify_recording(path) -> VerifyResult:

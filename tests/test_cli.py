@@ -74,6 +74,8 @@ def test_key_value_parser_splits_and_rejects_bad_items():
     for bad in ("sensor.kind", "=3", "  =3"):
         with pytest.raises(KeyValueError, match="--set"):
             parse_key_values([bad], "--set")
+    with pytest.raises(KeyValueError, match="nested too deeply"):
+        parse_value("[" * 100_000 + "]" * 100_000)
 
 
 def test_simulate_unknown_policy_exits_2(capsys):

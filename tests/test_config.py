@@ -34,6 +34,13 @@ BAD = [
     ("not_toml", 'this is = = not toml', "not valid TOML"),
     ("extends_missing", 'extends = "no_such_scenario"', "no_such_scenario"),
     ("substeps_zero", '[episode]\nphysics_substeps = 0', "episode.physics_substeps"),
+    ("name_with_slash", 'name = "runs/x"', "name"),
+    ("huge_float", '[map]\nborder_amplitude_m = 1e300', "map.border_amplitude_m"),
+    ("nan_float", '[wind]\nmean_speed_mps = nan', "wind.mean_speed_mps"),
+    ("polygon_crossing", '[[map.no_fly]]\npolygon = [[0.0, 0.0], [100.0, 100.0], [100.0, 0.0], [0.0, 100.0]]',
+     "map.no_fly[0].polygon"),
+    ("entry_off_border", '[[map.entry_points]]\nx_m = -1.0', "map.entry_points[0].x_m"),
+    ("empty_file", '', "empty scenario file"),
 ]
 
 
@@ -47,10 +54,18 @@ def test_bad_file_names_file_and_key(tmp_path, text, key):
     assert isinstance(e.value, ValueError)
 
 
-def test_point_outside_map_is_reported_when_building_the_env(tmp_path):
+def test_point_outside_map_is_reported_when_loading(tmp_path):
     f = tmp_path / "far.toml"
     f.write_text('extends = "normal"\n[[map.entry_points]]\nx_m = 9000.0\nweight = 1.0\n')
     with pytest.raises(ScenarioError, match=r"map.entry_points\[0\].x_m"):
+        twin.load_scenario(f)
+
+
+def test_obstacles_outside_the_map_are_reported_when_building_the_env(tmp_path):
+    f = tmp_path / "near.toml"  # checked against the exact grid, which depends on the border drawn from terrain_seed
+    f.write_text('extends = "normal"\n[[map.obstacles]]\nkind = "mast"\npoints = [[10.0, 1195.0]]\n')
+    twin.load_scenario(f)
+    with pytest.raises(ScenarioError, match=r"map.obstacles\[0\].points.*outside the map"):
         twin.make_env(f)
 
 

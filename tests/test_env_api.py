@@ -133,3 +133,10 @@ def test_coverage_credit_detect_weighs_refresh_by_detectability():
     h = np.linspace(30.0, 150.0, 1201)
     clear, storm = (h[np.argmax(h * detectability(twin.load_scenario(s), h))] for s in ("normal", "storm"))
     assert 77.0 < clear < 81.0 and storm < clear - 5.0  # the documented optimum of agl x a(agl)
+
+
+def test_parallel_api_discrete_wrapper():
+    from tests.test_hostile_env import TINY
+    from twin.wrappers import DiscreteActions
+
+    parallel_api_test(DiscreteActions(twin.make_env("normal", n_drones=3, max_steps=30, **TINY)), num_cycles=40)

@@ -31,6 +31,13 @@ def test_zeng_model_hover_matches_hand_computation():
     assert m.battery_power_w(10.0) < m.hover_power_w < m.battery_power_w(21.0)
 
 
+def test_induced_power_stays_finite_at_extreme_airspeed():
+    m = RotorPowerModel.from_config(DroneConfig())
+    v = np.geomspace(1.0, 1e6, 2000)  # rounding made the induced term's radicand negative from ~5e4 m/s
+    p = m.shaft_power_w(v)
+    assert np.isfinite(p).all() and (p > 0).all() and (np.diff(p[v > 30]) > 0).all()
+
+
 def test_endurance_and_speed_within_20pct_of_mavic3e_spec():
     d = DroneConfig()
     m = RotorPowerModel.from_config(d)
@@ -122,7 +129,8 @@ def test_obstacle_below_its_height_is_a_crash_above_is_not():
         env.reset(seed=0)
         place(env, 0, (1560.0, 600.0), agl)
         for _ in range(8):
-            env.step(hold(env, drone_0=np.array([0.4, 0, 0, 0, 0], np.float32)))
+            if env.agents:
+                env.step(hold(env, drone_0=np.array([0.4, 0, 0, 0, 0], np.float32)))
         assert (env.agents == ["drone_0"]) == survives
 
 

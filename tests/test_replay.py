@@ -153,10 +153,15 @@ def test_truncated_files_recover_every_complete_chunk(tmp_path, capsys):
         assert before_last <= n <= sum(m.log_time_ns <= last_t for m in full.messages)
         assert f"recovered {n} messages in {len(complete)} complete chunks" in got.note
         r = read_recording(p)
-        assert verify(r).ok and verify(r).steps == len(r.steps) > 0
-        assert main(["audit", str(p)]) == 0
+        res = verify(r)
+        assert res.matches and not res.ok and res.steps == len(r.steps) > 0 and r.incomplete
+        assert main(["verify", str(p)]) == 1
         out = capsys.readouterr().out
-        assert "truncated" in out and f"recovered {n} messages" in out
+        assert "incomplete: no episode-end record" in out and f"{len(r.steps)} steps recovered" in out
+        assert ": OK (" not in out
+        assert main(["audit", str(p)]) == 1
+        out = capsys.readouterr().out
+        assert "truncated" in out and f"recovered {n} messages" in out and "timeline" in out
         assert main(["replay", str(p), "--rrd", str(tmp_path / f"cut{frac}.rrd")]) == 0
         assert "truncated" in capsys.readouterr().out
         rrd_verify(tmp_path / f"cut{frac}.rrd")
@@ -182,7 +187,8 @@ def test_a_killed_recorder_loses_at_most_the_last_chunk(tmp_path):
     r = read_recording(path)
     steps = [s.step for s in r.steps]
     assert steps == list(range(1, len(steps) + 1))
-    assert verify(r).ok
+    res = verify(r)
+    assert res.matches and not res.ok and r.incomplete
 
 
 def test_corrupt_and_foreign_files_give_one_line_errors(recorded, tmp_path, capsys):
@@ -212,8 +218,9 @@ def test_corrupt_and_foreign_files_give_one_line_errors(recorded, tmp_path, caps
     broken.write_bytes(bytes(data))
     got = scan(broken)
     assert got.truncated and got.n_chunks == 1
-    assert main(["verify", str(broken)]) == 0
-    assert "truncated" in capsys.readouterr().out
+    assert main(["verify", str(broken)]) == 1
+    out = capsys.readouterr().out
+    assert "truncated" in out and ": OK (" not in out
 
 
 def test_the_coverage_grid_of_every_step_is_rebuilt_exactly(recorded):

@@ -13,7 +13,7 @@ from twin.config import (
     load_curriculum,
     load_scenario,
 )
-from twin.env import ACTION_DIM, REWARD_TERMS, BorderEnv, OracleView, make_env
+from twin.env import ACTION_DIM, REWARD_TERMS, BorderEnv, EnvUsageError, OracleView, make_env
 from twin.records import EpisodeHeader, Event, StepRecord
 
 __all__ = [
@@ -21,6 +21,7 @@ __all__ = [
     "REWARD_TERMS",
     "BorderEnv",
     "Curriculum",
+    "EnvUsageError",
     "EpisodeHeader",
     "Event",
     "IsCurriculumError",

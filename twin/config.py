@@ -11,12 +11,26 @@ are merged key by key, arrays of tables are replaced whole.
 
 Units are SI and carried in the key names (``_m``, ``_s``, ``_mps``, ``_w``,
 ``_wh``, ``_deg``, ``_per_h``). Each default below names its source.
+
+Beyond each key's own range: a file must be UTF-8 TOML of at most ``MAX_FILE_BYTES``
+and hold at least one key (an empty file is an error: say ``extends = "normal"``);
+``name`` (and a curriculum stage's name) names output files, so it is ``NAME_RE``
+(1-64 ASCII letters, digits, ``-``, ``_``, ``.``, not starting with ``.``); every
+float is finite and within +-``FLOAT_LIMIT``; no-fly polygons are simple polygons
+with an area; zones, hot-spots and bases lie on the map (``map_box``: exact checks
+that depend on the border are ``twin.terrain``'s, when the map is built); and the
+world must fit ``MEMORY_LIMIT_GIB`` (2 GiB; the environment variable
+``BORDERTWIN_MEMORY_LIMIT_GIB`` changes it) by :func:`estimate_memory_bytes`,
+refused before anything is allocated.
 """
 
 from __future__ import annotations
 
 import copy
 import dataclasses
+import math
+import os
+import re
 import tomllib
 import typing
 from dataclasses import dataclass, field
@@ -34,7 +48,18 @@ __all__ = [
     "load_curriculum",
     "builtin_scenarios",
     "apply_overrides",
+    "estimate_memory_bytes",
+    "memory_limit_bytes",
 ]
+
+NAME_RE = re.compile(r"[A-Za-z0-9_-][A-Za-z0-9._-]{0,63}")
+NAME_RULE = "1-64 ASCII letters, digits, '-', '_' or '.', not starting with '.'"
+FLOAT_LIMIT = 1e9  # any float key, whatever its own range: beyond this a value is a typo or an attack
+MAX_FILE_BYTES = 16 * 2**20
+MAX_POLYGON_VERTICES = 1000
+MAX_INTRUDER_SPEED_MPS = 100.0
+MIN_DISC_LOADING_KGPM2 = 0.1  # kg per m^2 of rotor disc: the lightest real multirotors carry about 1
+MEMORY_LIMIT_GIB = 2.0  # default; the environment variable BORDERTWIN_MEMORY_LIMIT_GIB overrides it
 
 
 class ScenarioError(ValueError):
@@ -68,28 +93,28 @@ class NoFlyZone:
 @dataclass(frozen=True)
 class JammingZone:
     center: tuple[float, float] = _f((0.0, 0.0))
-    radius_m: float = _f(300.0, lo=1.0)
+    radius_m: float = _f(300.0, lo=1.0, hi=100_000.0)
     strength: float = _f(0.8, lo=0.0, hi=1.0, doc="link-drop probability at the centre")
 
 
 @dataclass(frozen=True)
 class Base:
     position: tuple[float, float] = _f((0.0, 0.0))
-    radius_m: float = _f(40.0, lo=1.0, doc="drones inside it and low enough dock and recharge")
+    radius_m: float = _f(40.0, lo=1.0, hi=10_000.0, doc="drones inside it and low enough dock and recharge")
 
 
 @dataclass(frozen=True)
 class Obstacle:
     kind: str = _f("mast", choices=("mast", "ridge"))
     points: tuple[tuple[float, float], ...] = _f((), doc="mast: one point; ridge: a polyline")
-    radius_m: float = _f(5.0, lo=0.1)
-    height_m: float = _f(60.0, lo=1.0, doc="above ground; drones higher than this pass over")
+    radius_m: float = _f(5.0, lo=0.1, hi=10_000.0)
+    height_m: float = _f(60.0, lo=1.0, hi=10_000.0, doc="above ground; drones higher than this pass over")
 
 
 @dataclass(frozen=True)
 class EntryPoint:
     x_m: float = _f(0.0, doc="position along the border (metres from its west end)")
-    weight: float = _f(1.0, lo=0.0)
+    weight: float = _f(1.0, lo=0.0, hi=1e6)
 
 
 @dataclass(frozen=True)
@@ -97,13 +122,13 @@ class MapConfig:
     length_m: float = _f(5000.0, lo=200.0, hi=100_000.0, doc="corridor length along the border")
     depth_m: float = _f(1000.0, lo=100.0, hi=20_000.0, doc="corridor depth on the protected side")
     border_shape: str = _f("curved", choices=("straight", "curved", "river"))
-    border_amplitude_m: float = _f(150.0, lo=0.0, doc="lateral swing of a curved/river border")
+    border_amplitude_m: float = _f(150.0, lo=0.0, hi=50_000.0, doc="lateral swing of a curved/river border")
     cell_m: float = _f(20.0, lo=1.0, hi=500.0, doc="coverage grid cell")
     terrain_relief_m: float = _f(60.0, lo=0.0, hi=2000.0, doc="peak-to-trough elevation")
     forest_fraction: float = _f(0.25, lo=0.0, hi=0.9)
     settlement_count: int = _f(2, lo=0, hi=50)
     road_count: int = _f(2, lo=0, hi=20)
-    terrain_seed: int = _f(7, lo=0, doc="terrain is fixed by this, not by the episode seed")
+    terrain_seed: int = _f(7, lo=0, hi=2**63 - 1, doc="terrain is fixed by this, not by the episode seed")
     n_random_entry_points: int = _f(6, lo=0, hi=200, doc="hot-spots drawn from terrain_seed")
     entry_points: tuple[EntryPoint, ...] = _f(())
     no_fly: tuple[NoFlyZone, ...] = _f(())
@@ -124,20 +149,20 @@ class DroneConfig:
     max_tilt_deg: float = _f(25.0, lo=5.0, hi=60.0, doc="limits horizontal thrust to m g tan(tilt)")
     velocity_time_constant_s: float = _f(0.8, lo=0.05, hi=10.0, doc="speed-loop response")
     max_climb_mps: float = _f(6.0, lo=0.1, hi=20.0)
-    min_agl_m: float = _f(30.0, lo=0.0, doc="autopilot floor away from bases")
-    max_agl_m: float = _f(150.0, lo=1.0, doc="autopilot ceiling (regulatory 120-150 m)")
-    start_agl_m: float = _f(80.0, lo=0.0)
-    rotor_radius_m: float = _f(0.12, lo=0.01)
+    min_agl_m: float = _f(30.0, lo=0.0, hi=10_000.0, doc="autopilot floor away from bases")
+    max_agl_m: float = _f(150.0, lo=1.0, hi=10_000.0, doc="autopilot ceiling (regulatory 120-150 m)")
+    start_agl_m: float = _f(80.0, lo=0.0, hi=10_000.0)
+    rotor_radius_m: float = _f(0.12, lo=0.01, hi=5.0)
     rotor_count: int = _f(4, lo=1, hi=16)
     rotor_solidity: float = _f(0.1, lo=0.01, hi=0.5)
-    rotor_angular_velocity_radps: float = _f(690.0, lo=10.0)
-    profile_drag_coeff: float = _f(0.012, lo=0.0, doc="Zeng 2019 delta")
+    rotor_angular_velocity_radps: float = _f(690.0, lo=10.0, hi=10_000.0)
+    profile_drag_coeff: float = _f(0.012, lo=0.0, hi=1.0, doc="Zeng 2019 delta")
     induced_power_correction: float = _f(0.1, lo=0.0, hi=1.0, doc="Zeng 2019 k")
-    flat_plate_area_m2: float = _f(0.012, lo=0.0, doc="fuselage equivalent flat-plate area")
+    flat_plate_area_m2: float = _f(0.012, lo=0.0, hi=10.0, doc="fuselage equivalent flat-plate area")
     powertrain_efficiency: float = _f(0.58, lo=0.05, hi=1.0, doc="shaft power / battery power")
-    camera_power_w: float = _f(5.0, lo=0.0, doc="while scanning")
-    radio_power_w: float = _f(2.0, lo=0.0, doc="while broadcasting")
-    avionics_power_w: float = _f(4.0, lo=0.0, doc="always, while airborne")
+    camera_power_w: float = _f(5.0, lo=0.0, hi=10_000.0, doc="while scanning")
+    radio_power_w: float = _f(2.0, lo=0.0, hi=10_000.0, doc="while broadcasting")
+    avionics_power_w: float = _f(4.0, lo=0.0, hi=10_000.0, doc="always, while airborne")
 
 
 @dataclass(frozen=True)
@@ -146,16 +171,16 @@ class BatteryConfig:
     charger (the DJI Dock 2 charges its 77 Wh battery 20 % -> 90 % in about 32 min, ~100 W;
     ours is generous)."""
 
-    capacity_wh: float = _f(77.0, lo=0.1, doc="Mavic 3E: 15.4 V x 5000 mAh")
+    capacity_wh: float = _f(77.0, lo=0.1, hi=1e6, doc="Mavic 3E: 15.4 V x 5000 mAh")
     initial_fraction: float = _f(1.0, lo=0.0, hi=1.0)
     initial_spread: float = _f(0.0, lo=0.0, hi=1.0, doc="uniform spread below initial_fraction")
-    charge_w: float = _f(250.0, lo=0.0, doc="recharge rate at a base (100 W charger x 2.5, hub)")
+    charge_w: float = _f(250.0, lo=0.0, hi=1e6, doc="recharge rate at a base (100 W charger x 2.5, hub)")
 
 
 @dataclass(frozen=True)
 class SwarmConfig:
     n_drones: int = _f(20, lo=1, hi=5000)
-    launch_spread_m: float = _f(150.0, lo=0.0, doc="drones start this close to their base")
+    launch_spread_m: float = _f(150.0, lo=0.0, hi=100_000.0, doc="drones start this close to their base")
 
 
 @dataclass(frozen=True)
@@ -174,7 +199,7 @@ class WindConfig:
 
 @dataclass(frozen=True)
 class WeatherConfig:
-    visibility_m: float = _f(10_000.0, lo=10.0, doc="meteorological visibility")
+    visibility_m: float = _f(10_000.0, lo=10.0, hi=1e6, doc="meteorological visibility")
     rain_mm_per_h: float = _f(0.0, lo=0.0, hi=200.0)
 
 
@@ -188,7 +213,7 @@ class IntruderConfig:
     foot_speed_mps: tuple[float, float] = _f((1.0, 2.0))
     vehicle_speed_mps: tuple[float, float] = _f((5.0, 15.0))
     evasive_fraction: float = _f(0.3, lo=0.0, hi=1.0, doc="prefer forest, freeze near drones")
-    evasive_freeze_m: float = _f(120.0, lo=0.0, doc="horizontal distance that makes them freeze")
+    evasive_freeze_m: float = _f(120.0, lo=0.0, hi=100_000.0, doc="horizontal distance that makes them freeze")
     waypoints: int = _f(2, lo=0, hi=10, doc="intermediate waypoints per route")
     initial_count: int = _f(0, lo=0, hi=1000, doc="intruders already crossing at t = 0")
 
@@ -197,20 +222,20 @@ class IntruderConfig:
 class DecoyConfig:
     count: int = _f(0, lo=0, hi=10_000, doc="ground objects that look like intruders")
     emitters: int = _f(0, lo=0, hi=1000, doc="false radio emitters that inject fake alerts")
-    emitter_rate_per_h: float = _f(30.0, lo=0.0, doc="fake alerts per emitter per hour")
-    emitter_range_m: float = _f(400.0, lo=1.0)
+    emitter_rate_per_h: float = _f(30.0, lo=0.0, hi=10_000.0, doc="fake alerts per emitter per hour")
+    emitter_range_m: float = _f(400.0, lo=1.0, hi=100_000.0)
 
 
 @dataclass(frozen=True)
 class FailureEvent:
-    time_s: float = _f(0.0, lo=0.0)
+    time_s: float = _f(0.0, lo=0.0, hi=1e9)
     fraction: float = _f(0.2, lo=0.0, hi=1.0, doc="of the drones alive at that time")
 
 
 @dataclass(frozen=True)
 class FailureConfig:
     scheduled: tuple[FailureEvent, ...] = _f(())
-    random_rate_per_h: float = _f(0.0, lo=0.0, doc="per-drone hazard of sudden failure")
+    random_rate_per_h: float = _f(0.0, lo=0.0, hi=10_000.0, doc="per-drone hazard of sudden failure")
 
 
 @dataclass(frozen=True)
@@ -219,13 +244,13 @@ class CommsConfig:
     between small UAVs at low altitude; 2 % baseline packet loss; 6 km to a ground station
     (an enterprise drone's OcuSync-class link reaches far more in clear line of sight)."""
 
-    radio_range_m: float = _f(800.0, lo=1.0)
+    radio_range_m: float = _f(800.0, lo=1.0, hi=1e6)
     base_drop_prob: float = _f(0.02, lo=0.0, hi=1.0)
     max_messages_per_step: int = _f(6, lo=1, hi=64, doc="a drone hears at most this many peers")
     relay_hops: int = _f(1, lo=1, hi=8, doc="merge rounds per step (multi-hop relay)")
-    knowledge_cell_m: float = _f(100.0, lo=1.0, doc="resolution of shared coverage maps")
-    alert_ttl_s: float = _f(300.0, lo=1.0, doc="alerts older than this are forgotten")
-    command_range_m: float = _f(6000.0, lo=1.0, doc="base station to drone (central control)")
+    knowledge_cell_m: float = _f(100.0, lo=1.0, hi=10_000.0, doc="resolution of shared coverage maps")
+    alert_ttl_s: float = _f(300.0, lo=1.0, hi=1e7, doc="alerts older than this are forgotten")
+    command_range_m: float = _f(6000.0, lo=1.0, hi=1e6, doc="base station to drone (central control)")
 
 
 @dataclass(frozen=True)
@@ -258,19 +283,19 @@ class SensorConfig:
         0.5, lo=0.0, hi=1.0, doc="detector score that makes a detection (CNN: calibrated probability)"
     )
     confirm_k: int = _f(1, lo=1, hi=100, doc="detections near one spot within the window to raise an alert")
-    confirm_window_s: float = _f(10.0, lo=0.0, doc="confirmation window")
+    confirm_window_s: float = _f(10.0, lo=0.0, hi=1e5, doc="confirmation window")
     obs_mode: str = _f("vector", choices=("vector", "pixels"), doc="pixels: add each drone's latest frame")
     p_max: float = _f(0.974, lo=0.0, hi=1.0, doc="per-frame detection probability at best_agl")
-    best_agl_m: float = _f(46.8, lo=1.0)
-    agl_scale_m: float = _f(72.5, lo=1.0)
+    best_agl_m: float = _f(46.8, lo=1.0, hi=10_000.0)
+    agl_scale_m: float = _f(72.5, lo=1.0, hi=10_000.0)
     forest_factor: float = _f(0.668, lo=0.0, hi=1.0)
     settlement_factor: float = _f(0.994, lo=0.0, hi=1.0)
     decoy_confusion: float = _f(0.451, lo=0.0, hi=1.0, doc="decoy alert prob. / intruder det. prob. at low AGL")
     clutter_per_frame: float = _f(0.0692, lo=0.0, hi=1.0, doc="spurious alerts per scanned frame, x (1 - a(agl))")
     fog_extinction: float = _f(3.96, lo=0.0, hi=20.0, doc="k in exp(-k agl / visibility)")
-    position_noise_m: float = _f(8.0, lo=0.0, doc="std of alert ground position error")
-    match_radius_m: float = _f(50.0, lo=1.0, doc="an alert this close to an intruder is a TP")
-    alert_merge_s: float = _f(60.0, lo=0.0, doc="a detection within match_radius_m of an alert this recent "
+    position_noise_m: float = _f(8.0, lo=0.0, hi=10_000.0, doc="std of alert ground position error")
+    match_radius_m: float = _f(50.0, lo=1.0, hi=10_000.0, doc="an alert this close to an intruder is a TP")
+    alert_merge_s: float = _f(60.0, lo=0.0, hi=1e5, doc="a detection within match_radius_m of an alert this recent "
                               "updates it (no new alert, no new false alarm); 0: every detection alerts")
 
 
@@ -279,8 +304,8 @@ class CoverageConfig:
     """tau = 300 s: a foot intruder at 1.5 m/s crosses 450 m of a 1 km corridor in that time,
     so a cell revisited within tau gives at least two looks at a crossing."""
 
-    revisit_window_s: float = _f(300.0, lo=1.0, doc="tau: a cell seen within it is covered")
-    redundant_window_s: float = _f(150.0, lo=0.0, doc="re-seeing a cell this fresh is redundant")
+    revisit_window_s: float = _f(300.0, lo=1.0, hi=1e7, doc="tau: a cell seen within it is covered")
+    redundant_window_s: float = _f(150.0, lo=0.0, hi=1e7, doc="re-seeing a cell this fresh is redundant")
 
 
 @dataclass(frozen=True)
@@ -299,7 +324,7 @@ class RewardConfig:
     w_crash: float = _f(50.0, doc="once, when a drone crashes or runs flat (subtracted)")
     w_no_fly: float = _f(2.0, doc="per step inside a no-fly zone (subtracted)")
     team_share: float = _f(0.5, lo=0.0, hi=1.0, doc="0: individual, 1: team mean")
-    coverage_scale: float = _f(0.1, lo=0.0, doc="multiplies the cell-count terms")
+    coverage_scale: float = _f(0.1, lo=0.0, hi=1e6, doc="multiplies the cell-count terms")
 
 
 @dataclass(frozen=True)
@@ -374,27 +399,76 @@ def builtin_scenarios() -> dict[str, str]:
     return out
 
 
+def _read_text(p: Path) -> str:
+    """The text of a scenario file, or a ScenarioError saying why it cannot be one."""
+    label = _label(p)
+    try:
+        if p.is_dir():
+            raise ScenarioError(f"{label}: is a folder, not a scenario file")
+        if not p.exists():
+            raise ScenarioError(f"{label}: no such scenario file")
+        if not p.is_file():
+            raise ScenarioError(f"{label}: not a regular file (a scenario is a TOML text file)")
+        size = p.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise ScenarioError(f"{label}: {size / 2**20:.1f} MiB is too large for a scenario file "
+                                f"(at most {MAX_FILE_BYTES // 2**20} MiB)")
+        raw = p.read_bytes()
+    except OSError as e:
+        raise ScenarioError(f"{label}: cannot read it ({e.strerror or e})") from None
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise ScenarioError(f"{label}: not UTF-8 text (byte 0x{raw[e.start]:02x} at offset {e.start}); "
+                            "a scenario is a TOML text file") from None
+    return text.replace("\r\n", "\n").replace("\r", "\n")
+
+
+def _is_path(name_or_path: str | Path) -> bool:
+    """Whether a scenario argument names a file (else a built-in name)."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" or "/" in str(name_or_path):
+        return True
+    try:
+        return p.exists()
+    except OSError:
+        return True
+
+
 def _read(name_or_path: str | Path) -> tuple[dict, str, str, Path | None]:
     """Return (data, text, label, path) for a built-in name or a file path."""
     text: str
     p = Path(name_or_path)
-    if p.suffix == ".toml" or p.exists() or "/" in str(name_or_path):
-        if not p.is_file():
-            raise ScenarioError(f"{p}: no such scenario file")
-        text, label, path = p.read_text(), str(p), p
+    if _is_path(name_or_path):
+        text, label, path = _read_text(p), _label(p), p
     else:
         res = resources.files("twin.scenarios").joinpath(f"{name_or_path}.toml")
-        if not res.is_file():
+        if not NAME_RE.fullmatch(str(name_or_path)) or not res.is_file():
             names = ", ".join(builtin_scenarios())
             raise ScenarioError(
-                f"{name_or_path}: unknown scenario (built-ins: {names}; or give a .toml path)"
+                f"{_show(name_or_path)}: unknown scenario (built-ins: {names}; or give a .toml path)"
             )
         text, label, path = res.read_text(), f"{name_or_path}.toml", None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ScenarioError(f"{label}: not valid TOML: {e}") from None
+    except RecursionError:
+        raise ScenarioError(f"{label}: not valid TOML here: arrays or tables nested too deeply") from None
+    if not data:
+        raise ScenarioError(f"{label}: empty scenario file (no keys); start from a built-in, e.g. extends = \"normal\"")
     return data, text, label, path
+
+
+def _label(p: Path) -> str:
+    """A file's path as error messages show it: itself, or escaped where it holds line breaks or controls."""
+    return str(p) if str(p).isprintable() else _show(str(p), 300)
+
+
+def _show(value: Any, limit: int = 60) -> str:
+    """``repr(value)``, cut to ``limit`` characters: an error message stays one short line."""
+    text = repr(value)
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _merge(base: dict, over: dict) -> dict:
@@ -415,11 +489,8 @@ def _resolve_extends(data: dict, label: str, path: Path | None, depth: int = 0) 
         raise ScenarioError(f"{label}: key 'extends': expected a scenario name or path")
     if depth > 8:
         raise ScenarioError(f"{label}: key 'extends': chain deeper than 8 (a cycle?)")
-    target = parent
-    if path is not None and (parent.endswith(".toml") or "/" in parent):
-        target = str((path.parent / parent).resolve())
     try:
-        pdata, _, plabel, ppath = _read(target)
+        pdata, _, plabel, ppath = _read(_sibling(path, parent))
         pdata = _resolve_extends(pdata, plabel, ppath, depth + 1)
     except ScenarioError as e:
         raise ScenarioError(f"{label}: key 'extends': {e}") from None
@@ -434,7 +505,7 @@ def _type_name(tp) -> str:
 
 def _convert(value: Any, tp: Any, key: str, label: str, meta: dict) -> Any:
     def bad(expected: str):
-        raise ScenarioError(f"{label}: key '{key}': expected {expected}, got {value!r}")
+        raise ScenarioError(f"{label}: key '{key}': expected {expected}, got {_show(value)}")
 
     origin = typing.get_origin(tp)
     if dataclasses.is_dataclass(tp):
@@ -478,6 +549,8 @@ def _convert(value: Any, tp: Any, key: str, label: str, meta: dict) -> Any:
         bad(f"a value >= {lo}")
     if hi is not None and value > hi:
         bad(f"a value <= {hi}")
+    if tp is float and abs(value) > FLOAT_LIMIT:
+        bad(f"a value in [{-FLOAT_LIMIT if lo is None else lo:g}, {FLOAT_LIMIT:g}]")
     return value
 
 
@@ -489,7 +562,7 @@ def _build(cls, data: dict, prefix: str, label: str):
         key = f"{prefix}.{k}" if prefix else k
         if k not in fields:
             known = ", ".join(sorted(fields))
-            raise ScenarioError(f"{label}: unknown key '{key}' (expected one of: {known})")
+            raise ScenarioError(f"{label}: unknown key {_show(key, 120)} (expected one of: {known})")
         kwargs[k] = _convert(v, hints[k], key, label, dict(fields[k].metadata))
     try:
         obj = cls(**kwargs)
@@ -500,31 +573,209 @@ def _build(cls, data: dict, prefix: str, label: str):
 
 
 def _check(obj, prefix: str, label: str) -> None:
-    """Cross-field rules that a single field's range cannot express."""
+    """Cross-field rules that a single field's range cannot express (see ``_RULES``)."""
     def fail(key, msg):
         raise ScenarioError(f"{label}: key '{prefix + '.' if prefix else ''}{key}': {msg}")
 
-    if isinstance(obj, NoFlyZone) and len(obj.polygon) < 3:
-        fail("polygon", "expected at least 3 vertices")
-    if isinstance(obj, Obstacle):
-        if obj.kind == "mast" and len(obj.points) != 1:
-            fail("points", "expected exactly one point for a mast")
-        if obj.kind == "ridge" and len(obj.points) < 2:
-            fail("points", "expected at least 2 points for a ridge")
-    if isinstance(obj, DroneConfig):
-        if obj.min_agl_m >= obj.max_agl_m:
-            fail("min_agl_m", f"expected less than max_agl_m ({obj.max_agl_m})")
-        if not obj.min_agl_m <= obj.start_agl_m <= obj.max_agl_m:
-            fail("start_agl_m", "expected within [min_agl_m, max_agl_m]")
-    if isinstance(obj, IntruderConfig):
-        for k in ("foot_speed_mps", "vehicle_speed_mps"):
-            lo, hi = getattr(obj, k)
-            if not 0 < lo <= hi:
-                fail(k, "expected [min, max] with 0 < min <= max")
-    if isinstance(obj, ObservationConfig) and obj.patch_cells % 2 == 0:
+    rule = _RULES.get(type(obj))
+    if rule is not None:
+        rule(obj, fail, label)
+
+
+def _check_obstacle(o: Obstacle, fail, label: str) -> None:
+    if o.kind == "mast" and len(o.points) != 1:
+        fail("points", "expected exactly one point for a mast")
+    if o.kind == "ridge" and len(o.points) < 2:
+        fail("points", "expected at least 2 points for a ridge")
+
+
+def _check_drone(d: DroneConfig, fail, label: str) -> None:
+    if d.min_agl_m >= d.max_agl_m:
+        fail("min_agl_m", f"expected less than max_agl_m ({d.max_agl_m})")
+    if not d.min_agl_m <= d.start_agl_m <= d.max_agl_m:
+        fail("start_agl_m", "expected within [min_agl_m, max_agl_m]")
+    loading = d.mass_kg / (d.rotor_count * math.pi * d.rotor_radius_m**2)
+    if loading < MIN_DISC_LOADING_KGPM2:
+        fail("rotor_radius_m", f"expected rotors that carry the drone: mass_kg / (rotor_count pi rotor_radius_m^2) "
+                               f"= {loading:.3g} kg/m^2 of disc, below {MIN_DISC_LOADING_KGPM2:g} (the Mavic 3: ~5); "
+                               "the rotor power model breaks down")
+
+
+def _check_intruders(c: IntruderConfig, fail, label: str) -> None:
+    for k in ("foot_speed_mps", "vehicle_speed_mps"):
+        lo, hi = getattr(c, k)
+        if not 0 < lo <= hi <= MAX_INTRUDER_SPEED_MPS:
+            fail(k, f"expected [min, max] with 0 < min <= max <= {MAX_INTRUDER_SPEED_MPS:g}")
+
+
+def _check_observation(o: ObservationConfig, fail, label: str) -> None:
+    if o.patch_cells % 2 == 0:
         fail("patch_cells", "expected an odd number")
-    if isinstance(obj, CoverageConfig) and obj.redundant_window_s > obj.revisit_window_s:
+
+
+def _check_coverage(c: CoverageConfig, fail, label: str) -> None:
+    if c.redundant_window_s > c.revisit_window_s:
         fail("redundant_window_s", "expected <= revisit_window_s")
+
+
+def _check_sensor(c: SensorConfig, fail, label: str) -> None:
+    """The CNN's weights file must exist where the camera will load it (relative: from the current folder)."""
+    if c.weights and c.kind == "camera" and c.detector == "cnn":
+        try:
+            found = Path(c.weights).is_file()
+        except OSError:
+            found = False
+        if not found:
+            fail("weights", f"no detector weights file at {_show(c.weights, 300)} (the camera's CNN loads it; "
+                            "empty: the shipped weights)")
+
+
+def _check_no_fly(z: NoFlyZone, fail, label: str) -> None:
+    problem = polygon_problem(z.polygon)
+    if problem:
+        fail("polygon", problem)
+
+
+def map_box(m: MapConfig) -> tuple[float, float, float, float]:
+    """(x_lo, y_lo, x_hi, y_hi): a box that holds the map's grid whatever the border's phase
+    (``twin.terrain`` computes the exact one, inside this)."""
+    swing = 0.0 if m.border_shape == "straight" else m.border_amplitude_m
+    return 0.0, -swing - 2 * m.cell_m, m.length_m, swing + m.depth_m + 2 * m.cell_m
+
+
+def _boxes_meet(a: tuple[float, ...], b: tuple[float, ...]) -> bool:
+    return a[0] <= b[2] and b[0] <= a[2] and a[1] <= b[3] and b[1] <= a[3]
+
+
+def _check_map(m: MapConfig, fail, label: str) -> None:
+    """Hot-spots on the border, zones and explicit bases on the map."""
+    box = map_box(m)
+    where = f"the map [{box[0]:.0f}, {box[2]:.0f}] x [{box[1]:.0f}, {box[3]:.0f}]"
+    for i, e in enumerate(m.entry_points):
+        if not 0.0 <= e.x_m <= m.length_m:
+            fail(f"entry_points[{i}].x_m", f"expected within [0, {m.length_m}], got {e.x_m}")
+    if m.entry_points and m.n_random_entry_points == 0 and sum(e.weight for e in m.entry_points) <= 0:
+        fail("entry_points", "expected a positive total weight (all weights are 0 and n_random_entry_points = 0)")
+    for i, z in enumerate(m.no_fly):
+        xs, ys = [p[0] for p in z.polygon], [p[1] for p in z.polygon]
+        if not _boxes_meet((min(xs), min(ys), max(xs), max(ys)), box):
+            fail(f"no_fly[{i}].polygon", f"lies entirely outside {where}")
+    for i, j in enumerate(m.jamming):
+        (x, y), r = j.center, j.radius_m
+        if not _boxes_meet((x - r, y - r, x + r, y + r), box):
+            fail(f"jamming[{i}].center", f"the zone lies entirely outside {where}")
+    for i, b in enumerate(m.bases):
+        if not _boxes_meet((*b.position, *b.position), box):
+            fail(f"bases[{i}].position", f"point {b.position} is outside {where}")
+
+
+def polygon_problem(poly: tuple[tuple[float, float], ...]) -> str:
+    """Why ``poly`` is no polygon ('' when it is one): too few distinct vertices, zero area, crossing edges.
+    A vertex repeated next to itself (a closing vertex too) is ignored."""
+    if len(poly) > MAX_POLYGON_VERTICES:
+        return f"expected at most {MAX_POLYGON_VERTICES} vertices, got {len(poly)}"
+    pts = [p for i, p in enumerate(poly) if p != poly[i - 1]]
+    if len(set(pts)) < 3:
+        return f"expected at least 3 distinct vertices, got {len(set(poly))}"
+    edges = list(zip(pts, pts[1:] + pts[:1], strict=True))
+    n = len(edges)
+    for i in range(n):
+        for j in range(i + 2, n - (i == 0)):
+            if _segments_meet(*edges[i], *edges[j]):
+                return f"expected a simple polygon, but its edges {i} and {j} cross or touch"
+    xs, ys = [p[0] for p in pts], [p[1] for p in pts]
+    area = 0.5 * abs(sum(x1 * y2 - x2 * y1 for (x1, y1), (x2, y2) in edges))
+    span = max(max(xs) - min(xs), max(ys) - min(ys))
+    if area <= 1e-9 * span * span:
+        return "expected a polygon with an area (its vertices lie on one line)"
+    return ""
+
+
+def _orient(a, b, c) -> int:
+    v = (b[0] - a[0]) * (c[1] - a[1]) - (b[1] - a[1]) * (c[0] - a[0])
+    return (v > 0) - (v < 0)
+
+
+def _segments_meet(a, b, c, d) -> bool:
+    """Whether segments ab and cd share a point."""
+    o1, o2, o3, o4 = _orient(a, b, c), _orient(a, b, d), _orient(c, d, a), _orient(c, d, b)
+    if o1 != o2 and o3 != o4:
+        return True
+
+    def within(p, q, r):
+        return min(p[0], q[0]) <= r[0] <= max(p[0], q[0]) and min(p[1], q[1]) <= r[1] <= max(p[1], q[1])
+
+    return ((o1 == 0 and within(a, b, c)) or (o2 == 0 and within(a, b, d)) or (o3 == 0 and within(c, d, a))
+            or (o4 == 0 and within(c, d, b)))
+
+
+def estimate_memory_bytes(sc: Scenario) -> list[tuple[str, float, str]]:
+    """Roughly what building and stepping the world allocates at its peak: (part, bytes, what sets it).
+    Per-cell and per-pixel costs measured on the normal scenario (peak RSS after a reset and a step)."""
+    m, o, n = sc.map, sc.observation, sc.swarm.n_drones
+    x_lo, y_lo, x_hi, y_hi = map_box(m)
+    rows, cols = math.ceil((y_hi - y_lo) / m.cell_m), math.ceil((x_hi - x_lo) / m.cell_m)
+    kc = sc.comms.knowledge_cell_m
+    kcells = math.ceil(rows * m.cell_m / kc) * math.ceil(cols * m.cell_m / kc)
+    parts = [
+        ("map grids", rows * cols * (8.0 * o.state_rows * o.state_cols + 100.0),
+         f"{rows} x {cols} cells of map.cell_m = {m.cell_m:g} m: raise map.cell_m or reduce map.length_m, "
+         "map.depth_m, map.border_amplitude_m"),
+        ("knowledge maps", kcells * (8.0 * o.summary_rows * o.summary_cols + 32.0 * n + 16.0),
+         f"{n} drones x {kcells} cells of comms.knowledge_cell_m = {kc:g} m: raise comms.knowledge_cell_m "
+         "or lower swarm.n_drones"),
+    ]
+    if sc.sensor.kind == "camera":
+        s, r = sc.sensor.texture_m_per_px, sc.sensor.resolution_px
+        h, w = round(rows * m.cell_m / s), round(cols * m.cell_m / s)
+        parts += [
+            ("camera ground texture", 44.0 * h * w, f"{h} x {w} px of sensor.texture_m_per_px = {s:g} m: raise "
+             "sensor.texture_m_per_px, reduce the map, or use sensor.kind = 'analytic'"),
+            ("camera frames", 32.0 * n * r * r, f"{n} drones x {r} x {r} px: lower sensor.resolution_px or "
+             "swarm.n_drones"),
+        ]
+    return parts
+
+
+def memory_limit_bytes() -> float:
+    """MEMORY_LIMIT_GIB, or the environment variable BORDERTWIN_MEMORY_LIMIT_GIB, in bytes."""
+    text = os.environ.get("BORDERTWIN_MEMORY_LIMIT_GIB", "").strip()
+    if not text:
+        return MEMORY_LIMIT_GIB * 2**30
+    try:
+        gib = float(text)
+    except ValueError:
+        gib = math.nan
+    if not (math.isfinite(gib) and gib > 0):
+        raise ScenarioError(f"BORDERTWIN_MEMORY_LIMIT_GIB={_show(text)}: expected a number of GiB > 0")
+    return gib * 2**30
+
+
+def _check_scenario(sc: Scenario, fail, label: str) -> None:
+    """A name that is safe in a file name, and a world that fits the memory limit (refused before allocating)."""
+    if not NAME_RE.fullmatch(sc.name):
+        fail("name", f"expected {NAME_RULE} (it names the output files), got {_show(sc.name)}")
+    parts = estimate_memory_bytes(sc)
+    total, limit = sum(b for _, b, _ in parts), memory_limit_bytes()
+    if total > limit:
+        part, size, hint = max(parts, key=lambda p: p[1])
+        raise ScenarioError(
+            f"{label}: the scenario needs about {total / 2**30:.1f} GiB of memory (limit {limit / 2**30:g} GiB, "
+            f"BORDERTWIN_MEMORY_LIMIT_GIB), {size / 2**30:.1f} GiB of it for the {part}: {hint}"
+        )
+
+
+_RULES = {
+    NoFlyZone: _check_no_fly,
+    Obstacle: _check_obstacle,
+    DroneConfig: _check_drone,
+    IntruderConfig: _check_intruders,
+    ObservationConfig: _check_observation,
+    CoverageConfig: _check_coverage,
+    SensorConfig: _check_sensor,
+    MapConfig: _check_map,
+    Scenario: _check_scenario,
+}
 
 
 def _finish(data: dict, text: str, label: str, path: Path | None) -> Scenario:
@@ -555,7 +806,7 @@ def _apply_dict_overrides(data: dict, overrides: dict, label: str) -> dict:
         for p in parts[:-1]:
             node = node.setdefault(p, {})
             if not isinstance(node, dict):
-                raise ScenarioError(f"{label}: override '{key}': '{p}' is not a table")
+                raise ScenarioError(f"{label}: override {_show(key, 120)}: {_show(p)} is not a table")
         node[parts[-1]] = list(value) if isinstance(value, tuple) else value
     return data
 
@@ -594,51 +845,58 @@ def load_curriculum(name_or_path: str | Path = "curriculum") -> Curriculum:
     allowed = {"name", "description", "stages"}
     for k in data:
         if k not in allowed:
-            raise ScenarioError(f"{label}: unknown key '{k}' (expected one of: {', '.join(sorted(allowed))})")
+            raise ScenarioError(f"{label}: unknown key {_show(k, 120)} (expected one of: {', '.join(sorted(allowed))})")
     stages_raw = data.get("stages")
     if not isinstance(stages_raw, list) or not stages_raw:
         raise ScenarioError(f"{label}: key 'stages': expected a non-empty array of tables")
-    stages = []
-    stage_keys = {"name", "scenario", "overrides", "promote_metric", "threshold", "min_episodes"}
-    for i, st in enumerate(stages_raw):
-        key = f"stages[{i}]"
-        if not isinstance(st, dict):
-            raise ScenarioError(f"{label}: key '{key}': expected a table")
-        for k in st:
-            if k not in stage_keys:
-                raise ScenarioError(
-                    f"{label}: unknown key '{key}.{k}' (expected one of: {', '.join(sorted(stage_keys))})"
-                )
-        base = st.get("scenario", "normal")
-        ov = st.get("overrides", {})
-        if not isinstance(ov, dict):
-            raise ScenarioError(f"{label}: key '{key}.overrides': expected a table of dotted keys")
-        flat = _flatten(ov)
-        try:
-            target = base
-            if path is not None and (base.endswith(".toml") or "/" in base):
-                target = str((path.parent / base).resolve())
-            sc = load_scenario(target, **flat)
-        except ScenarioError as e:
-            raise ScenarioError(f"{label}: key '{key}': {e}") from None
-        name = st.get("name", f"stage{i}")
-        sc = dataclasses.replace(sc, name=str(name))
-        thr = st.get("threshold", 0.0)
-        if isinstance(thr, bool) or not isinstance(thr, int | float):
-            raise ScenarioError(f"{label}: key '{key}.threshold': expected a number, got {thr!r}")
-        me = st.get("min_episodes", 1)
-        if isinstance(me, bool) or not isinstance(me, int) or me < 1:
-            raise ScenarioError(f"{label}: key '{key}.min_episodes': expected an integer >= 1, got {me!r}")
-        stages.append(
-            CurriculumStage(
-                name=str(name),
-                scenario=sc,
-                promote_metric=str(st.get("promote_metric", "coverage_pct")),
-                threshold=float(thr),
-                min_episodes=me,
+    stages = tuple(_stage(st, i, label, path) for i, st in enumerate(stages_raw))
+    return Curriculum(str(data.get("name", label)), str(data.get("description", "")), stages)
+
+
+STAGE_KEYS = ("min_episodes", "name", "overrides", "promote_metric", "scenario", "threshold")
+
+
+def _stage(st: Any, i: int, label: str, path: Path | None) -> CurriculumStage:
+    """One ``[[stages]]`` table of a curriculum file, its scenario loaded and validated."""
+    key = f"stages[{i}]"
+
+    def bad(k, expected, value):
+        raise ScenarioError(f"{label}: key '{key}.{k}': expected {expected}, got {_show(value)}")
+
+    if not isinstance(st, dict):
+        raise ScenarioError(f"{label}: key '{key}': expected a table")
+    for k in st:
+        if k not in STAGE_KEYS:
+            raise ScenarioError(
+                f"{label}: unknown key {_show(f'{key}.{k}', 120)} (expected one of: {', '.join(STAGE_KEYS)})"
             )
-        )
-    return Curriculum(str(data.get("name", label)), str(data.get("description", "")), tuple(stages))
+    base, name, ov = st.get("scenario", "normal"), st.get("name", f"stage{i}"), st.get("overrides", {})
+    thr, me, metric = st.get("threshold", 0.0), st.get("min_episodes", 1), st.get("promote_metric", "coverage_pct")
+    if not isinstance(base, str):
+        bad("scenario", "a scenario name or path", base)
+    if not isinstance(name, str) or not NAME_RE.fullmatch(name):
+        bad("name", NAME_RULE, name)
+    if not isinstance(ov, dict):
+        bad("overrides", "a table of dotted keys", ov)
+    if isinstance(thr, bool) or not isinstance(thr, int | float) or not math.isfinite(thr):
+        bad("threshold", "a finite number", thr)
+    if isinstance(me, bool) or not isinstance(me, int) or not 1 <= me <= 10**9:
+        bad("min_episodes", "an integer in [1, 1e9]", me)
+    if not isinstance(metric, str):
+        bad("promote_metric", "a metric name", metric)
+    try:
+        sc = load_scenario(_sibling(path, base), **_flatten(ov))
+    except ScenarioError as e:
+        raise ScenarioError(f"{label}: key '{key}': {e}") from None
+    sc = dataclasses.replace(sc, name=name)
+    return CurriculumStage(name=name, scenario=sc, promote_metric=metric, threshold=float(thr), min_episodes=me)
+
+
+def _sibling(path: Path | None, name: str) -> str:
+    """A scenario named inside a file: a path (``.toml`` or with a ``/``) is taken relative to that file."""
+    if path is not None and (name.endswith(".toml") or "/" in name) and "\x00" not in name:
+        return str((path.parent / name).resolve())
+    return name
 
 
 def _flatten(d: dict, prefix: str = "") -> dict:

@@ -21,7 +21,10 @@ the residual divided by its standard deviation is a signal-to-noise map.
   a calibrated probability again. It is trained
   (:func:`twin.detector_training.train_cnn`, ``bordertwin detector train``) on
   frames the twin renders with exact labels. Weights ship in
-  ``twin/weights/detector_cnn.pt`` and load with ``torch.load(..., weights_only=True)``.
+  ``twin/weights/detector_cnn.pt`` and load with ``torch.load(..., weights_only=True)``
+  (:func:`load_weights`): the file must match its sha256 in the folder's ``SHA256SUMS``
+  (required for the shipped folder; ``record_digest`` writes it), hold the CNN's tensors
+  in the shapes of the width it declares, all finite, or it is a :class:`DetectorWeightsError`.
 
 Labelled frames, scoring, training and calibration: :mod:`twin.detector_training`.
 
@@ -32,6 +35,7 @@ detections (itself included) fell within ``radius_m`` of it in the last
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
@@ -41,10 +45,18 @@ import numpy as np
 from scipy import ndimage
 
 from twin.camera import Camera, Frames
+from twin.config import ScenarioError
+from twin.digests import digest_problem, read_torch
 
 CELL_PX = 4
 SNR_CLIP = 30.0
 DEFAULT_WEIGHTS = "detector_cnn.pt"
+WEIGHTS_KEYS = ("width", "state_dict", "logit_offset")
+MAX_WIDTH = 1024
+
+
+class DetectorWeightsError(ScenarioError):
+    """A detector weights file (``sensor.weights``) that is missing, unreadable, damaged or of another kind."""
 
 
 @dataclass(frozen=True)
@@ -165,6 +177,60 @@ def default_weights_path() -> Path:
     return Path(str(resources.files("twin").joinpath("weights", DEFAULT_WEIGHTS)))
 
 
+def load_weights(path: str | Path):
+    """(net, logit_offset) from a weights file written by ``bordertwin detector train``; anything else, a damaged
+    file, or one that does not match the shipped digest raises :class:`DetectorWeightsError` naming the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise DetectorWeightsError(f"{path}: no detector weights (train with `bordertwin detector train`)")
+    problem = digest_problem(path, required=path.parent.resolve() == default_weights_path().parent.resolve())
+    if problem:
+        raise DetectorWeightsError(problem)
+    blob = read_torch(path, DetectorWeightsError, "loadable detector weights")
+    _check_blob(path, blob)
+    net = build_net(int(blob["width"]))
+    _check_tensors(path, blob["state_dict"], net.state_dict(), int(blob["width"]))
+    net.load_state_dict(blob["state_dict"])
+    return net, float(blob["logit_offset"])
+
+
+def _check_blob(path: Path, blob) -> None:
+    if isinstance(blob, dict) and str(blob.get("format", "")).startswith("bordertwin-marl"):
+        raise DetectorWeightsError(f"{path}: a MARL policy or training checkpoint ({blob['format']}), not detector "
+                                   f"weights (a dict of {', '.join(WEIGHTS_KEYS)})")
+    if not isinstance(blob, dict) or any(k not in blob for k in WEIGHTS_KEYS):
+        found = ", ".join(map(str, blob)) if isinstance(blob, dict) else type(blob).__name__
+        raise DetectorWeightsError(f"{path}: not detector weights (expected a dict of {', '.join(WEIGHTS_KEYS)}; "
+                                   f"found {found or 'an empty dict'})")
+    width = blob["width"]
+    if isinstance(width, bool) or not isinstance(width, int) or not 1 <= width <= MAX_WIDTH:
+        raise DetectorWeightsError(f"{path}: width must be an integer in [1, {MAX_WIDTH}], not {width!r}")
+    off = blob["logit_offset"]
+    if isinstance(off, bool) or not isinstance(off, int | float) or not math.isfinite(off):
+        raise DetectorWeightsError(f"{path}: logit_offset must be a finite number, not {off!r}")
+    if not isinstance(blob["state_dict"], dict):
+        raise DetectorWeightsError(f"{path}: state_dict is a {type(blob['state_dict']).__name__}, not a dict")
+
+
+def _check_tensors(path: Path, found: dict, expected: dict, width: int) -> None:
+    """``found`` has exactly the tensors of the width-``width`` CNN, each of the expected shape and finite."""
+    import torch
+
+    missing = [k for k in expected if k not in found]
+    unexpected = [k for k in found if k not in expected]
+    if missing or unexpected:
+        raise DetectorWeightsError(f"{path}: not the detector CNN's tensors (missing: {', '.join(missing) or '-'}; "
+                                   f"unexpected: {', '.join(map(str, unexpected)) or '-'})")
+    for k, want in expected.items():
+        got = found[k]
+        if not isinstance(got, torch.Tensor) or tuple(got.shape) != tuple(want.shape):
+            shape = tuple(got.shape) if isinstance(got, torch.Tensor) else type(got).__name__
+            raise DetectorWeightsError(f"{path}: tensor {k} is {shape}, the width-{width} detector CNN it declares "
+                                       f"expects {tuple(want.shape)}")
+        if not torch.isfinite(got).all():
+            raise DetectorWeightsError(f"{path}: tensor {k} holds NaN or infinite values")
+
+
 class CNNDetector:
     """Small fully convolutional net trained on the twin's own frames."""
 
@@ -175,13 +241,7 @@ class CNNDetector:
 
         self.camera = camera
         if net is None:
-            path = Path(weights) if weights else default_weights_path()
-            if not path.is_file():
-                raise FileNotFoundError(f"{path}: no detector weights (train with `bordertwin detector train`)")
-            blob = torch.load(path, map_location="cpu", weights_only=True)
-            net = build_net(int(blob["width"]))
-            net.load_state_dict(blob["state_dict"])
-            logit_offset = float(blob["logit_offset"])
+            net, logit_offset = load_weights(Path(weights) if weights else default_weights_path())
         self.net = net.eval().to(memory_format=torch.channels_last)
         self.logit_offset = logit_offset
 

@@ -67,7 +67,7 @@ class RotorPowerModel:
         v = np.asarray(airspeed_mps, dtype=float)
         v0 = self.induced_velocity_mps
         blade = self.blade_profile_w * (1 + 3 * v**2 / self.tip_speed_mps**2)
-        induced = self.induced_w * np.sqrt(np.sqrt(1 + v**4 / (4 * v0**4)) - v**2 / (2 * v0**2))
+        induced = self.induced_w * np.sqrt(np.maximum(np.sqrt(1 + v**4 / (4 * v0**4)) - v**2 / (2 * v0**2), 0.0))
         return blade + induced + self.parasite_coeff * v**3
 
     def battery_power_w(self, airspeed_mps, climb_mps=0.0, scanning=False, radio=False):

@@ -8,8 +8,23 @@
 
 Agents are ``drone_0`` .. ``drone_{N-1}``. A drone that crashes, runs flat or
 fails is terminated in that step and leaves ``env.agents``; at ``max_steps`` all
-remaining drones are truncated. A live agent missing from the action dict hovers
-(zero action).
+remaining drones are truncated.
+
+``step(actions)`` takes a dict {agent: action}. An action for a live agent is an
+array-like of shape (5,) of finite real numbers (floats, ints, or bools as 0 and 1,
+as gymnasium's ``Box.contains`` takes them); finite values outside [-1, 1] are
+clipped to it. A live agent missing from the dict hovers (zero action). Actions for
+agents that are already done (in ``possible_agents`` but no longer in ``agents``)
+are ignored whatever they hold, as PettingZoo's AEC API steps done agents with
+``None``; the observations of a step include the agents that ended in it, so a
+policy that maps every observation to an action is fine. ``reset`` takes ``seed``
+None or a non-negative int of any size (as ``numpy.random.default_rng``) and
+``options`` None or a dict: the env defines no options and ignores its keys
+(PettingZoo's API test passes an arbitrary one). Misuse raises
+:class:`EnvUsageError` naming the agent or argument and what was expected, before
+anything changes: step, state or oracle before ``reset``, step after the episode
+ended (``agents`` empty), a key that is not an agent, a malformed action, a bad
+seed or options.
 
 Action (Box [-1, 1]^5): ``vx, vy`` horizontal velocity command as a fraction of
 ``max_speed_mps`` (norm clipped to 1), ``climb`` as a fraction of
@@ -62,6 +77,8 @@ decentralized may read only their own row of it.
 
 from __future__ import annotations
 
+import numbers
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -77,6 +94,45 @@ from twin.world import World, WorldStep
 
 ACTION_DIM = 5
 REWARD_TERMS = ("coverage", "redundant", "energy", "detection", "false_alarm", "crash", "no_fly")
+ACTION_EXPECTED = f"expected shape ({ACTION_DIM},) finite numbers in [-1, 1]"
+
+
+class EnvUsageError(ValueError):
+    """A call the env refuses (see the module docstring); the env is left as it was."""
+
+
+def check_seed(seed, where: str = "reset", optional: bool = True) -> int | None:
+    """``seed`` as an int (None stays None where ``optional``), or EnvUsageError: what
+    ``numpy.random.default_rng`` takes as an int seed, any non-negative int; bools, floats and
+    strings are refused rather than converted."""
+    if seed is None and optional:
+        return None
+    if isinstance(seed, bool) or not isinstance(seed, numbers.Integral):
+        what = "None or a non-negative int" if optional else "a non-negative int"
+        raise EnvUsageError(f"{where}: seed must be {what}, got {seed!r:.40} ({type(seed).__name__})")
+    if seed < 0:
+        raise EnvUsageError(f"{where}: seed must be a non-negative int, got {int(seed)}")
+    return int(seed)
+
+
+def _checked_action(agent, v) -> np.ndarray:
+    """One live agent's action as an array, or EnvUsageError naming the agent and the fault."""
+    head = f"step: action for {agent!r}"
+    if v is None or isinstance(v, str | bytes):
+        raise EnvUsageError(f"{head} is {v!r:.40} ({type(v).__name__}), {ACTION_EXPECTED}")
+    try:
+        x = np.asarray(v)
+    except (ValueError, TypeError) as e:
+        raise EnvUsageError(f"{head} is not an array of numbers ({type(v).__name__}: {e}), {ACTION_EXPECTED}") from None
+    if x.dtype.kind not in "biuf":
+        raise EnvUsageError(f"{head} has dtype {x.dtype} ({type(v).__name__}), {ACTION_EXPECTED}")
+    if x.shape != (ACTION_DIM,):
+        raise EnvUsageError(f"{head} has shape {x.shape}, {ACTION_EXPECTED}")
+    bad = ~np.isfinite(x)
+    if bad.any():
+        k = int(np.argmax(bad))
+        raise EnvUsageError(f"{head} has {'NaN' if np.isnan(x[k]) else x[k]} at index {k}, {ACTION_EXPECTED}")
+    return x
 
 
 @dataclass(frozen=True)
@@ -190,6 +246,9 @@ class BorderEnv(ParallelEnv):
         self._listeners.remove(listener)
 
     def reset(self, seed: int | None = None, options: dict | None = None):
+        seed = check_seed(seed)
+        if options is not None and not isinstance(options, Mapping):
+            raise EnvUsageError(f"reset: options must be None or a dict, got {type(options).__name__} {options!r:.40}")
         if seed is None:
             if self._seed_rng is None:
                 self._seed_rng = np.random.default_rng()
@@ -213,13 +272,7 @@ class BorderEnv(ParallelEnv):
 
     def step(self, actions: dict):
         w, sc = self.world, self.scenario
-        n = w.n
-        act = np.zeros((n, ACTION_DIM), dtype=np.float64)
-        for a, v in actions.items():
-            i = self.agent_index.get(a)
-            if i is not None and w.status[i] == ACTIVE:
-                act[i] = v
-        out = w.step(act)
+        out = w.step(self._action_matrix(actions))
         if self.pixels and w.sensor.frames is not None:
             self._latest_frames[w.sensor.frame_drones] = w.sensor.frames.images
         terms, rewards = self._rewards(out)
@@ -244,6 +297,42 @@ class BorderEnv(ParallelEnv):
             for lis in self._listeners:
                 lis.on_step(rec)
         return obs, rew, term, truncd, infos
+
+    def _require_reset(self, call: str) -> None:
+        if self.rng is None:
+            raise EnvUsageError(f"{call}: call reset() before {call}()")
+
+    def _action_matrix(self, actions) -> np.ndarray:
+        """The (N, 5) float64 actions asked for, zero rows for absent and done agents, or EnvUsageError.
+        One vectorised check of the stacked actions; the per-agent loop runs only to name a fault."""
+        self._require_reset("step")
+        if not self.agents:
+            raise EnvUsageError("step: the episode has ended (every agent is done): call reset()")
+        if not isinstance(actions, Mapping):
+            raise EnvUsageError(f"step: actions must be a dict {{agent: action}}, got {type(actions).__name__}")
+        act = np.zeros((self.world.n, ACTION_DIM), dtype=np.float64)
+        if not actions:
+            return act
+        try:
+            idx = np.fromiter(map(self.agent_index.__getitem__, actions), np.intp, len(actions))
+        except KeyError:
+            bad = next(a for a in actions if a not in self.agent_index)
+            names = self.possible_agents
+            raise EnvUsageError(f"step: unknown agent {bad!r} (agents: {names[0]}..{names[-1]})") from None
+        live = self.world.status[idx] == ACTIVE
+        try:
+            arr = np.asarray(list(actions.values()))
+        except (ValueError, TypeError):
+            arr = None
+        if (arr is None or arr.shape != (len(idx), ACTION_DIM) or arr.dtype.kind not in "biuf"
+                or not (np.isfinite(arr).all() or np.isfinite(arr[live]).all())):
+            for a, v in actions.items():
+                i = self.agent_index[a]
+                if self.world.status[i] == ACTIVE:
+                    act[i] = _checked_action(a, v)
+            return act
+        act[idx[live]] = arr[live]
+        return act
 
     def _coverage_credit(self, out: WorldStep) -> np.ndarray:
         kind = self.scenario.reward.coverage_credit
@@ -338,6 +427,7 @@ class BorderEnv(ParallelEnv):
         return c.encode_threats(relsel, w.t_s - w.alerts_t[order], ok)
 
     def state(self) -> np.ndarray:
+        self._require_reset("state")
         w, sc = self.world, self.scenario
         cov = w.coverage
         stale = np.clip((w.t_s - cov.last_seen.ravel()) / cov.tau_s, 0.0, 1.0).astype(np.float32)
@@ -350,6 +440,7 @@ class BorderEnv(ParallelEnv):
         return np.clip(np.concatenate([cmap, per.ravel(), tail]), -1, 1).astype(np.float32)
 
     def oracle(self) -> OracleView:
+        self._require_reset("oracle")
         w, sc = self.world, self.scenario
         cov = w.coverage
         return OracleView(

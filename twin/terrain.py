@@ -223,25 +223,19 @@ def _no_fly(cfg: MapConfig, cx: np.ndarray, cy: np.ndarray) -> tuple[tuple[np.nd
     return polys, no_fly
 
 
-def _entry_points(cfg: MapConfig, rng: np.random.Generator, label: str) -> tuple[np.ndarray, np.ndarray]:
+def _entry_points(cfg: MapConfig, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """Crossing hot-spots (x along the border, weight summing to 1): the configured ones, then the random ones.
 
-    With none at all, a single hot-spot at the middle of the border.
+    With none at all, a single hot-spot at the middle of the border. ``twin.config`` has checked that they lie
+    on the border and that their weights do not all vanish.
     """
     entry_x = [e.x_m for e in cfg.entry_points]
     entry_w = [e.weight for e in cfg.entry_points]
-    for i, e in enumerate(cfg.entry_points):
-        if not 0.0 <= e.x_m <= cfg.length_m:
-            raise ScenarioError(
-                f"{label}: key 'map.entry_points[{i}].x_m': expected within [0, {cfg.length_m}], got {e.x_m}"
-            )
     entry_x += list(rng.uniform(0.05, 0.95, cfg.n_random_entry_points) * cfg.length_m)
     entry_w += list(rng.uniform(0.5, 1.5, cfg.n_random_entry_points))
     if not entry_x:
         entry_x, entry_w = [cfg.length_m / 2], [1.0]
     ew = np.asarray(entry_w, dtype=float)
-    if ew.sum() <= 0:
-        raise ScenarioError(f"{label}: key 'map.entry_points': expected a positive total weight")
     return np.asarray(entry_x, dtype=float), ew / ew.sum()
 
 
@@ -278,6 +272,16 @@ def _check_inside_map(
             inside(p, f"map.obstacles[{i}].points")
 
 
+def _check_bases_clear(polys: tuple[np.ndarray, ...], base_xy: np.ndarray, label: str) -> None:
+    """Raise ScenarioError for a no-fly zone over a base's centre (drones launch and dock there)."""
+    for k, p in enumerate(polys):
+        hit = points_in_polygon(base_xy[:, 0], base_xy[:, 1], p)
+        if hit.any():
+            x, y = base_xy[int(np.argmax(hit))]
+            raise ScenarioError(f"{label}: key 'map.no_fly[{k}].polygon': covers the base at ({x:.0f}, {y:.0f}); "
+                                "drones launch and dock there")
+
+
 def build_map(cfg: MapConfig, label: str = "scenario") -> BorderMap:
     """Generate the static map for a scenario's [map] table.
 
@@ -298,9 +302,10 @@ def build_map(cfg: MapConfig, label: str = "scenario") -> BorderMap:
     _add_settlements(cfg, rng, cover, border, cx, cy)
     _add_roads(cfg, rng, cover, grid, border)
     polys, no_fly = _no_fly(cfg, cx, cy)
-    entry_x, entry_weight = _entry_points(cfg, rng, label)
+    entry_x, entry_weight = _entry_points(cfg, rng)
     base_xy, base_r = _bases(cfg, border)
     _check_inside_map(cfg, base_xy, bounds, label)
+    _check_bases_clear(polys, base_xy, label)
 
     masts = [o for o in cfg.obstacles if o.kind == "mast"]
     ridges = tuple(

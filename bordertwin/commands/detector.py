@@ -1,6 +1,6 @@
 """``bordertwin detector``: train the camera CNN detector, and evaluate it against the classical one.
 
-    bordertwin detector train --steps 2500 --seed 0 --out twin/weights/detector_cnn.pt
+    bordertwin detector train --steps 2500 --seed 0 --out twin/weights/detector_cnn.pt --force
     bordertwin detector eval --frames 3000 --seed 2026 --plot docs/detector_recall_vs_altitude.png
     bordertwin detector calibrate --frames-per-bin 150 --seed 31337
 
@@ -15,9 +15,11 @@ Everything uses one CPU thread.
 
 from __future__ import annotations
 
-import json
 import time
 from pathlib import Path
+
+from bordertwin.cli import seed_arg
+from bordertwin.outputs import output_file, to_json
 
 HELDOUT_SEED_OFFSET = 1_000_003
 AP_FLOOR = 0.02  # detections down to this score feed the average precision
@@ -31,14 +33,15 @@ def register(sub) -> None:
     t.add_argument("--scenario", default="normal", help="whose map and camera settings (default: normal)")
     t.add_argument("--steps", type=int, default=2500, help="optimiser steps (default: 2500, as shipped)")
     t.add_argument("--batch", type=int, default=32, help="frames per step (default: 32)")
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--seed", type=seed_arg, default=0)
     t.add_argument("--heldout", type=int, default=1000, help="held-out frames scored after training")
     t.add_argument("--out", default="twin/weights/detector_cnn.pt", help="weights file to write")
+    t.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     t.set_defaults(func=run_train)
     e = dsub.add_parser("eval", help="precision/recall of both detectors on a fresh held-out set")
     e.add_argument("--scenario", default="normal")
     e.add_argument("--frames", type=int, default=3000, help="held-out frames (default: 3000)")
-    e.add_argument("--seed", type=int, default=2026, help="seed of the held-out set")
+    e.add_argument("--seed", type=seed_arg, default=2026, help="seed of the held-out set")
     e.add_argument("--weights", default="", help="CNN weights (default: the shipped ones)")
     e.add_argument("--threshold", type=float, default=None, help="score threshold (default: sensor.threshold)")
     e.add_argument("--plot", default="", help="write a PNG of recall vs altitude here")
@@ -47,7 +50,7 @@ def register(sub) -> None:
     c = dsub.add_parser("calibrate", help="fit the analytic sensor's parameters to the CNN's measured curves")
     c.add_argument("--scenario", default="normal")
     c.add_argument("--frames-per-bin", type=int, default=150, help="frames per 10 m altitude bin (default: 150)")
-    c.add_argument("--seed", type=int, default=31337)
+    c.add_argument("--seed", type=seed_arg, default=31337)
     c.add_argument("--weights", default="", help="CNN weights (default: the shipped ones)")
     c.set_defaults(func=run_calibrate)
 
@@ -69,13 +72,11 @@ def run_train(args) -> int:
 
     from bordertwin.cli import CliError
     from twin.detector import CNNDetector
-    from twin.detector_training import TrainConfig, evaluate, sample_frames, save_weights, train_cnn
+    from twin.detector_training import TrainConfig, evaluate, sample_frames, train_cnn
 
     if args.steps < 1 or args.batch < 1 or args.heldout < 0:
         raise CliError("--steps and --batch must be >= 1, --heldout >= 0")
-    out = Path(args.out)
-    if not out.parent.is_dir():
-        raise CliError(f"{out.parent}: no such directory")
+    out = output_file(args.out, force=args.force, label="--out")
     sc, camera, border_map = _setup(args.scenario)
     cfg = TrainConfig(seed=args.seed, steps=args.steps, batch=args.batch, scenario=args.scenario)
     t0 = time.perf_counter()
@@ -85,7 +86,7 @@ def run_train(args) -> int:
             bar.set_postfix(loss=f"{loss:.4f}")
 
         net, losses = train_cnn(camera, border_map, cfg, progress)
-    save_weights(net, out, cfg)
+    write_weights(net, out, cfg)
     n_params = sum(p.numel() for p in net.parameters())
     print(f"wrote {out} ({out.stat().st_size / 1024:.1f} KiB, {n_params} parameters) after "
           f"{time.perf_counter() - t0:.0f} s; loss first 50 steps {sum(losses[:50]) / len(losses[:50]):.4f}, "
@@ -100,6 +101,20 @@ def run_train(args) -> int:
         print(f"held-out ({args.heldout} frames, seed {args.seed + HELDOUT_SEED_OFFSET}): recall {o['recall']:.3f}, "
               f"precision {o['precision']:.3f}, false alarms/100 frames {o['false_alarms_per_100_frames']:.1f}")
     return 0
+
+
+def write_weights(net, out: Path, cfg) -> None:
+    """The weights to ``out`` through a temporary file; their sha256 goes into the folder's ``SHA256SUMS``
+    where it has one (the shipped ``twin/weights`` does, and loading checks it)."""
+    from twin.detector import default_weights_path
+    from twin.detector_training import save_weights
+    from twin.digests import MANIFEST, record_digest
+
+    tmp = out.with_name(out.name + ".tmp")
+    save_weights(net, tmp, cfg)
+    tmp.replace(out)
+    if (out.parent / MANIFEST).is_file() or out.parent.resolve() == default_weights_path().parent.resolve():
+        record_digest(out)
 
 
 def _fmt(v: float, pct: bool = True) -> str:
@@ -163,14 +178,13 @@ def run_eval(args) -> int:
         raise CliError("--frames must be >= 1")
     if args.weights and not Path(args.weights).is_file():
         raise CliError(f"{args.weights}: no such weights file")
+    if args.plot:
+        output_file(args.plot, force=True, inputs=[args.weights] if args.weights else [], label="--plot")
     sc, camera, border_map = _setup(args.scenario)
     thr = sc.sensor.threshold if args.threshold is None else args.threshold
     if not 0.0 <= thr <= 1.0:
         raise CliError("--threshold must be within [0, 1]")
-    try:
-        cnn = CNNDetector(camera, args.weights or sc.sensor.weights)
-    except FileNotFoundError as e:
-        raise CliError(str(e)) from None
+    cnn = CNNDetector(camera, args.weights or sc.sensor.weights)
     data = sample_frames(camera, border_map, args.frames, np.random.default_rng(args.seed))
     results = {}
     for det in (ClassicalDetector(camera), cnn):
@@ -178,8 +192,7 @@ def run_eval(args) -> int:
         results[det.name] = evaluate(data, every.above(thr))
         results[det.name]["average_precision"] = average_precision(data, every)
     if args.json:
-        print(json.dumps({"frames": args.frames, "seed": args.seed, "threshold": thr, "results": results},
-                         indent=2, allow_nan=True))
+        print(to_json({"frames": args.frames, "seed": args.seed, "threshold": thr, "results": results}))
     else:
         print_tables(results, args.frames, args.seed, thr)
     if args.plot:
@@ -199,10 +212,7 @@ def run_calibrate(args) -> int:
     if args.frames_per_bin < 10:
         raise CliError("--frames-per-bin must be >= 10")
     sc, camera, border_map = _setup(args.scenario)
-    try:
-        cnn = CNNDetector(camera, args.weights or sc.sensor.weights)
-    except FileNotFoundError as e:
-        raise CliError(str(e)) from None
+    cnn = CNNDetector(camera, args.weights or sc.sensor.weights)
     fit = calibrate_analytic(camera, border_map, cnn, np.random.default_rng(args.seed), args.frames_per_bin,
                              sc.sensor.threshold)
     curve = ", ".join(f"{k} m {100 * v:.0f}%" for k, v in fit["measured_recall_by_altitude"].items())

@@ -22,6 +22,7 @@ import os
 import signal
 from pathlib import Path
 
+from agents.experiment import SEED_MAX
 from agents.registry import make_policy, policy_names
 from bordertwin.cli import CliError
 from bordertwin.evaluation import (
@@ -33,11 +34,14 @@ from bordertwin.evaluation import (
     write_outputs,
 )
 from bordertwin.evaluation.grid import set_policy_params, split_overrides
+from bordertwin.evaluation.harness import ResultsDamaged
 from bordertwin.keyvalues import parse_value, split_key_value
+from bordertwin.outputs import output_dir
 from twin.config import apply_overrides, load_scenario
 from twin.env import make_env
 
 BASELINES = "random,rule,central,idleness"
+MAX_SEED_COUNT = 100_000
 SCENARIOS = "normal,intrusion_heavy,agent_loss,adversarial,storm"
 
 
@@ -76,12 +80,16 @@ def parse_seeds(text: str) -> list[int]:
     try:
         if "," not in text:
             n = int(text)
-            if n < 1:
-                raise CliError(f"--seeds: a count must be >= 1, not {n}")
+            if not 1 <= n <= MAX_SEED_COUNT:
+                raise CliError(f"--seeds: a count must be in [1, {MAX_SEED_COUNT}], not {n}")
             return list(range(n))
-        return [int(s) for s in _list(text, "seeds")]
+        seeds = [int(s) for s in _list(text, "seeds")]
     except ValueError:
         raise CliError(f"--seeds: expected a count or a comma list of integers, not '{text}'") from None
+    bad = [s for s in seeds if not 0 <= s <= SEED_MAX]
+    if bad:
+        raise CliError(f"--seeds: seeds must be in [0, {SEED_MAX}], not {bad[0]}")
+    return seeds
 
 
 def parse_sweeps(items: list[str]) -> list[list[tuple[str, object]]]:
@@ -145,8 +153,12 @@ def run(args) -> int:
     if args.jobs < 1:
         raise CliError("--jobs must be >= 1")
     validate(spec)
-    if not args.resume and load_done(out):
-        raise CliError(f"{out} already holds finished episodes: --resume to continue it, or another --out")
+    try:
+        if not args.resume and load_done(out):
+            raise CliError(f"{out} already holds finished episodes: --resume to continue it, or another --out")
+    except ResultsDamaged as e:
+        raise CliError(str(e)) from None
+    output_dir(out)
     command = canonical_command(args, spec)
     planned = len(spec.episodes())
     records: list[dict] = []

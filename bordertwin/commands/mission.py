@@ -18,7 +18,9 @@ from pathlib import Path
 from agents.episode import run_episode
 from agents.registry import make_policy
 from bordertwin.cli import add_set_option, new_run_dir
+from bordertwin.commands.simulate import add_seed_option, recording_paths
 from bordertwin.keyvalues import parse_key_values
+from bordertwin.outputs import output_dir
 from recorders import attach_recorders, close_recorders
 from twin.env import make_env
 
@@ -42,7 +44,7 @@ def register(sub) -> None:
     p.add_argument("--steps", type=int, default=600, help="episode length in control steps (default 600)")
     p.add_argument("--drones", type=int, default=None, help="override the scenario's swarm size")
     add_set_option(p)
-    p.add_argument("--seed", type=int, default=0)
+    add_seed_option(p)
     p.add_argument("--baselines", default="random,rule,central,idleness",
                    help="comma-separated policies to compare against (default: random,rule,central,idleness)")
     p.add_argument("--out", metavar="DIR", default=None,
@@ -73,10 +75,10 @@ def run(args) -> int:
           f"({args.steps * env.scenario.episode.control_dt_s / 60:.0f} min simulated), seed {args.seed}")
     paths, recorders = [], []
     if not args.no_record:
-        out = Path(args.out) if args.out else new_run_dir("mission")
+        out = output_dir(args.out) if args.out else new_run_dir("mission")
         name = f"{env.scenario.name}-{Path(args.policy).stem}-seed{args.seed}"
+        paths = recording_paths(out, name, (".mcap", ".rrd"))
         recorders = attach_recorders(env, out, name, rrd=True, policy_name=args.policy, force=args.force)
-        paths = [out / f"{name}.mcap", out / f"{name}.rrd"]
     t0 = time.perf_counter()
     try:
         rows = {args.policy: run_episode(env, policy, seed=args.seed)}

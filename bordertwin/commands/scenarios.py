@@ -5,7 +5,10 @@ from __future__ import annotations
 import dataclasses
 import typing
 
-from twin.config import IsCurriculumError, Scenario, builtin_scenarios, load_curriculum, load_scenario
+import numpy as np
+
+from twin.config import IsCurriculumError, Scenario, ScenarioError, builtin_scenarios, load_curriculum, load_scenario
+from twin.env import ACTION_DIM, make_env
 
 
 def register(sub) -> None:
@@ -15,8 +18,8 @@ def register(sub) -> None:
     s = sub.add_parser("scenario", help="work with scenario files", description="Work with scenario files.")
     ssub = s.add_subparsers(dest="scenario_command", metavar="ACTION", required=True)
     c = ssub.add_parser("check", help="validate a scenario file (exit 2 on error)",
-                        description="Validate a scenario (or curriculum) TOML file; exit 2 with a message "
-                                    "naming the key on error.")
+                        description="Validate a scenario (or curriculum) TOML file: load it, build its world "
+                                    "and env and take one step; exit 2 with a message naming the key on error.")
     c.add_argument("file", help="a .toml path or a built-in name")
     c.set_defaults(func=_check)
     k = ssub.add_parser("keys", help="list every scenario key with its default, range and meaning",
@@ -34,15 +37,33 @@ def _list(args) -> int:
 
 
 def _check(args) -> int:
+    """Load the file, then build its world and env and take one step: OK means ``simulate`` runs it."""
     try:
         sc = load_scenario(args.file)
-        print(f"{args.file}: OK ({sc.name}: {sc.swarm.n_drones} drones, "
-              f"{sc.map.length_m:.0f} x {sc.map.depth_m:.0f} m corridor, "
-              f"{sc.episode.max_steps} steps of {sc.episode.control_dt_s:g} s)")
     except IsCurriculumError:
         cur = load_curriculum(args.file)
+        for st in cur.stages:
+            try:
+                try_scenario(st.scenario)
+            except ScenarioError as e:
+                raise ScenarioError(f"{args.file}: stage '{st.name}': {e}") from None
         print(f"{args.file}: OK (curriculum, {len(cur.stages)} stages: {', '.join(s.name for s in cur.stages)})")
+        return 0
+    try_scenario(sc)
+    print(f"{args.file}: OK ({sc.name}: {sc.swarm.n_drones} drones, "
+          f"{sc.map.length_m:.0f} x {sc.map.depth_m:.0f} m corridor, "
+          f"{sc.episode.max_steps} steps of {sc.episode.control_dt_s:g} s)")
     return 0
+
+
+def try_scenario(sc: Scenario) -> None:
+    """Build the world and env (the map, its exact geometry checks, the sensor and its detector weights),
+    reset on seed 0 and take one step with every drone scanning and broadcasting."""
+    env = make_env(sc)
+    env.reset(seed=0)
+    action = np.zeros(ACTION_DIM, dtype=np.float32)
+    action[3:] = 1.0
+    env.step({a: action for a in env.agents})
 
 
 def _walk(cls, prefix=""):

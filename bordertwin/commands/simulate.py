@@ -9,13 +9,14 @@ overwritten without ``--force``.
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 
 from agents.episode import run_episode
+from agents.experiment import SEED_MAX
 from agents.registry import make_policy, policy_names
-from bordertwin.cli import CliError, add_set_option, new_run_dir
+from bordertwin.cli import CliError, add_set_option, new_run_dir, seed_arg
 from bordertwin.keyvalues import parse_key_values
+from bordertwin.outputs import inside, output_dir, to_json
 from recorders import attach_recorders, close_recorders
 from twin.env import make_env
 
@@ -29,7 +30,7 @@ def register(sub) -> None:
     p.add_argument("--drones", type=int, default=None, help="override the scenario's swarm size")
     add_set_option(p)
     p.add_argument("--steps", type=int, default=None, help="override the episode length in control steps")
-    p.add_argument("--seed", type=int, default=0)
+    add_seed_option(p)
     p.add_argument("--json", action="store_true", help="print the metrics as JSON")
     p.add_argument("--out", metavar="DIR", default=None,
                    help="run folder for the recording (default: a new runs/simulate-NNN)")
@@ -40,6 +41,15 @@ def register(sub) -> None:
     p.add_argument("--no-images", action="store_true", help="leave camera frames out of the recording")
     p.add_argument("--force", action="store_true", help="overwrite existing recordings in --out")
     p.set_defaults(func=run)
+
+
+def add_seed_option(p) -> None:
+    p.add_argument("--seed", type=seed_arg, default=0, metavar="N", help=f"episode seed, 0 .. {SEED_MAX} (default 0)")
+
+
+def recording_paths(out: Path, name: str, suffixes: tuple[str, ...]) -> list[Path]:
+    """``out/name.suffix`` for each suffix, refused (OutputError) where the name would leave ``out``."""
+    return [inside(out, f"{name}{s}") for s in suffixes]
 
 
 def build_env(args):
@@ -65,29 +75,28 @@ def checkpoint_hash(policy: str) -> str:
 
 
 def run(args) -> int:
+    seed = args.seed
     env = build_env(args)
     policy = make_policy(args.policy, env)
+    if args.no_record and (args.rrd or args.rerun):
+        raise CliError("--no-record cannot be combined with --rrd or --rerun")
     recorders, paths = [], []
     if not args.no_record:
-        if args.out is not None and Path(args.out).exists() and not Path(args.out).is_dir():
-            raise CliError(f"--out {args.out}: not a folder")
-        out = Path(args.out) if args.out is not None else new_run_dir("simulate")
-        name = f"{env.scenario.name}-{Path(args.policy).stem}-seed{args.seed}"
+        out = output_dir(args.out) if args.out is not None else new_run_dir("simulate")
+        name = f"{env.scenario.name}-{Path(args.policy).stem}-seed{seed}"
+        paths = recording_paths(out, name, (".mcap", ".rrd") if args.rrd else (".mcap",))
         recorders = attach_recorders(env, out, name, rrd=args.rrd, rerun=args.rerun, images=not args.no_images,
                                      policy_name=args.policy, checkpoint_hash=checkpoint_hash(args.policy),
                                      force=args.force)
-        paths = [str(out / f"{name}.mcap")] + ([str(out / f"{name}.rrd")] if args.rrd else [])
-    elif args.rrd or args.rerun:
-        raise CliError("--no-record cannot be combined with --rrd or --rerun")
     try:
-        metrics = run_episode(env, policy, seed=args.seed)
+        metrics = run_episode(env, policy, seed=seed)
     finally:
         close_recorders(env, recorders)
     if args.json:
-        print(json.dumps({"scenario": env.scenario.name, "policy": args.policy, "seed": args.seed,
-                          "n_drones": env.world.n, "metrics": metrics, "recording": paths}, indent=2, allow_nan=True))
+        print(to_json({"scenario": env.scenario.name, "policy": args.policy, "seed": seed,
+                       "n_drones": env.world.n, "metrics": metrics, "recording": [str(p) for p in paths]}))
     else:
-        print_table(f"{args.policy} on {env.scenario.name}, {env.world.n} drones, seed {args.seed}", metrics)
+        print_table(f"{args.policy} on {env.scenario.name}, {env.world.n} drones, seed {seed}", metrics)
         for p in paths:
             print(f"recorded {p}")
     return 0

@@ -37,8 +37,9 @@ import tyro
 from agents import bc, checkpoint, maddpg, mappo, qmix
 from agents.experiment import ConfigError, ExperimentConfig, split_config
 from agents.scaffold import train
-from bordertwin.cli import CliError
+from bordertwin.cli import CliError, seed_arg
 from bordertwin.keyvalues import parse_key_values
+from bordertwin.outputs import output_dir
 
 ALGOS = {"mappo": mappo, "maddpg": maddpg, "qmix": qmix, "bc": bc}
 
@@ -73,7 +74,7 @@ def _pre_parse(argv: list[str]) -> argparse.Namespace:
     pre.add_argument("--out", default="")
     pre.add_argument("--resume", action="store_true")
     pre.add_argument("--scenario", default=None)
-    pre.add_argument("--seed", type=int, default=None)
+    pre.add_argument("--seed", type=seed_arg, default=None)
     try:
         return pre.parse_known_args(argv)[0]
     except argparse.ArgumentError as e:
@@ -105,7 +106,10 @@ def parse_args(argv: list[str]) -> tuple[RunOptions, ExperimentConfig, object]:
         last = out / "checkpoints" / "last.pt"
         if not last.is_file():
             raise CliError(f"--resume: {last} does not exist")
-        exp0, cfg0 = split_config(checkpoint.load(last)["config"], cfg_cls)
+        try:
+            exp0, cfg0 = split_config(checkpoint.load(last)["config"], cfg_cls)
+        except (ConfigError, TypeError) as e:
+            raise CliError(f"--resume: {last}: its saved settings do not load ({e})") from None
     args_cls = dataclasses.make_dataclass("TrainArgs", [("run", RunOptions), ("experiment", ExperimentConfig),
                                                         ("algorithm", cfg_cls)], frozen=True)
     default = args_cls(RunOptions(algo=pre.algo), exp0, cfg0)
@@ -151,7 +155,8 @@ def run(args) -> int:
         raise CliError(f"{out} already holds a run (use --resume to continue it, or another --out)")
     rec = eval_recorder(opts.algo) if opts.record else None
     mod = ALGOS[opts.algo]
-    path = train(mod.Learner, exp, cfg, out, resume=opts.resume, progress=opts.progress, eval_recorder=rec)
+    path = train(mod.Learner, exp, cfg, out, resume=opts.resume, progress=opts.progress, eval_recorder=rec,
+                 prepare_out=output_dir)
     print(f"policy: {path}")
     print(f"logs:   tensorboard --logdir {out / 'tb'}")
     print(f"use:    bordertwin simulate --policy {path}   |   bordertwin eval --policies rule,{path}")

@@ -87,7 +87,13 @@ def set_policy_params(policy, params: dict) -> None:
         if not hasattr(obj, parts[-1]):
             raise ValueError(f"policy '{policy.name}' has no parameter '{dotted}'")
         old = getattr(obj, parts[-1])
-        setattr(obj, parts[-1], type(old)(value) if isinstance(old, int | float) else value)
+        if isinstance(old, int | float):
+            try:
+                value = type(old)(value)
+            except (TypeError, ValueError):
+                raise ValueError(f"policy '{policy.name}' parameter '{dotted}' is a number "
+                                 f"({type(old).__name__}), not {value!r}") from None
+        setattr(obj, parts[-1], value)
 
 
 def build_env(key: EpisodeKey):

@@ -4,7 +4,9 @@ An episode that raises is written to ``OUT/errors.jsonl`` and the rest go on; it
 is not in the results, the report lists it, and ``--resume`` retries it. Each
 finished episode is appended to ``OUT/episodes.jsonl`` (flushed and synced)
 the moment it comes back, so an interrupted eval (Ctrl-C, a killed worker, a lost
-Ray node) keeps every finished episode and ``resume=True`` skips them. At the end,
+Ray node) keeps every finished episode and ``resume=True`` skips them (a last line torn by a
+writer killed mid-line is cut off and its episode run again; a damaged line before it is an
+error naming the file and the line). Records are strict JSON (NaN and infinities: null). At the end,
 or on interruption, ``results.csv``, ``results.json``, ``report.md`` and the plots
 are (re)written from everything finished so far, each through a temporary file and
 an atomic rename.
@@ -30,6 +32,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from bordertwin.evaluation.grid import EpisodeKey, EvalSpec, run_one_safe
+from bordertwin.outputs import to_json
 
 EPISODES_FILE = "episodes.jsonl"
 ERRORS_FILE = "errors.jsonl"
@@ -45,30 +48,68 @@ def record_id(rec: dict) -> str:
     return EpisodeKey(**{k: rec[k] for k in KEY_FIELDS}).id
 
 
+class ResultsDamaged(RuntimeError):
+    """``episodes.jsonl`` has a damaged line before its last one: not something a resume may guess around."""
+
+
 def load_errors(out_dir: str | Path) -> list[dict]:
-    """Episodes of the last run that raised (key fields plus ``error``)."""
+    """Episodes of the last run that raised (key fields plus ``error``); a torn line is skipped."""
     path = Path(out_dir) / ERRORS_FILE
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()] if path.exists() else []
-
-
-def load_done(out_dir: Path) -> dict[str, dict]:
-    """Finished episode records in ``out_dir`` by id (a torn last line is ignored)."""
-    path = out_dir / EPISODES_FILE
-    done: dict[str, dict] = {}
     if not path.exists():
-        return done
+        return []
+    out = []
     for line in path.read_text().splitlines():
         try:
-            rec = json.loads(line)
+            out.append(json.loads(line))
         except json.JSONDecodeError:
             continue
-        done[record_id(rec)] = rec
+    return out
+
+
+def _parse_record(line: bytes) -> dict | None:
+    try:
+        rec = json.loads(line)
+        record_id(rec)
+    except (ValueError, TypeError, KeyError):  # JSONDecodeError and UnicodeDecodeError are ValueErrors
+        return None
+    return rec
+
+
+def load_done(out_dir: Path, repair: bool = False) -> dict[str, dict]:
+    """Finished episode records in ``out_dir`` by id. A torn last line (the writer was killed mid-line: no
+    newline, or not a record) is ignored, or with ``repair`` cut off the file (so that appending starts on a
+    line of its own) with a note on stderr: its episode is run again. A damaged line before the last one
+    raises :class:`ResultsDamaged` naming the file and the line."""
+    path = Path(out_dir) / EPISODES_FILE
+    done: dict[str, dict] = {}
+    if not path.is_file():
+        return done
+    data = path.read_bytes()
+    lines = data.split(b"\n")
+    complete, tail = lines[:-1], lines[-1]  # tail: what follows the last newline (b"" when the file ends well)
+    good_end = 0
+    for i, line in enumerate(complete, 1):
+        rec = _parse_record(line) if line.strip() else {}
+        if rec is None:
+            if i < len(complete) or tail.strip():
+                raise ResultsDamaged(f"{path}: line {i} is not an episode record (the file is damaged); "
+                                     f"move it away and rerun, or repair that line")
+            break
+        if rec:
+            done[record_id(rec)] = rec
+        good_end += len(line) + 1
+    if good_end < len(data) and repair:
+        with path.open("r+b") as f:
+            f.truncate(good_end)
+            os.fsync(f.fileno())
+        print(f"{path}: dropped a torn last line ({len(data) - good_end} bytes, an episode cut off mid-write); "
+              "that episode is run again", file=sys.stderr)
     return done
 
 
 def _append(path: Path, rec: dict) -> None:
     with path.open("a") as f:
-        f.write(json.dumps(rec) + "\n")
+        f.write(to_json(rec, indent=None) + "\n")
         f.flush()
         os.fsync(f.fileno())
 
@@ -137,7 +178,7 @@ def run_grid(spec: EvalSpec, out_dir: str | Path, *, jobs: int = 1, backend: str
     """Run every episode of ``spec`` not already in ``out_dir``; return all records in grid order."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    done = load_done(out) if resume else {}
+    done = load_done(out, repair=True) if resume else {}
     if not resume:
         (out / EPISODES_FILE).unlink(missing_ok=True)
     keys = spec.episodes()
@@ -185,4 +226,4 @@ def records_csv(records: list[dict]) -> str:
 def write_results(out_dir: str | Path, records: list[dict]) -> None:
     out = Path(out_dir)
     atomic_write(out / "results.csv", records_csv(records))
-    atomic_write(out / "results.json", json.dumps(records, indent=1))
+    atomic_write(out / "results.json", to_json(records, indent=1))
