@@ -19,8 +19,8 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/bordertwin mission
 
-test: $(STAMP)  # two pytest workers (pytest-xdist): the learning tests are single-threaded
-	$(BIN)/python -m pytest -q -n 2
+test: $(STAMP)  # two pytest workers (pytest-xdist), handed one test at a time: the slow ones start first
+	$(BIN)/python -m pytest -q -n 2 --maxschedchunk 1
 
 bench: $(STAMP)
 	$(BIN)/python bench/env_step.py

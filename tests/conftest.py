@@ -4,6 +4,12 @@ import pytest
 import twin
 
 
+def pytest_collection_modifyitems(items):
+    """The ``slow`` cases first (stable order), so that with ``-n 2`` (``make test``) the learning
+    tests start at once on both workers instead of meeting on one at the end; order only."""
+    items.sort(key=lambda item: item.get_closest_marker("slow") is None)
+
+
 @pytest.fixture
 def small_env():
     """A 4-drone, 100-step env on the normal scenario."""

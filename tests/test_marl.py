@@ -62,6 +62,7 @@ def random_walk() -> tuple[float, float]:
     return scores(make_policy("random"))
 
 
+@pytest.mark.slow
 def test_mappo_learns_to_cover_better_than_random(tmp_path, random_walk):
     # measured: 67.9 % after 20,000 agent-steps (random 25.0 %, untrained 5.0 %); 51.8 % after 15,000
     # (61.8 % there before time limits were bootstrapped instead of learned as deaths)
@@ -69,6 +70,7 @@ def test_mappo_learns_to_cover_better_than_random(tmp_path, random_walk):
     assert cov > random_walk[0] + 25.0 and cov > cov0 + 25.0, (cov, random_walk, cov0)
 
 
+@pytest.mark.slow
 def test_maddpg_learns_to_cover_better_than_random(tmp_path, random_walk):
     # measured: 73.9 % after 30,000 agent-steps (random 25.0 %, untrained 5.0 %); after 15,000: 36.3 and
     # 45.6 % (training seeds 0, 1; 69.6 % for seed 0 when time limits were learned as deaths); with the
@@ -78,6 +80,7 @@ def test_maddpg_learns_to_cover_better_than_random(tmp_path, random_walk):
     assert cov > random_walk[0] + 25.0 and cov > cov0 + 25.0, (cov, random_walk, cov0)
 
 
+@pytest.mark.slow
 def test_qmix_learns_to_cover_better_than_random(tmp_path, random_walk):
     # measured: 57.8 % after 20,000 agent-steps (random 25.0 %, untrained 10.5 %); this is training seed 0.
     # Seeds 1 and 2 give 47.6 and 48.8 % (mean of the three 51.4 %): QMIX is still seed-sensitive here.
@@ -363,6 +366,7 @@ def test_train_help_lists_every_field_with_type_and_default(capsys):
     assert "--batch-size INT" in flat and "--lr FLOAT" in flat and f"(default: {QMIXConfig().batch_size})" in flat
 
 
+@pytest.mark.slow
 def test_bc_student_flies_close_to_its_teacher(tmp_path, random_walk):
     # measured: student 43.2 %, rule patrol 45.1 %, random walk 25.0 % (18,000 samples, no DAgger);
     # from the idleness patroller 44.7 vs 45.4 % (36,000); one DAgger round made that 33.5 %
