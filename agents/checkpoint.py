@@ -32,7 +32,7 @@ import numpy as np
 import torch
 
 from agents.policy import PolicyError
-from twin.digests import digest_problem, read_torch, record_digest
+from twin.digests import compare_tensors, digest_problem, read_torch, record_digest
 
 FORMAT = "bordertwin-marl/1"
 REQUIRED = {"algo": str, "config": str, "spec": dict, "models": dict}
@@ -134,16 +134,14 @@ def load_state(module: torch.nn.Module, models: dict, path: Path | str, name: st
     if not isinstance(state, dict):
         raise CheckpointError(f"{path}: no models.{name} for the {cls} (the file holds "
                               f"{', '.join(models) or 'no models'}; a policy file holds the actor alone)")
-    want = module.state_dict()
-    missing = [k for k in want if k not in state]
-    unexpected = [k for k in state if k not in want]
-    if missing or unexpected:
-        raise CheckpointError(f"{path}: models.{name} is not this build's {cls} (missing: {', '.join(missing) or '-'};"
-                              f" unexpected: {', '.join(unexpected) or '-'}): an older checkpoint layout?")
-    for k, v in want.items():
-        if tuple(state[k].shape) != tuple(v.shape):
-            raise CheckpointError(f"{path}: models.{name}.{k} is {tuple(state[k].shape)} in the file, this build's "
-                                  f"{cls} expects {tuple(v.shape)} (an older checkpoint layout, or other settings)")
+    diff = compare_tensors(state, module.state_dict())
+    if diff is not None and diff.shape is None:
+        raise CheckpointError(f"{path}: models.{name} is not this build's {cls} ({diff.names()}): "
+                              "an older checkpoint layout?")
+    if diff is not None:
+        k, got, want = diff.shape
+        raise CheckpointError(f"{path}: models.{name}.{k} is {got} in the file, this build's "
+                              f"{cls} expects {want} (an older checkpoint layout, or other settings)")
     module.load_state_dict(state)
 
 

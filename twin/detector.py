@@ -46,7 +46,7 @@ from scipy import ndimage
 
 from twin.camera import Camera, Frames
 from twin.config import ScenarioError
-from twin.digests import digest_problem, read_torch
+from twin.digests import compare_tensors, digest_problem, read_torch
 
 CELL_PX = 4
 SNR_CLIP = 30.0
@@ -216,17 +216,14 @@ def _check_tensors(path: Path, found: dict, expected: dict, width: int) -> None:
     """``found`` has exactly the tensors of the width-``width`` CNN, each of the expected shape and finite."""
     import torch
 
-    missing = [k for k in expected if k not in found]
-    unexpected = [k for k in found if k not in expected]
-    if missing or unexpected:
-        raise DetectorWeightsError(f"{path}: not the detector CNN's tensors (missing: {', '.join(missing) or '-'}; "
-                                   f"unexpected: {', '.join(map(str, unexpected)) or '-'})")
-    for k, want in expected.items():
-        got = found[k]
-        if not isinstance(got, torch.Tensor) or tuple(got.shape) != tuple(want.shape):
-            shape = tuple(got.shape) if isinstance(got, torch.Tensor) else type(got).__name__
-            raise DetectorWeightsError(f"{path}: tensor {k} is {shape}, the width-{width} detector CNN it declares "
-                                       f"expects {tuple(want.shape)}")
+    diff = compare_tensors(found, expected)
+    if diff is not None and diff.shape is None:
+        raise DetectorWeightsError(f"{path}: not the detector CNN's tensors ({diff.names()})")
+    if diff is not None:
+        k, got, want = diff.shape
+        raise DetectorWeightsError(f"{path}: tensor {k} is {got}, the width-{width} detector CNN it declares "
+                                   f"expects {want}")
+    for k, got in found.items():
         if not torch.isfinite(got).all():
             raise DetectorWeightsError(f"{path}: tensor {k} holds NaN or infinite values")
 

@@ -4,6 +4,7 @@ writer of weights updates and every loader checks, and the one way a weights fil
     record_digest("runs/x/policy.pt")          # add/replace its line in runs/x/SHA256SUMS
     digest_problem("runs/x/policy.pt")         # None, or one line naming the file and what is wrong
     read_torch(path, MyError, "detector weights")   # torch.load(weights_only=True) or MyError naming the file
+    compare_tensors(state_dict_read, module.state_dict())   # None, or the names / first shape that differ
 
 Shipped folders (``twin/weights``, ``agents/weights``) must list every file (``required=True``); a user's
 folder without a manifest is checked for layout, shapes and finiteness only. A digest catches damage,
@@ -13,6 +14,7 @@ not a forger who also rewrites the manifest.
 from __future__ import annotations
 
 import hashlib
+from dataclasses import dataclass
 from pathlib import Path
 
 MANIFEST = "SHA256SUMS"
@@ -75,3 +77,30 @@ def read_torch(path: Path, error: type[Exception], what: str):
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # torch.load fails in many ways on foreign or damaged bytes; each is this one error
         raise error(f"{path}: not {what} (truncated, damaged or another format; torch: {type(e).__name__})") from None
+
+
+@dataclass(frozen=True)
+class TensorMismatch:
+    """How a file's tensors differ from a module's: names missing or unexpected, else the first shape that differs
+    as (name, shape in the file or the type of what is there, expected shape)."""
+
+    missing: tuple[str, ...]
+    unexpected: tuple[str, ...]
+    shape: tuple[str, tuple | str, tuple] | None
+
+    def names(self) -> str:
+        return f"missing: {', '.join(self.missing) or '-'}; unexpected: {', '.join(self.unexpected) or '-'}"
+
+
+def compare_tensors(found: dict, expected: dict) -> TensorMismatch | None:
+    """None when ``found`` holds exactly ``expected``'s tensor names (a state dict), each of its shape."""
+    missing = tuple(k for k in expected if k not in found)
+    unexpected = tuple(str(k) for k in found if k not in expected)
+    if missing or unexpected:
+        return TensorMismatch(missing, unexpected, None)
+    for k, want in expected.items():
+        got = found[k]
+        shape = tuple(got.shape) if hasattr(got, "shape") and hasattr(got, "dtype") else type(got).__name__
+        if shape != tuple(want.shape):
+            return TensorMismatch((), (), (k, shape, tuple(want.shape)))
+    return None
