@@ -13,6 +13,8 @@ camera path against it).
 from __future__ import annotations
 
 import argparse
+import importlib
+import sys
 import time
 
 import numpy as np
@@ -40,6 +42,21 @@ def time_env(env, steps: int, seed: int = 0) -> tuple[float, float]:
     return steps / dt, agent_steps / dt
 
 
+def mpe_simple_spread():
+    """The reference: mpe2's simple_spread under the name its release uses (``simple_spread_v4`` since mpe2 1.2,
+    ``simple_spread_v3`` before), or exit with a message: a benchmark without its reference prints no ratio."""
+    try:
+        import mpe2  # noqa: F401
+    except ImportError:
+        sys.exit("bench/env_step.py: the reference row needs mpe2 (make install; it is in the dev extras)")
+    for version in ("simple_spread_v4", "simple_spread_v3"):
+        try:
+            return importlib.import_module(f"mpe2.{version}"), version
+        except ImportError:
+            continue
+    sys.exit("bench/env_step.py: mpe2 has neither simple_spread_v4 nor simple_spread_v3")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=300)
@@ -54,14 +71,10 @@ def main() -> None:
     for n in sizes:
         env = twin.make_env(args.scenario, n_drones=n, max_steps=10**6, **{"sensor.kind": args.sensor})
         rows.append((f"bordertwin {args.scenario}", n, *time_env(env, args.steps)))
-    try:
-        from mpe2 import simple_spread_v3
-
-        for n in (10, 50):
-            env = simple_spread_v3.parallel_env(N=n, max_cycles=10**6, continuous_actions=True)
-            rows.append(("mpe2 simple_spread", n, *time_env(env, max(30, args.steps // (n // 10)))))
-    except ImportError:
-        print("mpe2 not installed: no reference row")
+    spread, version = mpe_simple_spread()
+    for n in (10, 50):
+        env = spread.parallel_env(N=n, max_cycles=10**6, continuous_actions=True)
+        rows.append((f"mpe2 {version}", n, *time_env(env, max(30, args.steps // (n // 10)))))
     print(f"{'env':<22}{'N':>5}{'steps/s':>12}{'agent-steps/s':>16}{'us/agent-step':>15}")
     for name, n, sps, asps in rows:
         print(f"{name:<22}{n:>5}{sps:>12.1f}{asps:>16.0f}{1e6 / asps:>15.1f}")
