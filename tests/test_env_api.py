@@ -140,17 +140,3 @@ def test_parallel_api_discrete_wrapper():
     from twin.wrappers import DiscreteActions
 
     parallel_api_test(DiscreteActions(twin.make_env("normal", n_drones=3, max_steps=30, **TINY)), num_cycles=40)
-
-
-def test_reset_infos_carry_the_keys_of_step_infos(small_env):
-    """TorchRL's PettingZooWrapper builds its info spec from the reset infos: every step key must be there."""
-    _, reset_infos = small_env.reset(seed=0)
-    battery = small_env.world.battery_wh.copy()
-    _, _, _, _, step_infos = small_env.step({a: np.zeros(twin.ACTION_DIM) for a in small_env.agents})
-    assert set(reset_infos) == set(step_infos) == set(small_env.agents)
-    for a in small_env.agents:
-        assert set(reset_infos[a]) == set(step_infos[a]) == {"reward_terms", "battery_wh", "status"}
-        assert set(reset_infos[a]["reward_terms"]) == set(step_infos[a]["reward_terms"]) == set(twin.REWARD_TERMS)
-        assert all(v == 0.0 for v in reset_infos[a]["reward_terms"].values())
-        assert reset_infos[a]["status"] == "active"
-        assert reset_infos[a]["battery_wh"] == battery[small_env.agent_index[a]]

@@ -68,9 +68,7 @@ detected, -w_redundant * scale per redundant cell, -w_energy * max(0, E / E_hove
 -w_false_alarm per false alert, -w_crash once on loss by crash or empty battery,
 -w_no_fly per step in a no-fly zone. The final reward mixes the individual sum
 with the team mean: (1 - team_share) * own + team_share * mean. Each term is
-reported per agent in ``infos[agent]["reward_terms"]``, beside ``battery_wh`` and
-``status``; ``reset`` returns the same keys (reward terms 0), so wrappers that take
-their info spec from the reset infos (TorchRL's ``PettingZooWrapper``) see them all.
+reported per agent in ``infos[agent]["reward_terms"]``.
 
 ``env.oracle()`` is the documented global view for baselines that are allowed
 global knowledge (see :class:`OracleView`); policies that claim to be
@@ -269,8 +267,8 @@ class BorderEnv(ParallelEnv):
             lis.on_reset(header)
         self._pending_events = events
         obs = self._observations()
-        zero = np.zeros(self.world.n)
-        return obs, {a: self._info(i, {k: zero for k in REWARD_TERMS}) for i, a in enumerate(self.agents)}
+        infos = {a: {} for a in self.agents}
+        return obs, infos
 
     def step(self, actions: dict):
         w, sc = self.world, self.scenario
@@ -288,20 +286,17 @@ class BorderEnv(ParallelEnv):
             rew[a] = float(rewards[i])
             term[a] = bool(lost[i])
             truncd[a] = bool(trunc and not lost[i])
-            infos[a] = self._info(i, terms)
+            infos[a] = {
+                "reward_terms": {k: float(v[i]) for k, v in terms.items()},
+                "battery_wh": float(w.battery_wh[i]),
+                "status": DRONE_STATUS[w.status[i]],
+            }
         self.agents = [] if trunc else [a for a in self.agents if not lost[self.agent_index[a]]]
         if self._listeners:
             rec = self._record(out, rewards, terms)
             for lis in self._listeners:
                 lis.on_step(rec)
         return obs, rew, term, truncd, infos
-
-    def _info(self, i: int, terms: dict) -> dict:
-        """Drone ``i``'s info: the same keys after reset (reward terms 0) as after every step, so that
-        wrappers that build their info spec from the reset infos (TorchRL's) see every key."""
-        w = self.world
-        return {"reward_terms": {k: float(v[i]) for k, v in terms.items()}, "battery_wh": float(w.battery_wh[i]),
-                "status": DRONE_STATUS[w.status[i]]}
 
     def _require_reset(self, call: str) -> None:
         if self.rng is None:
