@@ -52,22 +52,27 @@ def noop_rows(env) -> dict:
     return {a: D_ENV.table[0] for a in env.agents}
 
 
+def step_as_documented_or_refused(env, ref, actions, safe, ref_safe, documented) -> None:
+    """``env.step(actions)`` equals ``ref`` stepped with ``documented(actions, live agents)``; or it raises
+    EnvUsageError and a following ``safe`` step equals ``ref``'s ``ref_safe`` one (the refusal changed nothing)."""
+    try:
+        got = env.step(actions)
+    except EnvUsageError:
+        event("refused")
+        assert_same_step(env.step(safe(env)), ref.step(ref_safe(ref)))
+        return
+    event("stepped")
+    assert_same_step(got, ref.step(documented(actions, set(ref.agents))))
+
+
 @FUZZ
 @given(valid=st.dictionaries(st.sampled_from(AGENTS), valid), junk=st.dictionaries(keys, values, max_size=2),
        lose_one=st.booleans())
 def test_any_action_dict_steps_as_documented_or_is_refused_without_effect(valid, junk, lose_one):
-    actions = valid | junk
     fresh(ENV, REF, lose_one)
-    try:
-        got = ENV.step(actions)
-    except EnvUsageError:
-        event("refused")
-        assert_same_step(ENV.step(hover(ENV)), REF.step(hover(REF)))
-        return
-    event("stepped")
-    live = set(REF.agents)
-    documented = {a: np.asarray(v, dtype=np.float64) for a, v in actions.items() if a in live}  # world clips
-    assert_same_step(got, REF.step(documented))
+    step_as_documented_or_refused(  # the world clips finite values
+        ENV, REF, valid | junk, hover, hover,
+        lambda acts, live: {a: np.asarray(v, dtype=np.float64) for a, v in acts.items() if a in live})
 
 
 @FUZZ
@@ -75,14 +80,7 @@ def test_any_action_dict_steps_as_documented_or_is_refused_without_effect(valid,
        junk=st.dictionaries(keys, discrete_junk, max_size=2),
        lose_one=st.booleans())
 def test_any_discrete_action_dict_steps_as_documented_or_is_refused_without_effect(valid, junk, lose_one):
-    actions = valid | junk
     fresh(D_ENV, D_REF, lose_one, noop, noop_rows)
-    try:
-        got = D_ENV.step(actions)
-    except EnvUsageError:
-        event("refused")
-        assert_same_step(D_ENV.step(noop(D_ENV)), D_REF.step(noop_rows(D_REF)))
-        return
-    event("stepped")
-    live = set(D_REF.agents)
-    assert_same_step(got, D_REF.step({a: D_ENV.table[int(k)] for a, k in actions.items() if a in live}))
+    step_as_documented_or_refused(
+        D_ENV, D_REF, valid | junk, noop, noop_rows,
+        lambda acts, live: {a: D_ENV.table[int(k)] for a, k in acts.items() if a in live})
