@@ -76,7 +76,9 @@ EVENTS_TOPIC = "/events"
 FRAME = "world"
 LEVELS = {"failure": Log.ERROR, "crash": Log.ERROR, "battery_empty": Log.ERROR, "false_alarm": Log.WARNING,
           "comms_loss": Log.WARNING, "jam_enter": Log.WARNING, "no_fly_enter": Log.WARNING,
-          "detection": Log.INFO, "spawn": Log.INFO}
+          "landed_out": Log.ERROR, "wind_warning": Log.WARNING, "failsafe_return": Log.WARNING,
+          "failsafe_land": Log.WARNING, "failsafe_hold": Log.WARNING, "link_lost": Log.WARNING,
+          "geofence": Log.WARNING, "battery_low": Log.WARNING, "detection": Log.INFO, "spawn": Log.INFO}
 DRONE_SIZE_M = 25.0  # drawn size, far larger than a real drone so it shows on a 5 km map
 INTRUDER_SIZE_M = 20.0
 def _version() -> str:

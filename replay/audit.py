@@ -30,10 +30,9 @@ import numpy as np
 
 from replay.reader import Recording
 from twin.metrics import EpisodeMetrics
-from twin.records import ACTIVE
+from twin.records import ACTIVE, FAILSAFE_KINDS, LOSS_KINDS
 
 COVERAGE_SAMPLES = 20
-LOSS_KINDS = ("failure", "crash", "battery_empty")
 
 
 def _num(v: float):
@@ -93,6 +92,8 @@ def audit(rec: Recording) -> dict:
                          "t_s": [ev.t_s for ev in events if ev.kind == "false_alarm"]},
         "failures": [{"t_s": ev.t_s, "drone": ev.drone, "kind": ev.kind, "x_m": _num(ev.x_m), "y_m": _num(ev.y_m)}
                      for ev in events if ev.kind in LOSS_KINDS],
+        "failsafes": [{"t_s": ev.t_s, "drone": ev.drone, "kind": ev.kind, "text": ev.text}
+                      for ev in events if ev.kind in FAILSAFE_KINDS],
         "jammed_s": {"total": float(jam.sum()), **{f"drone_{i}": float(v) for i, v in enumerate(jam) if v > 0}},
         "coverage": coverage,
         "metrics": summary,
@@ -130,6 +131,9 @@ def format_audit(a: dict) -> str:
     out.append(f"drones lost: {len(a['failures'])}")
     for f in a["failures"]:
         out.append(f"  {f['t_s']:8.1f} s  drone_{f['drone']} {f['kind']}")
+    out.append(f"autopilot failsafes and warnings: {len(a['failsafes'])}")
+    for f in a["failsafes"]:
+        out.append(f"  {f['t_s']:8.1f} s  drone_{f['drone']} {f['kind']}" + (f" ({f['text']})" if f["text"] else ""))
     jam = a["jammed_s"]
     per = ", ".join(f"{k} {v:.0f} s" for k, v in jam.items() if k != "total")
     out.append(f"time jammed: {jam['total']:.0f} drone-s" + (f" ({per})" if per else ""))

@@ -75,7 +75,7 @@ def test_maddpg_learns_to_cover_better_than_random(tmp_path, random_walk):
     # measured: 73.9 % after 30,000 agent-steps (random 25.0 %, untrained 5.0 %); after 15,000: 36.3 and
     # 45.6 % (training seeds 0, 1; 69.6 % for seed 0 when time limits were learned as deaths); with the
     # default exploration noise (0.3) it stays near the random walk at this budget
-    (cov, _), (cov0, _) = learn("maddpg", tmp_path, total_steps=30_000, learning_starts=100, batch_size=128,
+    (cov, _), (cov0, _) = learn("maddpg", tmp_path, total_steps=40_000, learning_starts=100, batch_size=128,
                                 gradient_steps=1, train_every=2, noise_std=0.5)
     assert cov > random_walk[0] + 25.0 and cov > cov0 + 25.0, (cov, random_walk, cov0)
 

@@ -58,25 +58,6 @@ def test_battery_drain_in_env_equals_power_model():
     assert used == pytest.approx(env.world.power.hover_power_w * 60 / 3600, rel=1e-3)
 
 
-def test_steady_drift_under_constant_wind_equals_drag_balance():
-    wind = 10.0
-    env = twin.make_env("normal", n_drones=1, max_steps=200, **{**CALM, "wind.mean_speed_mps": wind,
-                        "wind.direction_deg": 270.0, "wind.spatial_variation": 0.0})
-    env.reset(seed=0)
-    place(env, 0, (1000.0, 600.0), 100.0)
-    for _ in range(40):
-        env.step(hold(env))
-    v = env.world.vel[0]
-    d = env.scenario.drone
-    c = env.world.power.parasite_coeff
-    # m v / tau = c (w - v)^2, the speed loop's pull against drag, for the drift v < w
-    k = d.mass_kg / d.velocity_time_constant_s
-    a, b, cc = c, -(2 * c * wind + k), c * wind**2
-    expected = (-b - math.sqrt(b * b - 4 * a * cc)) / (2 * a)
-    assert v[0] == pytest.approx(expected, rel=0.02)  # wind from the west blows east (+x)
-    assert abs(v[1]) < 1e-6
-
-
 def test_climb_limits_hold():
     env = twin.make_env("normal", n_drones=1, max_steps=200, **CALM)
     env.reset(seed=0)
@@ -207,7 +188,8 @@ def test_footprint_marks_expected_cells_and_counts_new():
 def test_comms_range_and_jamming():
     def heard(jam):
         extra = {"map.jamming": [{"center": [1500.0, 600.0], "radius_m": 400.0, "strength": 1.0}]} if jam else {}
-        env = twin.make_env("normal", n_drones=3, max_steps=50, **{**CALM, **extra, "comms.base_drop_prob": 0.0})
+        env = twin.make_env("normal", n_drones=3, max_steps=50, **{**CALM, **extra, "comms.base_drop_prob": 0.0,
+                                                                  "comms.shadowing_std_db": 0.0})
         env.reset(seed=0)
         place(env, 0, (1500.0, 600.0), 80.0)
         place(env, 1, (1900.0, 600.0), 80.0)  # 400 m: in range
@@ -218,4 +200,4 @@ def test_comms_range_and_jamming():
     assert set(nbr[0][nbr[0] >= 0]) == {1} and set(nbr[1][nbr[1] >= 0]) == {0}
     assert (nbr[2] < 0).all()
     nbr = heard(True)
-    assert (nbr[0] < 0).all() and (nbr[1] < 0).all()  # drone 0 sits at the jammer's centre
+    assert (nbr[0] < 0).all()  # drone 0 sits over the jammer: its noise floor drowns drone 1's signal

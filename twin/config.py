@@ -94,7 +94,9 @@ class NoFlyZone:
 class JammingZone:
     center: tuple[float, float] = _f((0.0, 0.0))
     radius_m: float = _f(300.0, lo=1.0, hi=100_000.0)
-    strength: float = _f(0.8, lo=0.0, hi=1.0, doc="link-drop probability at the centre")
+    strength: float = _f(0.8, lo=0.0, hi=1.0, doc="camera video-link degradation at the centre (frame drops, noise)")
+    eirp_dbm: float = _f(4.0, lo=-30.0, hi=80.0, doc="radiated power; raises the radio noise floor (twin.comms). "
+                         "4 dBm halves a 300-m link at 300 m; ~4 + 20.1 log10(R / 300 m) puts that at radius R")
 
 
 @dataclass(frozen=True)
@@ -158,7 +160,8 @@ class DroneConfig:
     rotor_angular_velocity_radps: float = _f(690.0, lo=10.0, hi=10_000.0)
     profile_drag_coeff: float = _f(0.012, lo=0.0, hi=1.0, doc="Zeng 2019 delta")
     induced_power_correction: float = _f(0.1, lo=0.0, hi=1.0, doc="Zeng 2019 k")
-    flat_plate_area_m2: float = _f(0.012, lo=0.0, hi=10.0, doc="fuselage equivalent flat-plate area")
+    flat_plate_area_m2: float = _f(0.0151, lo=0.0, hi=10.0,
+                                   doc="fuselage equivalent flat-plate area (Zeng 2019 Table I: d0 s A = 0.0151)")
     powertrain_efficiency: float = _f(0.58, lo=0.05, hi=1.0, doc="shaft power / battery power")
     camera_power_w: float = _f(5.0, lo=0.0, hi=10_000.0, doc="while scanning")
     radio_power_w: float = _f(2.0, lo=0.0, hi=10_000.0, doc="while broadcasting")
@@ -167,14 +170,19 @@ class DroneConfig:
 
 @dataclass(frozen=True)
 class BatteryConfig:
-    """Defaults: the Mavic 3 Enterprise battery (77 Wh); 250 W is a docking-station class
-    charger (the DJI Dock 2 charges its 77 Wh battery 20 % -> 90 % in about 32 min, ~100 W;
-    ours is generous)."""
+    """Defaults: the Mavic 3 Enterprise battery (77 Wh). DJI's flight and hover times run
+    from 100 % to the pack's displayed 0 %, so ``capacity_wh`` is that usable energy
+    (``usable_fraction`` 1); an aged pack is modelled with a lower fraction. The dock
+    charges as the DJI Dock 2 does (20 % -> 90 % of its 77 Wh battery in about 32 min:
+    0.7 x 77 Wh / 32 min = 101 W); ``swap_time_s`` > 0 models a battery-swap station
+    instead (a docked drone gets a full pack after that many seconds on the pad)."""
 
     capacity_wh: float = _f(77.0, lo=0.1, hi=1e6, doc="Mavic 3E: 15.4 V x 5000 mAh")
+    usable_fraction: float = _f(1.0, lo=0.05, hi=1.0, doc="share of capacity_wh above the cut-off (state of health)")
     initial_fraction: float = _f(1.0, lo=0.0, hi=1.0)
     initial_spread: float = _f(0.0, lo=0.0, hi=1.0, doc="uniform spread below initial_fraction")
-    charge_w: float = _f(250.0, lo=0.0, hi=1e6, doc="recharge rate at a base (100 W charger x 2.5, hub)")
+    charge_w: float = _f(101.0, lo=0.0, hi=1e6, doc="recharge power on a pad (DJI Dock 2: 20->90 % in 32 min)")
+    swap_time_s: float = _f(0.0, lo=0.0, hi=1e6, doc="> 0: swap to a full pack after this long docked, not charge")
 
 
 @dataclass(frozen=True)
@@ -185,16 +193,21 @@ class SwarmConfig:
 
 @dataclass(frozen=True)
 class WindConfig:
-    """Defaults: a light breeze (Beaufort 2, 1.6-3.3 m/s); gusts as an OU process with a
-    1 m/s std (turbulence intensity ~0.3) and an 8 s time constant: our assumption, of
-    the order of low-altitude turbulence (Dryden length scales of tens of metres to a few
-    hundred, passed at a few m/s)."""
+    """Defaults: a light breeze (Beaufort 2, 1.6-3.3 m/s) measured as meteorologists do,
+    the 10-min mean at 10 m above ground (WMO), growing with height by the 1/7 power law
+    (neutral air over open ground); gusts a shared random field with a 1 m/s std, an 8 s
+    time constant and a 250 m correlation length (the Dryden low-altitude scale
+    L_u = h / (0.177 + 0.000823 h)^1.2, h in ft, MIL-F-8785C, is about 245 m at 80 m).
+    See twin/wind.py."""
 
-    mean_speed_mps: float = _f(3.0, lo=0.0, hi=40.0)
+    mean_speed_mps: float = _f(3.0, lo=0.0, hi=40.0, doc="10-min mean at reference_height_m above ground")
     direction_deg: float = _f(270.0, lo=0.0, hi=360.0, doc="where the wind blows from, compass")
     spatial_variation: float = _f(0.3, lo=0.0, hi=1.0, doc="relative speed change across the map")
     gust_std_mps: float = _f(1.0, lo=0.0, hi=20.0, doc="Ornstein-Uhlenbeck stationary std")
     gust_time_constant_s: float = _f(8.0, lo=0.1, hi=600.0)
+    gust_length_m: float = _f(250.0, lo=1.0, hi=100_000.0, doc="spatial correlation length of the gust field")
+    reference_height_m: float = _f(10.0, lo=0.1, hi=1000.0, doc="height of mean_speed_mps (WMO: 10 m)")
+    shear_exponent: float = _f(0.143, lo=0.0, hi=1.0, doc="power law u(z) = u_ref (z / z_ref)^alpha (1/7)")
 
 
 @dataclass(frozen=True)
@@ -239,13 +252,45 @@ class FailureConfig:
 
 
 @dataclass(frozen=True)
-class CommsConfig:
-    """Defaults: 800 m drone-to-drone range, a conservative figure for a 2.4 GHz mesh radio
-    between small UAVs at low altitude; 2 % baseline packet loss; 6 km to a ground station
-    (an enterprise drone's OcuSync-class link reaches far more in clear line of sight)."""
+class FailsafeConfig:
+    """The autopilot's failsafes (twin/autopilot.py); they override the policy's commands.
+    Defaults as autopilots ship: PX4's battery levels (BAT_LOW_THR 15 %, BAT_CRIT_THR 7 %),
+    DJI's smart return-to-home (return when the energy to reach home, with a margin, is
+    all that is left above the critical level), PX4's data-link timeout (COM_DL_LOSS_T
+    10 s; NAV_DLL_ACT disabled: continue) and geofence hold (GF_ACTION loiter). The wind
+    warning fires when the 10-min mean wind at the drone times the gust factor exceeds the
+    drone's top airspeed (the tilt-limited thrust against drag); the factor is the WMO
+    (2010) 3-s-gust-to-10-min-mean ratio for in-land exposure, 1.66."""
 
-    radio_range_m: float = _f(800.0, lo=1.0, hi=1e6)
-    base_drop_prob: float = _f(0.02, lo=0.0, hi=1.0)
+    low_battery_action: str = _f("return", choices=("return", "land", "warn"),
+                                 doc="when the energy left is what it takes to get home")
+    return_margin: float = _f(0.2, lo=0.0, hi=10.0, doc="extra share on the estimated energy to reach a base")
+    low_fraction: float = _f(0.15, lo=0.0, hi=1.0, doc="no take-off from a pad below this charge")
+    critical_fraction: float = _f(0.07, lo=0.0, hi=1.0, doc="charge that is kept for landing")
+    critical_action: str = _f("land", choices=("land", "warn"), doc="land in place at the critical charge")
+    link_loss_timeout_s: float = _f(10.0, lo=0.1, hi=1e6, doc="no ground-station link this long is a loss")
+    link_loss_action: str = _f("continue", choices=("continue", "hold", "return"))
+    geofence_action: str = _f("hold", choices=("hold", "return"), doc="at the map's edge")
+    gust_factor: float = _f(1.66, lo=1.0, hi=5.0, doc="peak gust / mean wind for the wind warning (WMO 2010)")
+
+
+@dataclass(frozen=True)
+class CommsConfig:
+    """Defaults: 800 m median drone-to-drone range in clear line of sight, a conservative
+    figure for a 2.4 GHz mesh radio between small UAVs at low altitude; 2 % baseline packet
+    loss (collisions); 6 km to a ground station (an enterprise drone's OcuSync-class link
+    reaches far more in clear line of sight). Links follow a link budget (twin/comms.py):
+    the two ranges set the transmitters' power."""
+
+    radio_range_m: float = _f(800.0, lo=1.0, hi=1e6, doc="median range, clear line of sight (sets the radio's EIRP)")
+    base_drop_prob: float = _f(0.02, lo=0.0, hi=1.0, doc="packet loss that is not the channel's (collisions)")
+    frequency_hz: float = _f(2.4e9, lo=1e7, hi=1e11)
+    path_loss_exponent: float = _f(2.01, lo=1.5, hi=6.0, doc="log-distance n (Yanmaz et al.: 2.01, open field)")
+    shadowing_std_db: float = _f(3.0, lo=0.0, hi=20.0, doc="log-normal shadowing per link and step")
+    bandwidth_hz: float = _f(20e6, lo=1e3, hi=1e9, doc="receiver noise bandwidth")
+    noise_figure_db: float = _f(7.0, lo=0.0, hi=30.0)
+    packet_bytes: int = _f(256, lo=1, hi=65_536, doc="message length for the packet error rate")
+    base_antenna_m: float = _f(2.0, lo=0.0, hi=1000.0, doc="ground station antenna above ground")
     max_messages_per_step: int = _f(6, lo=1, hi=64, doc="a drone hears at most this many peers")
     relay_hops: int = _f(1, lo=1, hi=8, doc="merge rounds per step (multi-hop relay)")
     knowledge_cell_m: float = _f(100.0, lo=1.0, hi=10_000.0, doc="resolution of shared coverage maps")
@@ -352,6 +397,7 @@ class Scenario:
     intruders: IntruderConfig = _f(IntruderConfig())
     decoys: DecoyConfig = _f(DecoyConfig())
     failures: FailureConfig = _f(FailureConfig())
+    failsafe: FailsafeConfig = _f(FailsafeConfig())
     comms: CommsConfig = _f(CommsConfig())
     sensor: SensorConfig = _f(SensorConfig())
     coverage: CoverageConfig = _f(CoverageConfig())
@@ -549,7 +595,7 @@ def _convert(value: Any, tp: Any, key: str, label: str, meta: dict) -> Any:
         bad(f"a value >= {lo}")
     if hi is not None and value > hi:
         bad(f"a value <= {hi}")
-    if tp is float and abs(value) > FLOAT_LIMIT:
+    if tp is float and abs(value) > max(FLOAT_LIMIT, hi or 0.0):  # a field may declare a larger bound (Hz)
         bad(f"a value in [{-FLOAT_LIMIT if lo is None else lo:g}, {FLOAT_LIMIT:g}]")
     return value
 
@@ -599,6 +645,12 @@ def _check_drone(d: DroneConfig, fail, label: str) -> None:
         fail("rotor_radius_m", f"expected rotors that carry the drone: mass_kg / (rotor_count pi rotor_radius_m^2) "
                                f"= {loading:.3g} kg/m^2 of disc, below {MIN_DISC_LOADING_KGPM2:g} (the Mavic 3: ~5); "
                                "the rotor power model breaks down")
+
+
+def _check_failsafe(c: FailsafeConfig, fail, label: str) -> None:
+    if c.critical_fraction >= c.low_fraction:
+        fail("critical_fraction", f"expected below low_fraction ({c.low_fraction:g}): the reserve kept for landing "
+                                  "must be less than the charge needed to take off")
 
 
 def _check_intruders(c: IntruderConfig, fail, label: str) -> None:
@@ -770,6 +822,7 @@ _RULES = {
     Obstacle: _check_obstacle,
     DroneConfig: _check_drone,
     IntruderConfig: _check_intruders,
+    FailsafeConfig: _check_failsafe,
     ObservationConfig: _check_observation,
     CoverageConfig: _check_coverage,
     SensorConfig: _check_sensor,

@@ -87,7 +87,7 @@ from pettingzoo import ParallelEnv
 
 from twin.config import Scenario, ScenarioError, apply_overrides, load_scenario
 from twin.observation import ObservationCodec, flag, frac_to_unit
-from twin.records import ACTIVE, BATTERY_EMPTY, CRASHED, DRONE_STATUS, EpisodeHeader, StepRecord
+from twin.records import ACTIVE, BATTERY_EMPTY, CRASHED, DRONE_STATUS, LANDED_OUT, EpisodeHeader, StepRecord
 from twin.sensing import detectability
 from twin.terrain import BorderMap, Grid
 from twin.world import World, WorldStep
@@ -346,7 +346,7 @@ class BorderEnv(ParallelEnv):
         r, w = self.scenario.reward, self.world
         alive0 = out.alive_before
         e_hover = w.power.hover_power_w * w.dt_s / 3600.0
-        lost_bad = out.lost & np.isin(w.status, (CRASHED, BATTERY_EMPTY))
+        lost_bad = out.lost & np.isin(w.status, (CRASHED, BATTERY_EMPTY, LANDED_OUT))
         terms = {
             "coverage": r.w_coverage * r.coverage_scale * self._coverage_credit(out),
             "redundant": -r.w_redundant * r.coverage_scale * out.redundant_cells,

@@ -37,7 +37,9 @@ Definitions (names are the keys of :meth:`EpisodeMetrics.summary`, units in the 
   worse) and before / after x 100 for idleness (so lower is worse there too).
   Detection before/after counts intruders by the window their entry falls in.
 * ``agl_mean_m``: mean AGL of airborne (alive, not docked) drones over drone-steps.
-* ``drones_lost``: drones that failed, crashed or ran flat.
+* ``drones_lost``: drones that failed, crashed, ran flat or landed out (``LOSS_KINDS``).
+* ``drones_landed_out``: of those, drones the autopilot landed away from a base (critical battery).
+* ``failsafes``: times the autopilot took over a drone (``failsafe_*`` events: return, land, hold).
 * ``no_fly_entries``: times a flying drone entered a no-fly zone (``no_fly_enter`` events).
 """
 
@@ -47,7 +49,7 @@ import math
 
 import numpy as np
 
-from twin.records import ACTIVE, EpisodeHeader, StepRecord
+from twin.records import ACTIVE, LOSS_KINDS, EpisodeHeader, StepRecord
 
 
 class EpisodeMetrics:
@@ -74,6 +76,8 @@ class EpisodeMetrics:
         self.alerts_true = 0
         self.alerts_false = 0
         self.lost = 0
+        self.landed_out = 0
+        self.failsafes = 0
         self.no_fly_entries = 0
         self.lost_per_step: list[int] = []
         self.agl_sum = 0.0
@@ -123,9 +127,12 @@ class EpisodeMetrics:
                 self.detect_t.setdefault(ev.intruder, ev.t_s)
             elif ev.kind == "no_fly_enter":
                 self.no_fly_entries += 1
-            elif ev.kind in ("failure", "crash", "battery_empty"):
+            elif ev.kind in LOSS_KINDS:
                 self.lost += 1
                 lost_now += 1
+                self.landed_out += ev.kind == "landed_out"
+            elif ev.kind.startswith("failsafe_"):
+                self.failsafes += 1
         self.lost_per_step.append(lost_now)
         matched = rec.alert_intruder >= 0
         self.alerts_true += int(matched.sum())
@@ -210,6 +217,8 @@ class EpisodeMetrics:
             "agl_mean_m": self.agl_sum / self.agl_count if self.agl_count else math.nan,
             "intrusions": float(n_int),
             "drones_lost": float(self.lost),
+            "drones_landed_out": float(self.landed_out),
+            "failsafes": float(self.failsafes),
             "no_fly_entries": float(self.no_fly_entries),
             "duration_s": self.t_s,
         }

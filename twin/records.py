@@ -27,10 +27,21 @@ EVENT_KINDS = (
     "dock",
     "undock",
     "no_fly_enter",
+    "landed_out",  # the autopilot landed the drone away from a base (critical battery): out, not crashed
+    "wind_warning",  # mean wind at the drone x the gust factor above its top airspeed
+    "failsafe_return",  # the autopilot flies the drone home (text: why)
+    "failsafe_land",  # the autopilot lands the drone in place (text: why)
+    "failsafe_hold",  # the autopilot hovers the drone in place (text: why)
+    "link_lost",  # no ground-station link for longer than the failsafe timeout
+    "geofence",  # the drone reached the map's edge
+    "battery_low",  # low-battery warning (failsafe action "warn")
 )
 
-ACTIVE, FAILED, BATTERY_EMPTY, CRASHED = 0, 1, 2, 3  # values of StepRecord.status
-DRONE_STATUS = ("active", "failed", "battery_empty", "crashed")  # their names, by value
+ACTIVE, FAILED, BATTERY_EMPTY, CRASHED, LANDED_OUT = 0, 1, 2, 3, 4  # values of StepRecord.status
+DRONE_STATUS = ("active", "failed", "battery_empty", "crashed", "landed_out")  # their names, by value
+LOSS_KINDS = ("failure", "crash", "battery_empty", "landed_out")  # events that end a drone's mission
+FAILSAFE_KINDS = ("failsafe_return", "failsafe_land", "failsafe_hold", "link_lost", "geofence", "wind_warning",
+                  "battery_low")  # the autopilot's interventions and warnings (audit lists them)
 NEVER_S = -1e9  # last-seen time of a cell never seen (coverage grids and knowledge)
 
 

@@ -82,12 +82,10 @@ class Coverage:
         stale_before = t_s - self.tau_s
         fresh_after = t_s - self.redundant_s
         prev_step = t_s - self.dt_s
-        for i in np.nonzero(scanning)[0]:
-            x, y, h = xy[i, 0], xy[i, 1], half[i]
-            c0 = max(0, int(np.ceil((x - h - g.x0_m) / g.cell_m - 0.5)))
-            c1 = min(g.n_cols, int(np.floor((x + h - g.x0_m) / g.cell_m - 0.5)) + 1)
-            r0 = max(0, int(np.ceil((y - h - g.y0_m) / g.cell_m - 0.5)))
-            r1 = min(g.n_rows, int(np.floor((y + h - g.y0_m) / g.cell_m - 0.5)) + 1)
+        idx = np.nonzero(scanning)[0]
+        cells = _windows(g, xy[idx], half[idx]).tolist()
+        kcells = _windows(kg, xy[idx], half[idx]).tolist()
+        for i, (c0, c1, r0, r1), (kc0, kc1, kr0, kr1) in zip(idx.tolist(), cells, kcells, strict=True):
             if c1 > c0 and r1 > r0:
                 ls = self.last_seen[r0:r1, c0:c1]
                 inside = self.corridor[r0:r1, c0:c1]
@@ -97,10 +95,6 @@ class Coverage:
                 )
                 refresh[i] = float(np.minimum((t_s - ls[inside]) / self.tau_s, 1.0).sum())
                 ls[inside] = t_s
-            kc0 = max(0, int(np.ceil((x - h - kg.x0_m) / kg.cell_m - 0.5)))
-            kc1 = min(kg.n_cols, int(np.floor((x + h - kg.x0_m) / kg.cell_m - 0.5)) + 1)
-            kr0 = max(0, int(np.ceil((y - h - kg.y0_m) / kg.cell_m - 0.5)))
-            kr1 = min(kg.n_rows, int(np.floor((y + h - kg.y0_m) / kg.cell_m - 0.5)) + 1)
             know = self.knowledge[i].reshape(kg.n_rows, kg.n_cols)
             if kc1 > kc0 and kr1 > kr0:
                 know[kr0:kr1, kc0:kc1] = t_s
@@ -116,6 +110,15 @@ class Coverage:
         """Mean and max time since last seen over corridor cells (never seen: since t = 0)."""
         idle = t_s - np.maximum(self.last_seen[self.corridor], 0.0)
         return float(idle.mean()), float(idle.max())
+
+
+def _windows(g: Grid, xy: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """(K, 4) int [c0, c1, r0, r1): the cells of ``g`` whose centres lie in each square footprint."""
+    c0 = np.maximum(0, np.ceil((xy[:, 0] - half - g.x0_m) / g.cell_m - 0.5))
+    c1 = np.minimum(g.n_cols, np.floor((xy[:, 0] + half - g.x0_m) / g.cell_m - 0.5) + 1)
+    r0 = np.maximum(0, np.ceil((xy[:, 1] - half - g.y0_m) / g.cell_m - 0.5))
+    r1 = np.minimum(g.n_rows, np.floor((xy[:, 1] + half - g.y0_m) / g.cell_m - 0.5) + 1)
+    return np.stack([c0, c1, r0, r1], 1).astype(np.int64)
 
 
 def altitude_curve(agl_m: np.ndarray, best_agl_m: float, agl_scale_m: float) -> np.ndarray:

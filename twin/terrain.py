@@ -16,7 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.ndimage import gaussian_filter
+from scipy.ndimage import gaussian_filter, map_coordinates
 
 from twin.config import MapConfig, ScenarioError
 
@@ -39,6 +39,15 @@ class Grid:
         r = np.floor((xy[..., 1] - self.y0_m) / self.cell_m).astype(np.int64)
         c = np.floor((xy[..., 0] - self.x0_m) / self.cell_m).astype(np.int64)
         return np.minimum(np.maximum(r, 0), self.n_rows - 1), np.minimum(np.maximum(c, 0), self.n_cols - 1)
+
+    def bilinear(self, values: np.ndarray, xy: np.ndarray) -> np.ndarray:
+        """``values`` (n_rows, n_cols), sampled at the cell centres, interpolated at each point
+        (clamped to the outer centres beyond them)."""
+        fy = (xy[..., 1] - self.y0_m) / self.cell_m - 0.5
+        fx = (xy[..., 0] - self.x0_m) / self.cell_m - 0.5
+        coords = np.stack([fy.reshape(-1), fx.reshape(-1)])
+        out = map_coordinates(values, coords, output=np.float64, order=1, mode="nearest")
+        return out.reshape(fy.shape)
 
     def centers(self) -> tuple[np.ndarray, np.ndarray]:
         """Cell-centre coordinates as two (n_rows, n_cols) arrays (x, y)."""
@@ -65,6 +74,7 @@ class BorderMap:
     jam_center: np.ndarray  # (J, 2)
     jam_radius_m: np.ndarray  # (J,)
     jam_strength: np.ndarray  # (J,)
+    jam_eirp_dbm: np.ndarray  # (J,) jammer radiated power (twin.comms)
     base_xy: np.ndarray  # (B, 2)
     base_radius_m: np.ndarray  # (B,)
     mast_xy: np.ndarray  # (M, 2)
@@ -85,8 +95,8 @@ class BorderMap:
         return np.interp(x, self.border_xy[:, 0], self.border_xy[:, 1])
 
     def elevation_at(self, xy: np.ndarray) -> np.ndarray:
-        r, c = self.grid.index(xy)
-        return self.elevation_m[r, c]
+        """Ground elevation (m) at each point, bilinear between cell centres (flat beyond the outer centres)."""
+        return self.grid.bilinear(self.elevation_m, xy)
 
     def land_cover_at(self, xy: np.ndarray) -> np.ndarray:
         r, c = self.grid.index(xy)
@@ -326,6 +336,7 @@ def build_map(cfg: MapConfig, label: str = "scenario") -> BorderMap:
         jam_center=np.array([z.center for z in cfg.jamming], dtype=float).reshape(-1, 2),
         jam_radius_m=np.array([z.radius_m for z in cfg.jamming], dtype=float),
         jam_strength=np.array([z.strength for z in cfg.jamming], dtype=float),
+        jam_eirp_dbm=np.array([z.eirp_dbm for z in cfg.jamming], dtype=float),
         base_xy=base_xy,
         base_radius_m=base_r,
         mast_xy=np.array([o.points[0] for o in masts], dtype=float).reshape(-1, 2),

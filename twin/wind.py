@@ -1,10 +1,23 @@
-"""Wind: a spatially varying mean field plus Ornstein-Uhlenbeck gusts per drone.
+"""Wind: a mean field that grows with height, plus a gust field shared by all drones.
 
-Mean wind at (x, y) is the scenario's mean vector scaled by 1 + v * f(x, y),
-with f a smooth field in [-1, 1] from the terrain seed (v = spatial_variation).
-Each drone feels its own gust g, an OU process with stationary std sigma and
-time constant T, stepped exactly: g <- g e^(-dt/T) + sigma sqrt(1 - e^(-2dt/T)) xi.
-Direction follows the meteorological convention: where the wind blows *from*.
+**Mean wind** at (x, y) and height z above ground: the scenario's mean vector (the 10-min
+mean at ``reference_height_m``, 10 m as meteorologists measure it) scaled by
+1 + v f(x, y), with f a smooth field in [-1, 1] from the terrain seed (v =
+``spatial_variation``), and by the power law (z / z_ref)^alpha (alpha = ``shear_exponent``,
+1/7 for neutral air over open ground; z floored at 1 m). Direction follows the
+meteorological convention: where the wind blows *from*.
+
+**Gusts** are one random field over the map, not a process per drone, so neighbours feel
+the same gust: g(x, t) = sigma / sqrt(M) sum_m [A_m(t) cos(k_m . x) + B_m(t) sin(k_m . x)]
+for each horizontal component, with M random Fourier modes (Rahimi & Recht's random
+features). Wavevectors are drawn once per episode from the 2-D Cauchy density
+(k = g / (L |s|), g ~ N(0, I), s ~ N(0, 1)), whose Fourier transform is
+exp(-|r| / L): the field's spatial correlation is Dryden's longitudinal form with the
+correlation length L = ``gust_length_m``. Each amplitude is an Ornstein-Uhlenbeck process
+with time constant T = ``gust_time_constant_s``, stepped exactly:
+a <- a e^(-dt/T) + sqrt(1 - e^(-2dt/T)) xi, so each point's gust is stationary with std
+sigma = ``gust_std_mps`` and correlation e^(-dt/T) in time. The random draws per step do
+not depend on the number of drones. Gusts are horizontal and do not grow with height.
 """
 
 from __future__ import annotations
@@ -14,6 +27,9 @@ from scipy.ndimage import gaussian_filter
 
 from twin.config import WindConfig
 from twin.terrain import BorderMap
+
+GUST_MODES = 32
+MIN_SHEAR_HEIGHT_M = 1.0
 
 
 class WindField:
@@ -28,20 +44,40 @@ class WindField:
         f /= max(np.abs(f).max(), 1e-12)
         self._scale = (1.0 + cfg.spatial_variation * f).astype(np.float64)
         self._grid = g
-        self.gust_mps = np.zeros((0, 2))
+        self.k_per_m = np.zeros((GUST_MODES, 2))
+        self.amp = np.zeros((2, GUST_MODES, 2))  # (cos/sin, mode, x/y component)
 
-    def reset(self, n: int, rng: np.random.Generator) -> None:
-        self.gust_mps = rng.standard_normal((n, 2)) * self.cfg.gust_std_mps
+    def reset(self, rng: np.random.Generator) -> None:
+        """Draw the episode's gust modes and their stationary amplitudes."""
+        g = rng.standard_normal((GUST_MODES, 2))
+        s = np.abs(rng.standard_normal((GUST_MODES, 1)))
+        self.k_per_m = g / (self.cfg.gust_length_m * np.maximum(s, 1e-12))
+        self.amp = rng.standard_normal((2, GUST_MODES, 2))
 
     def step(self, dt_s: float, rng: np.random.Generator) -> None:
         a = np.exp(-dt_s / self.cfg.gust_time_constant_s)
-        noise = rng.standard_normal(self.gust_mps.shape)
-        self.gust_mps = a * self.gust_mps + self.cfg.gust_std_mps * np.sqrt(1 - a * a) * noise
+        self.amp = a * self.amp + np.sqrt(1 - a * a) * rng.standard_normal(self.amp.shape)
 
-    def mean_at(self, xy: np.ndarray) -> np.ndarray:
+    def shear(self, agl_m: np.ndarray) -> np.ndarray:
+        """Mean-wind factor (z / z_ref)^alpha at each height above ground."""
+        z = np.maximum(np.asarray(agl_m, dtype=float), MIN_SHEAR_HEIGHT_M)
+        return (z / self.cfg.reference_height_m) ** self.cfg.shear_exponent
+
+    def mean_at(self, xy: np.ndarray, agl_m: np.ndarray) -> np.ndarray:
+        """The 10-min mean wind (m/s, (N, 2)) at each point and height: what an autopilot estimates."""
         r, c = self._grid.index(xy)
-        return self._scale[r, c, None] * self.mean_mps
+        return (self._scale[r, c] * self.shear(agl_m))[:, None] * self.mean_mps
 
-    def at(self, xy: np.ndarray) -> np.ndarray:
-        """Wind velocity (m/s) at each drone: mean field plus that drone's gust."""
-        return self.mean_at(xy) + self.gust_mps
+    def gust_at(self, xy: np.ndarray) -> np.ndarray:
+        """The gust field (m/s, (N, 2)) at each point."""
+        if self.cfg.gust_std_mps == 0.0:
+            return np.zeros((len(xy), 2))
+        # einsum's own loops, not BLAS: a drone's gust must not depend on how many others are
+        # evaluated with it (batched and single worlds stay bit-identical)
+        phase = np.einsum("nd,md->nm", xy, self.k_per_m)
+        g = np.einsum("nm,mc->nc", np.cos(phase), self.amp[0]) + np.einsum("nm,mc->nc", np.sin(phase), self.amp[1])
+        return g * (self.cfg.gust_std_mps / np.sqrt(GUST_MODES))
+
+    def at(self, xy: np.ndarray, agl_m: np.ndarray) -> np.ndarray:
+        """Wind velocity (m/s, (N, 2)) at each drone: mean field plus the gust field."""
+        return self.mean_at(xy, agl_m) + self.gust_at(xy)

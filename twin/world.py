@@ -2,11 +2,14 @@
 
 One :class:`World` per env; :meth:`World.reset` rebuilds the pymunk space.
 Horizontal motion is pymunk: each drone is a dynamic circle; each physics substep
-its speed loop asks for m (v_cmd - v) / tau, limited to the tilt-limited thrust
-m g tan(tilt_max), and aerodynamic drag -1/2 rho S_FP |v - w| (v - w) acts on the
-airspeed (w = wind). Altitude is separate state: the autopilot follows the climb
-command within +-max_climb and keeps AGL within [min_agl, max_agl] (down to the
-ground over a base, where a drone docks and recharges). Drone-drone contacts count
+its speed loop asks for m (v_cmd - v) / tau plus a feed-forward of the drag at the
+commanded airspeed, limited to the tilt-limited thrust m g tan(tilt_max), and
+aerodynamic drag -1/2 rho S_FP |v - w| (v - w) acts on the airspeed (w = wind, sampled
+once per control step). The autopilot (:mod:`twin.autopilot`) turns the policy's
+commands into its own first: failsafes, geofence, position hold. Altitude is separate
+state: the autopilot follows the climb command within +-max_climb and keeps AGL within
+[min_agl, max_agl] (down to the ground over a base, where a drone docks and recharges,
+or anywhere when it lands). Drone-drone contacts count
 only when altitudes overlap (within two radii); obstacles only below their height.
 Both are crashes. Because pymunk has no continuous collision detection and drones
 are small and fast (two drones closing at 40 m/s move 10 m per 0.25 s substep), each
@@ -27,11 +30,12 @@ import pymunk
 import pymunk.batch as pb
 from scipy.spatial import cKDTree
 
+from twin.autopilot import Autopilot, tilt_thrust_n
 from twin.comms import Comms
 from twin.config import Scenario
-from twin.energy import GRAVITY_MPS2, RotorPowerModel
+from twin.energy import RotorPowerModel
 from twin.intruders import Decoys, Intruders
-from twin.records import ACTIVE, BATTERY_EMPTY, CRASHED, FAILED, Event
+from twin.records import ACTIVE, BATTERY_EMPTY, CRASHED, FAILED, LANDED_OUT, Event
 from twin.sensing import Coverage, make_sensor, match_alerts, repeat_alerts
 from twin.terrain import BorderMap, build_map
 from twin.wind import WindField
@@ -65,6 +69,8 @@ class WorldStep:
 
 
 class World:
+    FENCE_MARGIN_M = 1.0  # the geofence sits this far inside the map's bounding box
+
     def __init__(self, scenario: Scenario, border_map: BorderMap | None = None):
         self.sc = scenario
         self.map = border_map or build_map(scenario.map, scenario.source_path or scenario.name)
@@ -72,12 +78,12 @@ class World:
         self.wind = WindField(scenario.wind, self.map, scenario.map.terrain_seed)
         self.coverage = Coverage(scenario, self.map)
         self.sensor = make_sensor(scenario, self.map)
-        self.comms = Comms(scenario.comms, self.map.base_xy)
+        self.comms = Comms(scenario.comms, self.map)
+        self.autopilot = Autopilot(scenario, self.map.base_xy, self.power)
         self.intruders = Intruders(scenario.intruders, self.map)
         self.decoys = Decoys(scenario.decoys, self.map)
         self.n = scenario.swarm.n_drones
-        d = scenario.drone
-        self.max_force_n = d.mass_kg * GRAVITY_MPS2 * np.tan(np.deg2rad(d.max_tilt_deg))
+        self.max_force_n = tilt_thrust_n(scenario)
         self.dt_s = scenario.episode.control_dt_s
         self.sub = scenario.episode.physics_substeps
         self.alerts_xy = np.zeros((0, 2))
@@ -121,7 +127,10 @@ class World:
         self.command_ok = np.ones(n, dtype=bool)
         self.energy_used_wh = np.zeros(n)
         self.total_energy_wh = np.zeros(n)
-        self.wind.reset(n, self.rng_wind)
+        self.wind.reset(self.rng_wind)
+        self.autopilot.reset(n)
+        self.landing = np.zeros(n, dtype=bool)
+        self.docked_s = np.zeros(n)
         self.coverage.reset(n)
         self.decoys.reset(self.rng_intruders)
         spawned = self.intruders.reset(self.rng_intruders)
@@ -251,14 +260,14 @@ class World:
     def step(self, actions: np.ndarray) -> WorldStep:
         """Advance one control step. ``actions``: (N, 5) in [-1, 1]; rows of lost drones ignored.
 
-        Phases in order: actuate, physics substeps, docking and losses, zones, intruders,
-        coverage and sensing, comms."""
-        alive0, a, v_cmd, climb_cmd = self._actuate(actions)
-        over_base = self._physics(alive0, v_cmd, climb_cmd)
-        self.t_s = self.t_s + self.dt_s
-        self.step_count += 1
-        t = self.t_s
+        Phases in order: actuate (the autopilot's failsafes override the policy), physics
+        substeps, docking and losses, zones, intruders, coverage and sensing, comms."""
+        t = self.t_s + self.dt_s
         events: list[Event] = []
+        alive0, a, v_cmd, climb_cmd = self._actuate(t, actions, events)
+        over_base = self._physics(alive0, v_cmd, climb_cmd)
+        self.t_s = t
+        self.step_count += 1
         self._dock(t, alive0, over_base, events)
         lost = self._losses(t, alive0, events)
         alive = self.alive
@@ -283,10 +292,10 @@ class World:
             actions=a.astype(np.float32),
         )
 
-    def _actuate(self, actions: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _actuate(self, t: float, actions: np.ndarray, events: list[Event]) -> tuple[np.ndarray, ...]:
         """Clip the actions and turn them into commands: (alive before the step, clipped
-        actions, horizontal velocity command (N, 2) m/s, climb command (N,) m/s).
-        Sets the scanning and broadcasting switches."""
+        actions, horizontal velocity command (N, 2) m/s, climb command (N,) m/s), after the
+        autopilot's overrides. Sets the scanning and broadcasting switches."""
         d = self.sc.drone
         alive0 = self.alive.copy()
         a = np.clip(np.nan_to_num(actions, nan=0.0), -1.0, 1.0)
@@ -297,6 +306,8 @@ class World:
         climb_cmd = a[:, 2] * d.max_climb_mps
         self.scanning = alive0 & (a[:, 3] > 0)
         self.broadcasting = alive0 & (a[:, 4] > 0)
+        self._wind_est = self.wind.mean_at(self.pos, self.agl)  # what the autopilot estimates
+        self.landing = self.autopilot.command(t, self, self._wind_est, v_cmd, climb_cmd, events)
         return alive0, a, v_cmd, climb_cmd
 
     def _physics(self, alive0: np.ndarray, v_cmd: np.ndarray, climb_cmd: np.ndarray) -> np.ndarray:
@@ -305,6 +316,10 @@ class World:
         self.energy_used_wh = np.zeros(self.n)
         over_base = np.zeros(self.n, dtype=bool)
         self._get_bodies()
+        # the wind is sampled once per control step and held over the substeps (gusts change
+        # over seconds and hundreds of metres; a drone moves at most a few metres per substep)
+        self._wind = self._wind_est + self.wind.gust_at(self.pos)
+        self.wind.step(self.dt_s, self.rng_wind)
         for _ in range(self.sub):
             over_base = self._substep(h, alive0, v_cmd, climb_cmd)
         self.total_energy_wh += self.energy_used_wh
@@ -319,11 +334,10 @@ class World:
         self._get_bodies()
         self._geofence()
         self._swept_contacts(p_prev, alive0)
-        self.wind.step(h, self.rng_wind)
         self.alt_msl = self.alt_msl + self.vz * h
         self._draw_energy(h, alive0, grounded, air_speed)
         elev = self.map.elevation_at(self.pos)
-        ground_ok = over_base & (self.alt_msl < elev)
+        ground_ok = (over_base | self.landing) & (self.alt_msl < elev)
         self.alt_msl = np.where(ground_ok, elev, self.alt_msl)
         self.agl = self.alt_msl - elev
         return over_base
@@ -331,26 +345,43 @@ class World:
     def _climb(self, h: float, alive0: np.ndarray, climb_cmd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Autopilot climb rate within the AGL band (down to the ground over a base); set ``vz``
         and return (over a base, grounded on a pad)."""
-        d, m = self.sc.drone, self.map
-        db2 = ((self.pos[:, None, :] - m.base_xy[None]) ** 2).sum(-1)
-        over_base = (db2 <= m.base_radius_m[None] ** 2).any(1)
-        floor = np.where(over_base, 0.0, d.min_agl_m)
+        d = self.sc.drone
+        over_base = self.over_base()
+        floor = np.where(over_base | self.landing, 0.0, d.min_agl_m)
         lo = np.clip((floor - self.agl) / h, -d.max_climb_mps, d.max_climb_mps)
         hi = np.clip((d.max_agl_m - self.agl) / h, -d.max_climb_mps, d.max_climb_mps)
         self.vz = np.where(alive0, np.clip(climb_cmd, lo, np.maximum(lo, hi)), 0.0)
         grounded = alive0 & over_base & (self.agl <= DOCK_AGL_M) & (self.vz <= 0.0)
         return over_base, grounded
 
+    def over_base(self) -> np.ndarray:
+        """(N,) bool: within a base's radius (horizontally)."""
+        m = self.map
+        db2 = ((self.pos[:, None, :] - m.base_xy[None]) ** 2).sum(-1)
+        return (db2 <= m.base_radius_m[None] ** 2).any(1)
+
+    def on_pad(self) -> np.ndarray:
+        """(N,) bool: live and on a pad now (over a base and low enough to dock)."""
+        return self.alive & self.over_base() & (self.agl <= DOCK_AGL_M)
+
     def _apply_forces(self, h: float, alive0: np.ndarray, v_cmd: np.ndarray, grounded: np.ndarray) -> np.ndarray:
-        """Set the speed loop's thrust plus drag on each body; return the airspeed (N,) m/s."""
+        """Set the speed loop's thrust plus drag on each body; return the airspeed (N,) m/s.
+
+        The speed loop is proportional with a drag feed-forward: it asks for
+        m (v_cmd - v) / tau + c |v_cmd - w_est| (v_cmd - w_est), w_est the mean wind it
+        estimates, so it holds the commanded ground velocity in steady wind; the total is
+        limited to the tilt-limited thrust, beyond which the drone loses ground."""
         d = self.sc.drone
-        wind = self.wind.at(self.pos)
+        w_est, wind = self._wind_est, self._wind
         air = self.vel - wind
         air_speed = np.linalg.norm(air, axis=1)
+        air_cmd = v_cmd - w_est
+        c = self.power.parasite_coeff
         f_ctrl = d.mass_kg * (v_cmd - self.vel) / d.velocity_time_constant_s
+        f_ctrl += c * np.linalg.norm(air_cmd, axis=1, keepdims=True) * air_cmd
         fn = np.linalg.norm(f_ctrl, axis=1, keepdims=True)
         f_ctrl = np.where(fn > self.max_force_n, f_ctrl / np.maximum(fn, 1e-9) * self.max_force_n, f_ctrl)
-        f_drag = -self.power.parasite_coeff * air_speed[:, None] * air
+        f_drag = -c * air_speed[:, None] * air
         force = f_ctrl + f_drag
         force[grounded] = -d.mass_kg * self.vel[grounded] / h  # on the pad: held in place
         force[~alive0] = 0.0
@@ -358,12 +389,18 @@ class World:
         return air_speed
 
     def _draw_energy(self, h: float, alive0: np.ndarray, grounded: np.ndarray, air_speed: np.ndarray) -> None:
-        """Battery drain over ``h`` seconds (avionics only on a pad, which also charges)."""
+        """Battery drain over ``h`` seconds (avionics only on a pad, which also charges, or
+        swaps the pack for a full one after ``swap_time_s`` on the pad)."""
         bat = self.sc.battery
         p_air = self.power.battery_power_w(air_speed, self.vz, self.scanning, self.broadcasting)
         p = np.where(grounded, self.power.avionics_w, p_air) * alive0
-        charge = np.where(grounded, bat.charge_w, 0.0)
         self.energy_used_wh += p * h / 3600.0
+        self.docked_s = np.where(grounded, self.docked_s + h, 0.0)
+        if bat.swap_time_s > 0:
+            swapped = grounded & (self.docked_s >= bat.swap_time_s) & (self.docked_s - h < bat.swap_time_s)
+            self.battery_wh = np.where(swapped, bat.capacity_wh, self.battery_wh - p * h / 3600.0)
+            return
+        charge = np.where(grounded, bat.charge_w, 0.0)
         self.battery_wh = np.minimum(self.battery_wh + (charge - p) * h / 3600.0, bat.capacity_wh)
 
     def _dock(self, t: float, alive0: np.ndarray, over_base: np.ndarray, events: list[Event]) -> None:
@@ -378,7 +415,7 @@ class World:
         """Retire the drones lost this step (crashes, terrain, battery, failures); return them (N,) bool."""
         lost_reason = self._loss_reasons(t, alive0)
         lost = lost_reason >= 0
-        kinds = {CRASHED: "crash", BATTERY_EMPTY: "battery_empty", FAILED: "failure"}
+        kinds = {CRASHED: "crash", BATTERY_EMPTY: "battery_empty", FAILED: "failure", LANDED_OUT: "landed_out"}
         for i in np.nonzero(lost)[0]:
             self.status[i] = lost_reason[i]
             events.append(Event(t, kinds[int(lost_reason[i])], drone=int(i), x_m=float(self.pos[i, 0]),
@@ -396,15 +433,18 @@ class World:
 
     def _loss_reasons(self, t: float, alive0: np.ndarray) -> np.ndarray:
         """Per drone the status it is lost with this step, or -1; a crash wins over an empty battery,
-        which wins over a failure."""
+        which wins over landing out (touching down away from a base), which wins over a failure."""
         lost_reason = np.full(self.n, -1, dtype=np.int8)
         terrain = alive0 & (self.agl < -1e-6)
         for i in sorted(self._crashed_now | set(np.nonzero(terrain)[0].tolist())):
             if alive0[i]:
                 lost_reason[i] = CRASHED
         self._crashed_now = set()
-        flat = alive0 & (self.battery_wh <= 0.0) & (lost_reason < 0)
+        empty_wh = (1.0 - self.sc.battery.usable_fraction) * self.sc.battery.capacity_wh
+        flat = alive0 & (self.battery_wh <= empty_wh) & (lost_reason < 0)
         lost_reason[flat] = BATTERY_EMPTY
+        out = alive0 & self.landing & ~self.docked & (self.agl <= DOCK_AGL_M) & (lost_reason < 0)
+        lost_reason[out] = LANDED_OUT
         fail = self._failures(t, alive0, lost_reason)
         lost_reason[fail & (lost_reason < 0)] = FAILED
         return lost_reason
@@ -493,7 +533,7 @@ class World:
 
     def _comms(self, t: float, alive: np.ndarray, events: list[Event]) -> None:
         """Links, knowledge and alert sharing, and orders from the bases."""
-        self.nbr, in_range = self.comms.links(self.pos, alive, self.broadcasting, self.jam, self.rng_comms)
+        self.nbr, in_range = self.comms.links(self.pos, self.alt_msl, alive, self.broadcasting, self.rng_comms)
         heard = (self.nbr >= 0).any(1)
         for i in np.nonzero(alive & self.broadcasting & in_range & ~heard & self.had_links)[0]:
             events.append(Event(t, "comms_loss", drone=int(i)))
@@ -501,7 +541,7 @@ class World:
         self.coverage.knowledge = self.comms.merge(self.coverage.knowledge, self.nbr)
         if self.alerts_known.shape[1]:
             self.alerts_known = self.comms.merge(self.alerts_known, self.nbr, op=np.logical_or)
-        self.command_ok = self.comms.command_link(self.pos, alive, self.jam, self.rng_comms)
+        self.command_ok = self.comms.command_link(self.pos, self.alt_msl, alive, self.rng_comms)
 
     def _add_alerts(self, t: float, xy: np.ndarray, drone: np.ndarray) -> None:
         keep = self.alerts_t >= t - self.sc.comms.alert_ttl_s
