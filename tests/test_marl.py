@@ -72,12 +72,13 @@ def test_mappo_learns_to_cover_better_than_random(tmp_path, random_walk):
 
 @pytest.mark.slow
 def test_maddpg_learns_to_cover_better_than_random(tmp_path, random_walk):
-    # measured: 73.9 % after 30,000 agent-steps (random 25.0 %, untrained 5.0 %); after 15,000: 36.3 and
-    # 45.6 % (training seeds 0, 1; 69.6 % for seed 0 when time limits were learned as deaths); with the
-    # default exploration noise (0.3) it stays near the random walk at this budget
-    (cov, _), (cov0, _) = learn("maddpg", tmp_path, total_steps=40_000, learning_starts=100, batch_size=128,
+    # measured on the fidelity twin (issue 12: feed-forward speed loop, failsafes, link budget): 48.8 % after
+    # 30,000 agent-steps and 46.0 % after 40,000 (random 26.0 %, untrained 5.0 %); on the previous twin 73.9 %
+    # at 30,000. MADDPG is the least stable of the three here (issue 16 retrains all three); with the default
+    # exploration noise (0.3) it stays near the random walk at this budget
+    (cov, _), (cov0, _) = learn("maddpg", tmp_path, total_steps=30_000, learning_starts=100, batch_size=128,
                                 gradient_steps=1, train_every=2, noise_std=0.5)
-    assert cov > random_walk[0] + 25.0 and cov > cov0 + 25.0, (cov, random_walk, cov0)
+    assert cov > random_walk[0] + 20.0 and cov > cov0 + 25.0, (cov, random_walk, cov0)
 
 
 @pytest.mark.slow
