@@ -64,15 +64,6 @@ def _env(sc: Scenario, n: int = 1, **over):
     return twin.make_env(sc, n_drones=n, **{**CALM, **over})
 
 
-def _place(env, i: int, xy, agl_m: float) -> None:
-    w = env.world
-    w.bodies[i].position = tuple(float(v) for v in xy)
-    w.bodies[i].velocity = (0.0, 0.0)
-    w.pos[i], w.vel[i] = xy, 0.0
-    w.alt_msl[i] = w.map.elevation_at(np.asarray(xy, dtype=float)[None])[0] + agl_m
-    w.agl[i] = agl_m
-
-
 def _fly(env, action, steps: int, until: Callable | None = None) -> int:
     a = {ag: np.asarray(action, dtype=np.float32) for ag in env.possible_agents}
     for k in range(steps):
@@ -95,7 +86,7 @@ def hover_endurance_min(sc: Scenario) -> float:
     env = _env(sc, max_steps=100_000, control_dt_s=5.0, physics_substeps=5, **NO_FAILSAFE,
                **{"battery.initial_fraction": 1.0})
     env.reset(seed=0)
-    _place(env, 0, _middle(env), 80.0)
+    env.world.place(0, _middle(env), 80.0)
     steps = _fly(env, [0, 0, 0, -1, -1], 100_000, until=lambda e: not e.agents)
     return steps * env.world.dt_s / 60.0
 
@@ -104,7 +95,7 @@ def level_power_w(sc: Scenario, speed_mps: float, seconds: int = 20) -> float:
     """Mean battery power in level flight at ``speed_mps`` (after 20 s to settle)."""
     env = _env(sc, max_steps=1000, **{"map.length_m": 20_000.0})
     env.reset(seed=0)
-    _place(env, 0, (200.0, _middle(env)[1]), 80.0)
+    env.world.place(0, (200.0, _middle(env)[1]), 80.0)
     a = [speed_mps / sc.drone.max_speed_mps, 0, 0, -1, -1]
     _fly(env, a, 20)
     b0 = env.world.battery_wh[0]
@@ -128,7 +119,7 @@ def top_speed_mps(sc: Scenario) -> float:
     """Ground speed after 60 s at full command in still air."""
     env = _env(sc, max_steps=200, **{"map.length_m": 20_000.0})
     env.reset(seed=0)
-    _place(env, 0, (200.0, _middle(env)[1]), 80.0)
+    env.world.place(0, (200.0, _middle(env)[1]), 80.0)
     _fly(env, [1, 0, 0, -1, -1], 60)
     return float(np.linalg.norm(env.world.vel[0]))
 
@@ -139,7 +130,7 @@ def holds_position(sc: Scenario, wind_mps: float) -> bool:
     env = _env(sc, max_steps=200, **{"wind.mean_speed_mps": wind_mps, "wind.direction_deg": 270.0,
                                      "wind.spatial_variation": 0.0, "wind.shear_exponent": 0.0})
     env.reset(seed=0)
-    _place(env, 0, _middle(env), 80.0)
+    env.world.place(0, _middle(env), 80.0)
     _fly(env, [0, 0, 0, -1, -1], 20)
     p0 = env.world.pos[0].copy()
     _fly(env, [0, 0, 0, -1, -1], 30)
@@ -159,7 +150,7 @@ def speed_time_constant_s(sc: Scenario) -> float:
     """Time to 63 % of a small (0 -> 1 m/s) step in commanded speed, below the tilt limit."""
     env = _env(sc, max_steps=200, control_dt_s=0.05, physics_substeps=1, **{"map.length_m": 20_000.0})
     env.reset(seed=0)
-    _place(env, 0, (200.0, _middle(env)[1]), 80.0)
+    env.world.place(0, (200.0, _middle(env)[1]), 80.0)
     target = 1.0
     k = _fly(env, [target / sc.drone.max_speed_mps, 0, 0, -1, -1], 200,
              until=lambda e: e.world.vel[0, 0] >= (1 - math.exp(-1)) * target)
@@ -170,7 +161,7 @@ def climb_energy_wh(sc: Scenario, climb_m: float = 100.0) -> float:
     """Battery energy of a climb beyond hovering for the same time."""
     env = _env(sc, max_steps=400)
     env.reset(seed=0)
-    _place(env, 0, _middle(env), 30.0)
+    env.world.place(0, _middle(env), 30.0)
     rate = sc.drone.max_climb_mps
     steps = int(round(climb_m / rate / env.world.dt_s))
     b0 = env.world.battery_wh[0]
@@ -191,7 +182,7 @@ def recharge_min(sc: Scenario) -> float:
     env = _env(sc, max_steps=100_000, control_dt_s=5.0, physics_substeps=5, **NO_FAILSAFE)
     env.reset(seed=0)
     w = env.world
-    _place(env, 0, tuple(w.map.base_xy[0]), 0.0)
+    env.world.place(0, tuple(w.map.base_xy[0]), 0.0)
     cap = sc.battery.capacity_wh
     w.battery_wh[0] = 0.2 * cap
     steps = _fly(env, [0, 0, -1, -1, -1], 100_000, until=lambda e: e.world.battery_wh[0] >= 0.9 * cap)

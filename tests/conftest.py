@@ -21,12 +21,5 @@ def random_actions(env, rng: np.random.Generator) -> dict:
 
 
 def place(env, i: int, xy, agl_m: float) -> None:
-    """Teleport drone i (test helper: sets the pymunk body and the altitude state)."""
-    w = env.world
-    w.bodies[i].position = tuple(float(v) for v in xy)
-    w.bodies[i].velocity = (0.0, 0.0)
-    w.pos[i] = xy
-    w.vel[i] = 0.0
-    elev = w.map.elevation_at(np.asarray(xy, dtype=float)[None])[0]
-    w.alt_msl[i] = elev + agl_m
-    w.agl[i] = agl_m
+    """Teleport drone i (sets the pymunk body and the altitude state)."""
+    env.world.place(i, xy, agl_m)

@@ -8,7 +8,7 @@ one mode and turns the policy's velocity and climb commands into the autopilot's
 * ``return`` -- fly straight to the base that costs the least energy to reach, at the
   best-range airspeed, hold altitude, descend over the pad and dock; then back to
   ``policy``. Entered when the battery holds no more than the energy to get there
-  (``energy_to_base_wh``: distance, the autopilot's wind estimate and the rotor power
+  (``return_legs``: distance, the autopilot's wind estimate and the rotor power
   model, times 1 + ``return_margin``) plus the critical reserve (DJI's smart
   return-to-home), or on data-link loss / at the geofence when those actions say so.
 * ``land`` -- descend in place at the maximum rate; touching down away from a base ends
@@ -103,10 +103,6 @@ class Autopilot:
         cruise_wh = dist * np.take_along_axis(per_m, best, -1)[..., 0] / 3600.0
         descend_wh = self.hover_power_w * np.maximum(agl_m, 0.0) / self.sc.drone.max_climb_mps / 3600.0
         return cruise_wh + descend_wh[:, None], np.take_along_axis(ground, best, -1)[..., 0]
-
-    def energy_to_base_wh(self, xy: np.ndarray, agl_m: np.ndarray, wind_mps: np.ndarray) -> np.ndarray:
-        """(N, B) battery energy to reach each base (see :meth:`return_legs`)."""
-        return self.return_legs(xy, agl_m, wind_mps)[0]
 
     def command(self, t: float, w, wind: np.ndarray, v_cmd: np.ndarray, climb_cmd: np.ndarray,
                 events: list[Event]) -> np.ndarray:

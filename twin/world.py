@@ -354,6 +354,14 @@ class World:
         grounded = alive0 & over_base & (self.agl <= DOCK_AGL_M) & (self.vz <= 0.0)
         return over_base, grounded
 
+    def place(self, i: int, xy, agl_m: float) -> None:
+        """Teleport drone ``i`` to ``xy`` at ``agl_m``, at rest (tests and the fidelity measurements)."""
+        self.bodies[i].position = tuple(float(v) for v in xy)
+        self.bodies[i].velocity = (0.0, 0.0)
+        self.pos[i], self.vel[i] = xy, 0.0
+        self.alt_msl[i] = self.map.elevation_at(np.asarray(xy, dtype=float)[None])[0] + agl_m
+        self.agl[i] = agl_m
+
     def over_base(self) -> np.ndarray:
         """(N,) bool: within a base's radius (horizontally)."""
         m = self.map
