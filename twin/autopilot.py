@@ -201,7 +201,7 @@ class Autopilot:
         self.hold_xy[fresh] = w.pos[fresh]
         self.hold_xy[~still] = np.nan
         back = (self.hold_xy[still] - w.pos[still]) * HOLD_GAIN_PER_S
-        sp = np.linalg.norm(back, axis=1, keepdims=True)
+        sp = np.sqrt((back * back).sum(1))[:, None]
         v_cmd[still] = back * np.minimum(1.0, HOLD_MAX_MPS / np.maximum(sp, 1e-9))
 
     def _nearest_base(self, xy: np.ndarray) -> np.ndarray:
@@ -218,7 +218,7 @@ class Autopilot:
         if not ret.any():
             return
         to = self.base_xy[self.target[ret]] - w.pos[ret]
-        dist = np.linalg.norm(to, axis=1)
+        dist = np.sqrt((to * to).sum(1))
         ground = self._ground_mps[np.nonzero(ret)[0], self.target[ret]]
         ground = np.where(ground > MIN_GROUND_SPEED_MPS, ground, d.max_speed_mps)  # no headway: try anyway
         speed = np.minimum(np.minimum(ground, d.max_speed_mps), dist / 2.0)  # slow down over the last metres

@@ -281,15 +281,19 @@ class BorderEnv(ParallelEnv):
         trunc = w.step_count >= sc.episode.max_steps
         obs = self._observations(include=alive0)
         rew, term, truncd, infos = {}, {}, {}, {}
-        for i in np.nonzero(alive0)[0]:
+        # Python floats for the whole swarm at once (tolist), then one dict per live agent
+        term_lists = {k: np.asarray(v, dtype=float).tolist() for k, v in terms.items()}
+        rew_l, lost_l, batt_l, status_l = (np.asarray(rewards, dtype=float).tolist(), lost.tolist(),
+                                           w.battery_wh.tolist(), w.status.tolist())
+        for i in np.nonzero(alive0)[0].tolist():
             a = self.possible_agents[i]
-            rew[a] = float(rewards[i])
-            term[a] = bool(lost[i])
-            truncd[a] = bool(trunc and not lost[i])
+            rew[a] = rew_l[i]
+            term[a] = bool(lost_l[i])
+            truncd[a] = bool(trunc and not lost_l[i])
             infos[a] = {
-                "reward_terms": {k: float(v[i]) for k, v in terms.items()},
-                "battery_wh": float(w.battery_wh[i]),
-                "status": DRONE_STATUS[w.status[i]],
+                "reward_terms": {k: v[i] for k, v in term_lists.items()},
+                "battery_wh": batt_l[i],
+                "status": DRONE_STATUS[status_l[i]],
             }
         self.agents = [] if trunc else [a for a in self.agents if not lost[self.agent_index[a]]]
         if self._listeners:

@@ -46,6 +46,11 @@ _PV_LAYOUT = pb.get_body_layout(pb.BodyFields.POSITION | pb.BodyFields.VELOCITY)
 _AP_LAYOUT = pb.get_body_layout(pb.BodyFields.ANGLE | pb.BodyFields.POSITION)
 
 
+def _norm(v: np.ndarray) -> np.ndarray:
+    """Euclidean norm over the last axis: what np.linalg.norm computes, without its per-call overhead."""
+    return np.sqrt((v * v).sum(-1))
+
+
 @dataclass(frozen=True)
 class WorldStep:
     """What one :meth:`World.step` did, beyond the world's own state after it.
@@ -244,7 +249,7 @@ class World:
         if len(idx) < 2:
             return
         r2 = 2 * self.sc.drone.radius_m
-        move = np.linalg.norm(self.pos[idx] - p_prev[idx], axis=1).max()
+        move = _norm(self.pos[idx] - p_prev[idx]).max()
         pairs = cKDTree(self.pos[idx]).query_pairs(r2 + 2 * move, output_type="ndarray")
         if len(pairs) == 0:
             return
@@ -252,7 +257,7 @@ class World:
         d0 = p_prev[a] - p_prev[b]
         dd = (self.pos[a] - self.pos[b]) - d0
         t = np.clip(-(d0 * dd).sum(1) / np.maximum((dd * dd).sum(1), 1e-12), 0.0, 1.0)
-        closest = np.linalg.norm(d0 + t[:, None] * dd, axis=1)
+        closest = _norm(d0 + t[:, None] * dd)
         hit = (closest < r2) & (np.abs(self.alt_msl[a] - self.alt_msl[b]) < r2)
         self._crashed_now.update(a[hit].tolist())
         self._crashed_now.update(b[hit].tolist())
@@ -301,7 +306,7 @@ class World:
         a = np.clip(np.nan_to_num(actions, nan=0.0), -1.0, 1.0)
         a[~alive0] = 0.0
         v_cmd = a[:, 0:2] * d.max_speed_mps
-        sp = np.linalg.norm(v_cmd, axis=1, keepdims=True)
+        sp = _norm(v_cmd)[:, None]
         v_cmd = np.where(sp > d.max_speed_mps, v_cmd / np.maximum(sp, 1e-9) * d.max_speed_mps, v_cmd)
         climb_cmd = a[:, 2] * d.max_climb_mps
         self.scanning = alive0 & (a[:, 3] > 0)
@@ -382,12 +387,12 @@ class World:
         d = self.sc.drone
         w_est, wind = self._wind_est, self._wind
         air = self.vel - wind
-        air_speed = np.linalg.norm(air, axis=1)
+        air_speed = _norm(air)
         air_cmd = v_cmd - w_est
         c = self.power.parasite_coeff
         f_ctrl = d.mass_kg * (v_cmd - self.vel) / d.velocity_time_constant_s
-        f_ctrl += c * np.linalg.norm(air_cmd, axis=1, keepdims=True) * air_cmd
-        fn = np.linalg.norm(f_ctrl, axis=1, keepdims=True)
+        f_ctrl += c * _norm(air_cmd)[:, None] * air_cmd
+        fn = _norm(f_ctrl)[:, None]
         f_ctrl = np.where(fn > self.max_force_n, f_ctrl / np.maximum(fn, 1e-9) * self.max_force_n, f_ctrl)
         f_drag = -c * air_speed[:, None] * air
         force = f_ctrl + f_drag
