@@ -209,3 +209,15 @@ def test_failsafes_reach_the_mcap_events_topic_and_the_audit(tmp_path):
     assert sum(b"failsafe_land" in d for d in logged) == 3
     report = audit(read_recording(path))
     assert [f["kind"] for f in report["failsafes"]].count("failsafe_land") == 3
+
+
+def test_a_drone_that_lands_at_critical_on_a_pad_docks_charges_and_flies_again():
+    env = make()
+    w = env.world
+    place(env, 0, tuple(w.map.base_xy[0]), 20.0)
+    w.battery_wh[0] = 0.05 * 77.0
+    events, _ = fly(env, [0, 0, 1, -1, -1], 10)
+    assert kinds(events)[:2] == ["failsafe_land", "dock"] and w.status[0] == ACTIVE
+    w.battery_wh[0] = 0.5 * 77.0  # charged
+    fly(env, [0, 0, 1, -1, -1], 5)
+    assert not w.docked[0] and w.agl[0] > 20.0

@@ -111,7 +111,7 @@ class Autopilot:
         they are (``land``)."""
         alive, cap = w.alive, self.sc.battery.capacity_wh
         self._wind_warning(t, alive, wind, events)
-        self.mode[w.docked & (self.mode == RETURN)] = POLICY  # home
+        self.mode[w.docked & ((self.mode == RETURN) | (self.mode == LAND))] = POLICY  # home, or landed on a pad
         airborne = alive & ~w.docked
         e_base, self._ground_mps = self.return_legs(w.pos, w.agl, wind)
         self._battery(t, w, airborne, e_base, events)
