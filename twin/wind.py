@@ -77,7 +77,3 @@ class WindField:
         phase = np.einsum("nd,md->nm", xy, self.k_per_m)
         g = np.einsum("nm,mc->nc", np.cos(phase), self.amp[0]) + np.einsum("nm,mc->nc", np.sin(phase), self.amp[1])
         return g * (self.cfg.gust_std_mps / np.sqrt(GUST_MODES))
-
-    def at(self, xy: np.ndarray, agl_m: np.ndarray) -> np.ndarray:
-        """Wind velocity (m/s, (N, 2)) at each drone: mean field plus the gust field."""
-        return self.mean_at(xy, agl_m) + self.gust_at(xy)
