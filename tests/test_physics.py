@@ -9,6 +9,7 @@ import twin
 from tests.conftest import place
 from twin.config import DroneConfig
 from twin.energy import AIR_DENSITY_KGPM3, GRAVITY_MPS2, RotorPowerModel
+from twin.records import DRONE_STATUS
 
 CALM = {"wind.mean_speed_mps": 0.0, "wind.gust_std_mps": 0.0, "intruders.rate_per_h": 0.0,
         "intruders.initial_count": 0, "map.obstacles": [], "map.no_fly": []}
@@ -130,7 +131,7 @@ def test_scheduled_failure_removes_20_percent():
         elif step == 30:
             gone = [a for a, t in term.items() if t]
             assert len(gone) == 2
-            assert all(infos[a]["status"] == "failed" for a in gone)
+            assert all(DRONE_STATUS[infos[a]["status"]] == "failed" for a in gone)
             assert not set(gone) & set(env.agents)
     assert len(env.agents) == 8
 

@@ -67,8 +67,13 @@ detectability, :func:`twin.sensing.detectability`), +w_detection per intrusion
 detected, -w_redundant * scale per redundant cell, -w_energy * max(0, E / E_hover - 1) for energy above hover,
 -w_false_alarm per false alert, -w_crash once on loss by crash or empty battery,
 -w_no_fly per step in a no-fly zone. The final reward mixes the individual sum
-with the team mean: (1 - team_share) * own + team_share * mean. Each term is
-reported per agent in ``infos[agent]["reward_terms"]``.
+with the team mean: (1 - team_share) * own + team_share * mean.
+
+Infos are numbers only, with the same keys from ``reset`` and ``step`` (so wrappers that
+build their info spec from the reset infos, as TorchRL's ``PettingZooWrapper`` does, see
+every key): ``infos[agent]["reward_terms"]`` {term: float} for each of ``REWARD_TERMS``
+(zeros at reset), ``"battery_wh"`` (float) and ``"status"`` (int, an index into
+``twin.records.DRONE_STATUS``: 0 active).
 
 ``env.oracle()`` is the documented global view for baselines that are allowed
 global knowledge (see :class:`OracleView`); policies that claim to be
@@ -87,7 +92,7 @@ from pettingzoo import ParallelEnv
 
 from twin.config import Scenario, ScenarioError, apply_overrides, load_scenario
 from twin.observation import ObservationCodec, flag, frac_to_unit
-from twin.records import ACTIVE, BATTERY_EMPTY, CRASHED, DRONE_STATUS, LANDED_OUT, EpisodeHeader, StepRecord
+from twin.records import ACTIVE, BATTERY_EMPTY, CRASHED, LANDED_OUT, EpisodeHeader, StepRecord
 from twin.sensing import detectability
 from twin.terrain import BorderMap, Grid
 from twin.world import World, WorldStep
@@ -267,7 +272,10 @@ class BorderEnv(ParallelEnv):
             lis.on_reset(header)
         self._pending_events = events
         obs = self._observations()
-        infos = {a: {} for a in self.agents}
+        zero = dict.fromkeys(REWARD_TERMS, 0.0)
+        batt = self.world.battery_wh.tolist()
+        infos = {a: {"reward_terms": dict(zero), "battery_wh": batt[i], "status": ACTIVE}
+                 for i, a in enumerate(self.agents)}
         return obs, infos
 
     def step(self, actions: dict):
@@ -293,7 +301,7 @@ class BorderEnv(ParallelEnv):
             infos[a] = {
                 "reward_terms": {k: v[i] for k, v in term_lists.items()},
                 "battery_wh": batt_l[i],
-                "status": DRONE_STATUS[status_l[i]],
+                "status": status_l[i],
             }
         self.agents = [] if trunc else [a for a in self.agents if not lost[self.agent_index[a]]]
         if self._listeners:
