@@ -8,9 +8,12 @@
     step.obs, step.alive, step.state     # what the policy acts on next (after an auto-reset)
     step.acted                           # (E, N) bool: the drones this step's transition is for
 
-Each copy holds a ``twin`` env with a fixed swarm size N, so per-agent data is a
-dense (E, N, ...) array: ``alive[e, i]`` says drone i is flying (its row of ``obs`` is
-real); ``acted[e, i]`` that it was flying before this step. ``terminated[e, i]``: drone i was lost this step (a true
+The copies are the worlds of a :class:`twin.vector.BatchEnv` (stepped as one batch: the
+physics, energy and autopilot run once for all E x N drones), inline, or with
+``subprocess=True`` split over one worker process per core, each stepping its slice as one
+batch. Each copy has a fixed swarm size N, so per-agent data is a dense (E, N, ...) array:
+``alive[e, i]`` says drone i is flying (its row of ``obs`` is real); ``acted[e, i]`` that
+it was flying before this step. ``terminated[e, i]``: drone i was lost this step (a true
 end, nothing to bootstrap from); ``truncated[e, i]``: the episode hit its time limit
 with drone i still flying (bootstrap from ``next_obs``, which is its real final
 observation, not the first of the next episode). Finished episodes reset at once
@@ -40,10 +43,10 @@ from typing import NamedTuple
 
 import numpy as np
 
-from twin import ACTION_DIM, REWARD_TERMS, make_env
+from twin import ACTION_DIM, make_env
 from twin.env import EnvUsageError, check_seed
-from twin.metrics import EpisodeMetrics
-from twin.wrappers import DiscreteActions, action_table
+from twin.vector import BatchEnv
+from twin.wrappers import action_table
 
 
 class WorkerError(RuntimeError):
@@ -68,69 +71,12 @@ class VecStep(NamedTuple):
         return self.acted & ~self.terminated
 
 
-class EnvCopy:
-    """One env with dense array I/O and automatic reset."""
-
-    def __init__(self, scenario, seed: int, discrete: bool = False):
-        self.env = make_env(scenario)
-        self.base = self.env
-        if discrete:
-            self.env = DiscreteActions(self.env)
-        self.rng = np.random.default_rng(seed)
-        self.metrics = EpisodeMetrics()
-        self.base.add_listener(self.metrics)
-        self.n = len(self.base.possible_agents)
-        self.index = self.base.agent_index
-        self.alive = np.zeros(self.n, dtype=bool)
-
-    def reset(self):
-        self.ep_reward = 0.0
-        self.ep_terms = dict.fromkeys(REWARD_TERMS, 0.0)
-        obs, _ = self.env.reset(seed=int(self.rng.integers(0, 2**31 - 1)))
-        o = self._dense(obs)
-        self.alive = self._mask(self.env.agents)
-        return o, self.alive.copy(), self.base.state()
-
-    def _dense(self, obs: dict) -> np.ndarray:
-        o = np.zeros((self.n, self.base.obs_dim), dtype=np.float32)
-        for a, v in obs.items():
-            o[self.index[a]] = v
-        return o
-
-    def _mask(self, agents) -> np.ndarray:
-        m = np.zeros(self.n, dtype=bool)
-        m[[self.index[a] for a in agents]] = True
-        return m
-
-    def step(self, actions: np.ndarray):
-        alive = self.alive
-        obs, rew, term, trunc, infos = self.env.step({a: actions[self.index[a]] for a in self.env.agents})
-        r = np.zeros(self.n, dtype=np.float32)
-        terminated, truncated = np.zeros(self.n, dtype=bool), np.zeros(self.n, dtype=bool)
-        for a, v in rew.items():
-            i = self.index[a]
-            r[i], terminated[i], truncated[i] = v, term[a], trunc[a]
-            for k, x in infos[a]["reward_terms"].items():
-                self.ep_terms[k] += x
-        self.ep_reward += float(r.sum())
-        next_obs, next_state = self._dense(obs), self.base.state()
-        info = {}
-        if self.env.agents:
-            o, self.alive = next_obs, self._mask(self.env.agents)
-            cur = (o, self.alive.copy(), next_state)
-        else:
-            info = {"episode": {**self.metrics.summary(), "episode_reward": self.ep_reward},
-                    "reward_terms": dict(self.ep_terms)}
-            cur = self.reset()
-        return cur, (alive, r, terminated, truncated, next_obs, next_state, info)
-
-
-def _worker(conn, scenario, seed, discrete):
+def _worker(conn, scenario, seeds, discrete):
     import torch
 
     torch.set_num_threads(1)
     try:
-        copy = EnvCopy(scenario, seed, discrete)
+        batch = BatchEnv(scenario, seeds, discrete)
     except Exception:
         conn.send(("error", traceback.format_exc()))
         return
@@ -141,7 +87,7 @@ def _worker(conn, scenario, seed, discrete):
             conn.close()
             return
         try:
-            conn.send(("ok", copy.reset() if cmd == "reset" else copy.step(arg)))
+            conn.send(("ok", batch.reset() if cmd == "reset" else batch.step(arg)))
         except Exception:
             conn.send(("error", traceback.format_exc()))
 
@@ -149,12 +95,17 @@ def _worker(conn, scenario, seed, discrete):
 class VecEnv:
     """``n_envs`` copies of one scenario; ``subprocess=True`` runs each in its own process."""
 
-    def __init__(self, scenario, n_envs: int, seed: int, discrete: bool = False, subprocess: bool = False):
+    def __init__(self, scenario, n_envs: int, seed: int, discrete: bool = False, subprocess: bool = False,
+                 copy_offset: int = 0):
+        """``copy_offset``: this VecEnv's copy i is copy ``copy_offset + i`` of ``seed``'s numbering, so
+        VecEnvs over consecutive slices hold the same data as one over them all (``agents.ray_vec``)."""
         if isinstance(n_envs, bool) or not isinstance(n_envs, numbers.Integral) or n_envs < 1:
             raise EnvUsageError(f"VecEnv: n_envs must be a positive int, got {n_envs!r:.40} ({type(n_envs).__name__})")
         self.n_envs = n_envs = int(n_envs)
         seed = check_seed(seed, "VecEnv", optional=False)
-        seeds = [int(s) for s in np.random.SeedSequence(seed).generate_state(n_envs)]
+        if isinstance(copy_offset, bool) or not isinstance(copy_offset, numbers.Integral) or copy_offset < 0:
+            raise EnvUsageError(f"VecEnv: copy_offset must be a non-negative int, got {copy_offset!r:.40}")
+        seeds = [int(s) for s in np.random.SeedSequence(seed).generate_state(copy_offset + n_envs)[copy_offset:]]
         probe = make_env(scenario)
         self.agent_names = list(probe.possible_agents)
         self.n_agents = len(probe.possible_agents)
@@ -165,19 +116,24 @@ class VecEnv:
         self.state_dim = probe.state_dim
         self.scenario = probe.scenario
         self.subprocess = subprocess
-        self.conns, self.procs, self.copies = [], [], []
+        self.conns, self.procs, self.batch = [], [], None
         if subprocess:
             self._start_workers(seeds, discrete)
         else:
-            self.copies = [EnvCopy(probe.scenario, s, discrete) for s in seeds]
+            self.batch = BatchEnv(probe.scenario, seeds, discrete)
 
     def _start_workers(self, seeds, discrete) -> None:
+        """One worker process per core (at most one per copy), each stepping its slice of the
+        copies as one batch."""
         for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
             os.environ.setdefault(var, "1")  # inherited by the workers: one BLAS thread each
         ctx = mp.get_context("spawn")
-        for s in seeds:
+        n_workers = min(len(seeds), os.cpu_count() or 1)
+        self._slices = np.array_split(np.arange(len(seeds)), n_workers)
+        for sl in self._slices:
             parent, child = ctx.Pipe()
-            p = ctx.Process(target=_worker, args=(child, self.scenario, s, discrete), daemon=True)
+            p = ctx.Process(target=_worker, args=(child, self.scenario, [seeds[i] for i in sl], discrete),
+                            daemon=True)
             p.start()
             child.close()
             self.conns.append(parent)
@@ -196,16 +152,13 @@ class VecEnv:
             out.append(payload)
         return out
 
-    def _call(self, cmd: str, args) -> list:
-        if not self.subprocess:
-            return [c.reset() if cmd == "reset" else c.step(a) for c, a in zip(self.copies, args, strict=True)]
-        for c, a in zip(self.conns, args, strict=True):
-            c.send((cmd, a))
-        return self._gather()
-
     def reset(self):
-        res = self._call("reset", [None] * self.n_envs)
-        out = tuple(np.stack(x) for x in zip(*res, strict=True))
+        if self.batch is not None:
+            out = self.batch.reset()
+        else:
+            for c in self.conns:
+                c.send(("reset", None))
+            out = tuple(np.concatenate(x) for x in zip(*self._gather(), strict=True))
         self._alive = out[1]
         return out
 
@@ -234,12 +187,18 @@ class VecEnv:
         return a
 
     def step(self, actions: np.ndarray) -> VecStep:
-        res = self._call("step", list(self._checked_actions(actions)))
-        cur = [np.stack(x) for x in zip(*[r[0] for r in res], strict=True)]
+        actions = self._checked_actions(actions)
+        if self.batch is not None:
+            cur, done = self.batch.step(actions)
+        else:
+            for c, sl in zip(self.conns, self._slices, strict=True):
+                c.send(("step", actions[sl]))
+            res = self._gather()
+            cur = tuple(np.concatenate(x) for x in zip(*[r[0] for r in res], strict=True))
+            parts = list(zip(*[r[1] for r in res], strict=True))
+            done = (*(np.concatenate(x) for x in parts[:-1]), [i for infos in parts[-1] for i in infos])
         self._alive = cur[1]
-        alive, rew, term, trunc, nobs, nstate, infos = zip(*[r[1] for r in res], strict=True)
-        return VecStep(*cur, np.stack(alive), np.stack(rew), np.stack(term), np.stack(trunc),
-                       np.stack(nobs), np.stack(nstate), list(infos))
+        return VecStep(*cur, *done[:-1], list(done[-1]))
 
     def close(self) -> None:
         for c in self.conns:

@@ -1,6 +1,6 @@
 """Camera sensor throughput: frames rendered/s, detector frames/s (batched), env agent-steps/s.
 
-    .venv/bin/python bench/camera.py [--steps 100] [--sizes 10,50] [--batch 50]
+    .venv/bin/python bench/camera.py [--steps 100] [--sizes 10,50] [--batch 50] [--worlds 8]
 
 One thread for torch and OpenCV (the target is for one core). Rates are given per
 wall-clock second and per CPU second of this process (``time.process_time``),
@@ -9,8 +9,9 @@ frames per call at random poses over ``normal`` (people, vehicles, decoys in vie
 and times the renderer, the classical detector and the CNN detector on them. Then
 steps ``normal`` at each swarm size with every drone scanning (and flying at
 random), with ``sensor.kind = "camera"`` (CNN and classical) and with the
-analytic sensor, in the same run. Target: >= 1,000 agent-steps/s at 50 drones,
-all scanning, camera + CNN.
+analytic sensor, in the same run, as the PettingZoo env and as the batched twin
+(``--worlds`` K worlds, one detector call for all their frames). Target (issue 13):
+>= 3,000 agent-steps/s at 50 drones, all scanning, camera + CNN.
 """
 
 from __future__ import annotations
@@ -50,12 +51,31 @@ def time_env(env, steps: int, seed: int = 0) -> float:
     return n / (time.perf_counter() - t0), n / (time.process_time() - c0)
 
 
+def time_batch(scenario, k: int, steps: int, seed: int = 0) -> tuple[float, float]:
+    """(agent-steps/s, per CPU second) of a K-world BatchEnv, every drone scanning."""
+    from twin.vector import BatchEnv
+
+    env = BatchEnv(scenario, list(range(seed, seed + k)))
+    _, alive, _ = env.reset()
+    rng = np.random.default_rng(seed)
+    pre = rng.uniform(-1, 1, (steps, k, env.n, 5)).astype(np.float32)
+    pre[..., 2] = rng.uniform(-0.3, 0.3, pre.shape[:3])
+    pre[..., 3] = 1.0
+    n = 0
+    t0, c0 = time.perf_counter(), time.process_time()
+    for s in range(steps):
+        n += int(alive.sum())
+        (_, alive, _), _ = env.step(pre[s])
+    return n / (time.perf_counter() - t0), n / (time.process_time() - c0)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=100)
     ap.add_argument("--sizes", default="10,50")
     ap.add_argument("--batch", type=int, default=50)
     ap.add_argument("--reps", type=int, default=10)
+    ap.add_argument("--worlds", type=int, default=8, help="K of the batched rows (0: leave them out)")
     args = ap.parse_args()
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
@@ -96,6 +116,9 @@ def main() -> None:
             env = twin.make_env(sc, n_drones=n, max_steps=10**6, **over)
             asps, cpu = time_env(env, args.steps)
             print(f"{label:<22}{n:>5}{asps:>16.0f}{cpu:>12.0f}{1e6 / cpu:>19.1f}")
+            if args.worlds > 0:
+                asps, cpu = time_batch(env.scenario, args.worlds, max(5, args.steps // args.worlds))
+                print(f"{label + f' K={args.worlds}':<22}{n:>5}{asps:>16.0f}{cpu:>12.0f}{1e6 / cpu:>19.1f}")
 
 
 if __name__ == "__main__":

@@ -1,10 +1,12 @@
 """Env step throughput with random actions: bordertwin vs PettingZoo MPE simple_spread.
 
-    .venv/bin/python bench/env_step.py [--steps 300] [--sizes 10,50,200,500]
+    .venv/bin/python bench/env_step.py [--steps 300] [--sizes 10,50,200,500] [--worlds 16]
 
-Prints env steps/s and agent-steps/s per swarm size on ``normal``, and the same for
-MPE ``simple_spread`` (mpe2 package) at N = 10 and 50 measured in the same run, then
-the ratio at 50 and the cost-per-agent-step growth from 50 to the largest size.
+Prints env steps/s and agent-steps/s per swarm size on ``normal``: the PettingZoo env (one
+world) and the batched twin (``twin.vector.BatchEnv``, ``--worlds`` K worlds stepped as one,
+dense actions, agent-steps counted over all K worlds); then the same for MPE
+``simple_spread`` (mpe2 package) at N = 10 and 50 measured in the same run, the ratios at 50
+and the cost-per-agent-step growth from 50 to the largest size.
 Actions are pre-drawn so the sampling cost is not timed. Single process. The env
 flies the analytic sensor unless ``--sensor camera`` (bench/camera.py measures the
 camera path against it).
@@ -42,6 +44,22 @@ def time_env(env, steps: int, seed: int = 0) -> tuple[float, float]:
     return steps / dt, agent_steps / dt
 
 
+def time_batch(scenario, k: int, steps: int, seed: int = 0) -> tuple[float, float]:
+    """(batch steps/s, agent-steps/s over all K worlds) of a BatchEnv with pre-drawn actions."""
+    from twin.vector import BatchEnv
+
+    env = BatchEnv(scenario, list(range(seed, seed + k)))
+    _, alive, _ = env.reset()
+    pre = np.random.default_rng(seed).uniform(-1, 1, (steps, k, env.n, 5)).astype(np.float32)
+    agent_steps = 0
+    t0 = time.perf_counter()
+    for s in range(steps):
+        agent_steps += int(alive.sum())
+        (_, alive, _), _ = env.step(pre[s])
+    dt = time.perf_counter() - t0
+    return steps / dt, agent_steps / dt
+
+
 def mpe_simple_spread():
     """The reference: mpe2's simple_spread under the name its release uses (``simple_spread_v4`` since mpe2 1.2,
     ``simple_spread_v3`` before), or exit with a message: a benchmark without its reference prints no ratio."""
@@ -62,6 +80,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--sizes", default="10,50,200,500")
     ap.add_argument("--scenario", default="normal")
+    ap.add_argument("--worlds", type=int, default=16, help="K of the batched rows (0: leave them out)")
     ap.add_argument("--sensor", choices=("analytic", "camera"), default="analytic",
                     help="sensor.kind (default analytic: the physics, comms and bookkeeping cost; "
                          "bench/camera.py measures the camera)")
@@ -71,6 +90,9 @@ def main() -> None:
     for n in sizes:
         env = twin.make_env(args.scenario, n_drones=n, max_steps=10**6, **{"sensor.kind": args.sensor})
         rows.append((f"bordertwin {args.scenario}", n, *time_env(env, args.steps)))
+        if args.worlds > 0:
+            batch_steps = max(10, args.steps // args.worlds)
+            rows.append((f"batched K={args.worlds}", n, *time_batch(env.scenario, args.worlds, batch_steps)))
     spread, version = mpe_simple_spread()
     for n in (10, 50):
         env = spread.parallel_env(N=n, max_cycles=10**6, continuous_actions=True)
@@ -78,13 +100,14 @@ def main() -> None:
     print(f"{'env':<22}{'N':>5}{'steps/s':>12}{'agent-steps/s':>16}{'us/agent-step':>15}")
     for name, n, sps, asps in rows:
         print(f"{name:<22}{n:>5}{sps:>12.1f}{asps:>16.0f}{1e6 / asps:>15.1f}")
-    ours = {n: a for name, n, _, a in rows if name.startswith("bordertwin")}
     mpe = {n: a for name, n, _, a in rows if name.startswith("mpe2")}
-    if 50 in ours and 50 in mpe:
-        print(f"ratio at N=50: bordertwin / MPE agent-steps/s = {ours[50] / mpe[50]:.1f}x (target >= 10x)")
-    if 50 in ours and max(sizes) > 50:
-        big = max(sizes)
-        print(f"cost per agent-step, N={big} vs N=50: {ours[50] / ours[big]:.2f}x (target <= 2x)")
+    for prefix in ("bordertwin", "batched"):
+        ours = {n: a for name, n, _, a in rows if name.startswith(prefix)}
+        if 50 in ours and 50 in mpe:
+            print(f"ratio at N=50: {prefix} / MPE agent-steps/s = {ours[50] / mpe[50]:.1f}x (target >= 25x)")
+        if 50 in ours and max(sizes) > 50:
+            big = max(sizes)
+            print(f"{prefix}: cost per agent-step, N={big} vs N=50: {ours[50] / ours[big]:.2f}x (target <= 2x)")
 
 
 if __name__ == "__main__":

@@ -29,12 +29,12 @@ import numpy as np
 ALGOS = ("mappo", "maddpg", "qmix")
 
 
-def throughput(algo: str, n: int, steps: int, seed: int = 0) -> float:
+def throughput(algo: str, n: int, steps: int, seed: int = 0, envs: int | None = None) -> float:
     from agents.scaffold import train
 
     mod = importlib.import_module(f"agents.{algo}")
     exp = dataclasses.replace(mod.EXPERIMENT, scenario="normal", n_drones=n, total_steps=steps, seed=seed,
-                              eval_every=0, checkpoint_every=0)
+                              eval_every=0, checkpoint_every=0, n_envs=envs or mod.EXPERIMENT.n_envs)
     cfg = mod.Learner.Config()
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
@@ -137,6 +137,8 @@ def main() -> None:
     ap.add_argument("--algos", default="mappo,maddpg,qmix")
     ap.add_argument("--drones", default="20,50")
     ap.add_argument("--steps", type=int, default=40_000, help="agent-steps per throughput measurement")
+    ap.add_argument("--envs", default="", help="env copies, comma-separated (default: each trainer's own); "
+                    "the batched twin steps each worker's copies as one batch")
     ap.add_argument("--run", type=Path, default=None, help="a training run folder for time-to-baseline")
     ap.add_argument("--baselines", default="rule,central,idleness")
     ap.add_argument("--seeds", default="0")
@@ -144,11 +146,14 @@ def main() -> None:
     ap.add_argument("--plot", type=Path, default=None, help="with --run: write its training curves to this PNG")
     args = ap.parse_args()
     if not args.skip_throughput:
-        print("| algo | N | agent-steps/s |")
-        print("| --- | ---: | ---: |")
+        print("| algo | N | env copies | agent-steps/s |")
+        print("| --- | ---: | ---: | ---: |")
+        envs = [int(x) for x in args.envs.split(",")] if args.envs else [None]
         for algo in args.algos.split(","):
             for n in (int(x) for x in args.drones.split(",")):
-                print(f"| {algo} | {n} | {throughput(algo, n, args.steps):,.0f} |", flush=True)
+                for e in envs:
+                    rate = throughput(algo, n, args.steps, envs=e)
+                    print(f"| {algo} | {n} | {e or 'default'} | {rate:,.0f} |", flush=True)
     if args.run is not None:
         seeds = [int(s) for s in args.seeds.split(",")]
         base = baseline_coverage(args.baselines.split(","), seeds)

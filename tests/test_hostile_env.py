@@ -211,7 +211,7 @@ def test_vec_env_checks_the_whole_batch_before_any_copy_moves(actions, match):
     ref.reset()
     with pytest.raises(EnvUsageError, match=rf"^VecEnv\.step: .*{match}"):
         vec.step(actions)
-    assert all(c.base.world.step_count == 0 for c in vec.copies)
+    assert all(env.world.step_count == 0 for env in vec.batch.envs)
     for x, y in zip(vec.step(np.zeros((2, 3, 5)))[:8], ref.step(np.zeros((2, 3, 5)))[:8], strict=True):
         np.testing.assert_array_equal(x, y)
 
@@ -225,4 +225,4 @@ def test_vec_env_discrete_indices_are_checked():
     with pytest.raises(EnvUsageError, match=r"dtype float64, expected \(1, 3\) ints"):
         vec.step(np.zeros((1, 3)))
     vec.step(np.array([[0, 1, 26]]))
-    assert vec.copies[0].base.world.step_count == 1
+    assert vec.batch.envs[0].world.step_count == 1

@@ -164,7 +164,8 @@ def test_a_failing_env_worker_raises_its_traceback_instead_of_hanging():
     try:
         vec.reset()
         with pytest.raises(WorkerError, match="worker 0 raised"):
-            vec._call("step", [np.zeros((3, 2), np.float32)])  # past VecEnv's batch check, so the worker's env raises
+            vec.conns[0].send(("step", np.zeros((1, 3, 2), np.float32)))  # past VecEnv's batch check: the env raises
+            vec._gather()
     finally:
         vec.close()
     assert procs and not any(p.is_alive() for p in procs)

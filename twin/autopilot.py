@@ -76,6 +76,7 @@ class Autopilot:
         self.mode = np.zeros(0, dtype=np.int8)
 
     def reset(self, n: int) -> None:
+        """State for ``n`` drones (all the drones of a batch of worlds), every one in policy mode."""
         self.mode = np.zeros(n, dtype=np.int8)
         self.target = np.zeros(n, dtype=np.int64)
         self.link_down_s = np.zeros(n)
@@ -84,6 +85,12 @@ class Autopilot:
         self.low_warned = np.zeros(n, dtype=bool)
         self.fenced = np.zeros(n, dtype=bool)
         self.hold_xy = np.full((n, 2), np.nan)
+
+    def reset_rows(self, rows: slice) -> None:
+        """Back to the start state for the drones in ``rows`` (one world of a batch starting anew)."""
+        for name in ("mode", "target", "link_down_s", "link_lost", "warned", "low_warned", "fenced"):
+            getattr(self, name)[rows] = 0
+        self.hold_xy[rows] = np.nan
 
     def return_legs(self, xy: np.ndarray, agl_m: np.ndarray, wind_mps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(energy_wh, ground_speed_mps), each (N, B): the battery energy to fly straight to each

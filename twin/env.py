@@ -69,11 +69,12 @@ detected, -w_redundant * scale per redundant cell, -w_energy * max(0, E / E_hove
 -w_no_fly per step in a no-fly zone. The final reward mixes the individual sum
 with the team mean: (1 - team_share) * own + team_share * mean.
 
-Infos are numbers only, with the same keys from ``reset`` and ``step`` (so wrappers that
-build their info spec from the reset infos, as TorchRL's ``PettingZooWrapper`` does, see
-every key): ``infos[agent]["reward_terms"]`` {term: float} for each of ``REWARD_TERMS``
-(zeros at reset), ``"battery_wh"`` (float) and ``"status"`` (int, an index into
-``twin.records.DRONE_STATUS``: 0 active).
+Infos are numbers only, with the same keys from ``reset`` and ``step``:
+``infos[agent]["reward_terms"]`` {term: float} for each of ``REWARD_TERMS`` (zeros at reset),
+``"battery_wh"`` (float) and ``"status"`` (int, an index into ``twin.records.DRONE_STATUS``:
+0 active). TorchRL's ``PettingZooWrapper`` builds its info spec from the reset infos and
+takes no nested dict: wrap the env in ``twin.torchrl_compat.FlatInfos`` first (keys
+``"reward_terms/<term>"``; docs/interop.md).
 
 ``env.oracle()`` is the documented global view for baselines that are allowed
 global knowledge (see :class:`OracleView`); policies that claim to be
@@ -95,7 +96,7 @@ from twin.observation import ObservationCodec, flag, frac_to_unit
 from twin.records import ACTIVE, BATTERY_EMPTY, CRASHED, LANDED_OUT, EpisodeHeader, StepRecord
 from twin.sensing import detectability
 from twin.terrain import BorderMap, Grid
-from twin.world import World, WorldStep
+from twin.world import WorldBatch, WorldStep
 
 ACTION_DIM = 5
 REWARD_TERMS = ("coverage", "redundant", "energy", "detection", "false_alarm", "crash", "no_fly")
@@ -183,9 +184,11 @@ def make_env(scenario: str | Scenario = "normal", *, seed: int | None = None, **
 class BorderEnv(ParallelEnv):
     metadata = {"name": "bordertwin_v0", "render_modes": [], "is_parallelizable": True}
 
-    def __init__(self, scenario: Scenario):
+    def __init__(self, scenario: Scenario, batch: WorldBatch | None = None, index: int = 0):
+        """``batch``, ``index``: this env is a view of world ``index`` of a :class:`WorldBatch` of
+        ``scenario`` that its owner steps (``twin.vector.BatchEnv``); by default a batch of one."""
         self.scenario = sc = scenario
-        self.world = World(sc)
+        self.world = (batch or WorldBatch(sc, 1)).worlds[index]
         self.map = self.world.map
         n = sc.swarm.n_drones
         self.possible_agents = [f"drone_{i}" for i in range(n)]
@@ -222,13 +225,17 @@ class BorderEnv(ParallelEnv):
         return self._act_space
 
     def _build_summaries(self) -> None:
-        o, cov = self.scenario.observation, self.world.coverage
-        kg = cov.kgrid
-        kx, ky = kg.centers()
-        self._summary = self._block_matrix(kx.ravel(), ky.ravel(), cov.k_corridor, o.summary_rows, o.summary_cols)
-        gx, gy = self.map.grid.centers()
-        self._state_map = self._block_matrix(gx.ravel(), gy.ravel(), self.map.corridor.ravel(), o.state_rows,
-                                             o.state_cols)
+        """The block-averaging matrices of the observation summary and the state map, built once per
+        batch of worlds (the state map's is 8 MiB on ``normal``) and shared by its envs."""
+        shared = self.world.batch.shared
+        if "summaries" not in shared:
+            o, cov = self.scenario.observation, self.world.coverage
+            kx, ky = cov.kgrid.centers()
+            gx, gy = self.map.grid.centers()
+            shared["summaries"] = (
+                self._block_matrix(kx.ravel(), ky.ravel(), cov.k_corridor, o.summary_rows, o.summary_cols),
+                self._block_matrix(gx.ravel(), gy.ravel(), self.map.corridor.ravel(), o.state_rows, o.state_cols))
+        self._summary, self._state_map = shared["summaries"]
 
     def _block_matrix(self, x, y, mask, rows, cols) -> np.ndarray:
         """(cells, rows*cols) averaging matrix over corridor blocks (along x, across from the border)."""
@@ -279,8 +286,11 @@ class BorderEnv(ParallelEnv):
         return obs, infos
 
     def step(self, actions: dict):
+        return self._finish_step(self.world.step(self._action_matrix(actions)))
+
+    def _finish_step(self, out: WorldStep):
+        """Rewards, observations, infos and records of the step ``out`` that the world just took."""
         w, sc = self.world, self.scenario
-        out = w.step(self._action_matrix(actions))
         if self.pixels and w.sensor.frames is not None:
             self._latest_frames[w.sensor.frame_drones] = w.sensor.frames.images
         terms, rewards = self._rewards(out)

@@ -72,36 +72,51 @@ class Coverage:
         return half_width_m(agl_m, self.fov_deg)
 
     def scan(self, t_s: float, xy: np.ndarray, agl_m: np.ndarray, scanning: np.ndarray):
-        """Mark footprints; return per-drone new and redundant cell counts and refresh."""
+        """Mark footprints; return per-drone new and redundant cell counts and refresh.
+
+        As if the scanning drones marked their footprints one after another in index order (a
+        cell an earlier drone saw this step reads as seen now), computed for all of them at once:
+        each corridor cell of a footprint is a (drone, cell) pair in drone-major, row-major
+        order, and only a cell's first pair sees its time before this step."""
         n = len(xy)
         new = np.zeros(n, dtype=np.int64)
         red = np.zeros(n, dtype=np.int64)
         refresh = np.zeros(n)
-        g, kg = self.map.grid, self.kgrid
-        half = self.half_width_m(agl_m)
-        stale_before = t_s - self.tau_s
-        fresh_after = t_s - self.redundant_s
-        prev_step = t_s - self.dt_s
+        g = self.map.grid
         idx = np.nonzero(scanning)[0]
-        cells = _windows(g, xy[idx], half[idx]).tolist()
-        kcells = _windows(kg, xy[idx], half[idx]).tolist()
-        for i, (c0, c1, r0, r1), (kc0, kc1, kr0, kr1) in zip(idx.tolist(), cells, kcells, strict=True):
-            if c1 > c0 and r1 > r0:
-                ls = self.last_seen[r0:r1, c0:c1]
-                inside = self.corridor[r0:r1, c0:c1]
-                new[i] = np.count_nonzero(inside & (ls < stale_before))
-                red[i] = np.count_nonzero(
-                    inside & (ls >= fresh_after) & ((ls < prev_step - 1e-9) | (ls >= t_s))
-                )
-                refresh[i] = float(np.minimum((t_s - ls[inside]) / self.tau_s, 1.0).sum())
-                ls[inside] = t_s
-            know = self.knowledge[i].reshape(kg.n_rows, kg.n_cols)
-            if kc1 > kc0 and kr1 > kr0:
-                know[kr0:kr1, kc0:kc1] = t_s
-            else:
-                r, c = kg.index(xy[i])
-                know[r, c] = t_s
+        half = self.half_width_m(agl_m[idx])
+        drone, cell = _footprint_cells(_windows(g, xy[idx], half), g.n_cols)
+        inside = self.corridor.ravel()[cell]
+        drone, cell = drone[inside], cell[inside]
+        if len(cell):
+            seen = self.last_seen.ravel()
+            first = np.zeros(len(cell), dtype=bool)
+            first[np.unique(cell, return_index=True)[1]] = True
+            ls = np.where(first, seen[cell], t_s)
+            fresh, prev_step = t_s - self.redundant_s, t_s - self.dt_s
+            counts = np.bincount(drone, minlength=len(idx))
+            new[idx] = np.bincount(drone, ls < t_s - self.tau_s, minlength=len(idx)).astype(np.int64)
+            red[idx] = np.bincount(drone, (ls >= fresh) & ((ls < prev_step - 1e-9) | (ls >= t_s)),
+                                   minlength=len(idx)).astype(np.int64)
+            gain = np.minimum((t_s - ls) / self.tau_s, 1.0)
+            ends = np.cumsum(counts).tolist()
+            # each drone's own sum (numpy's pairwise one, as over its footprint alone: reduceat rounds differently)
+            refresh[idx] = [float(gain[a:b].sum()) for a, b in zip([0, *ends[:-1]], ends, strict=True)]
+            seen[cell] = t_s
+        self._mark_knowledge(t_s, xy, idx, half)
         return new, red, refresh
+
+    def _mark_knowledge(self, t_s: float, xy: np.ndarray, idx: np.ndarray, half: np.ndarray) -> None:
+        """Each scanning drone knows its footprint (on the knowledge grid) is seen now; one whose
+        footprint holds no knowledge cell centre marks the cell under it."""
+        kg = self.kgrid
+        win = _windows(kg, xy[idx], half)
+        empty = (win[:, 1] <= win[:, 0]) | (win[:, 3] <= win[:, 2])
+        drone, cell = _footprint_cells(win, kg.n_cols)
+        r, c = kg.index(xy[idx[empty]])
+        know = self.knowledge
+        know[idx[drone], cell] = t_s
+        know[idx[empty], r * kg.n_cols + c] = t_s
 
     def covered_fraction(self, t_s: float) -> float:
         return float(np.count_nonzero(self.corridor & (self.last_seen >= t_s - self.tau_s))) / max(self.n_cells, 1)
@@ -119,6 +134,18 @@ def _windows(g: Grid, xy: np.ndarray, half: np.ndarray) -> np.ndarray:
     r0 = np.maximum(0, np.ceil((xy[:, 1] - half - g.y0_m) / g.cell_m - 0.5))
     r1 = np.minimum(g.n_rows, np.floor((xy[:, 1] + half - g.y0_m) / g.cell_m - 0.5) + 1)
     return np.stack([c0, c1, r0, r1], 1).astype(np.int64)
+
+
+def _footprint_cells(win: np.ndarray, n_cols: int) -> tuple[np.ndarray, np.ndarray]:
+    """(row of ``win`` (K,), flat cell index) of every cell of each window [c0, c1, r0, r1), window by
+    window, row-major within one; empty windows give none."""
+    c0, c1, r0, r1 = win.T
+    w, h = np.maximum(c1 - c0, 0), np.maximum(r1 - r0, 0)
+    sizes = w * h
+    drone = np.repeat(np.arange(len(win)), sizes)
+    off = np.arange(len(drone)) - np.repeat(np.cumsum(sizes) - sizes, sizes)
+    ww = np.maximum(w[drone], 1)
+    return drone, (r0[drone] + off // ww) * n_cols + c0[drone] + off % ww
 
 
 def altitude_curve(agl_m: np.ndarray, best_agl_m: float, agl_scale_m: float) -> np.ndarray:
@@ -168,6 +195,16 @@ class AnalyticSensor:
     def _in_view(self, xy, half, obj_xy):
         d = np.abs(obj_xy[None, :, :] - xy[:, None, :])
         return (d[..., 0] <= half[:, None]) & (d[..., 1] <= half[:, None])
+
+    def look(self, *args, **kwargs) -> None:
+        """Sensing in two phases, as :class:`CameraSensor` (whose detector runs between them,
+        for all worlds of a batch at once): here the alerts are drawn now and :meth:`alerts`
+        returns them. Returns None: no frames."""
+        self._pending = self.detect(*args, **kwargs)
+
+    def alerts(self, detections=None) -> tuple[np.ndarray, np.ndarray]:
+        """The alerts drawn by the last :meth:`look`."""
+        return self._pending
 
     def detect(self, xy, agl_m, half_m, scanning, intruder_xy, decoy_xy, emitter_xy, rng, **camera_context):
         """Alerts raised by scanning drones this frame: (drone index, ground position).
@@ -249,7 +286,9 @@ class CameraSensor:
     the analytic model. ``frames`` and ``frame_drones`` hold the last step's batch.
     """
 
-    def __init__(self, scenario: Scenario, border_map: BorderMap):
+    def __init__(self, scenario: Scenario, border_map: BorderMap, like: CameraSensor | None = None):
+        """``like``: a camera sensor of the same scenario whose camera (ground textures) and
+        detector this one shares (the worlds of a batch)."""
         from twin.camera import Camera
         from twin.detector import AlertConfirmer, make_detector
 
@@ -257,16 +296,22 @@ class CameraSensor:
         self.weather = scenario.weather
         self.decoys = scenario.decoys
         self.dt_s = scenario.episode.control_dt_s
-        self.camera = Camera(c, scenario.map)
-        self.detector = make_detector(c.detector, self.camera, c.weights)
+        self.camera = like.camera if like else Camera(c, scenario.map)
+        self.detector = like.detector if like else make_detector(c.detector, self.camera, c.weights)
         self.confirmer = AlertConfirmer(c.confirm_k, c.confirm_window_s, c.match_radius_m)
         self.frames = None
         self.frame_drones = np.zeros(0, dtype=np.int64)
         self._last_t = -np.inf
 
-    def detect(self, xy, agl_m, half_m, scanning, intruder_xy, decoy_xy, emitter_xy, rng, *,
-               vel_mps, jam, intruder_ids, intruder_kind, t_s):
+    def detect(self, xy, agl_m, half_m, scanning, intruder_xy, decoy_xy, emitter_xy, rng, **context):
         """Alerts raised by scanning drones this frame: (drone index, ground position)."""
+        frames = self.look(xy, agl_m, half_m, scanning, intruder_xy, decoy_xy, emitter_xy, rng, **context)
+        return self.alerts(None if frames is None else self.detector.detect(frames, self.cfg.threshold))
+
+    def look(self, xy, agl_m, half_m, scanning, intruder_xy, decoy_xy, emitter_xy, rng, *,
+             vel_mps, jam, intruder_ids, intruder_kind, t_s):
+        """Render a frame per scanning drone; return them (None when no drone scans). The
+        detector's detections on them go to :meth:`alerts`."""
         from twin.camera import SceneObjects, heading_rad
 
         if t_s <= self._last_t:  # a new episode
@@ -274,20 +319,29 @@ class CameraSensor:
         self._last_t = t_s
         idx = np.nonzero(scanning)[0]
         self.frame_drones = idx
+        self._look = (t_s, xy[idx], emitter_xy, rng)
         if len(idx) == 0:
             self.frames = None
-            return np.zeros(0, dtype=np.int64), np.zeros((0, 2))
+            return None
         poses = np.column_stack([xy[idx], agl_m[idx], heading_rad(vel_mps[idx])])
         speed = np.hypot(vel_mps[idx, 0], vel_mps[idx, 1])
         objs = SceneObjects.from_world(intruder_ids, intruder_xy, intruder_kind, decoy_xy)
         n = len(idx)
         self.frames = self.camera.render(poses, speed, np.full(n, self.weather.visibility_m),
                                          np.full(n, self.weather.rain_mm_per_h), jam[idx], objs, rng)
-        det = self.detector.detect(self.frames, self.cfg.threshold)
+        return self.frames
+
+    def alerts(self, det) -> tuple[np.ndarray, np.ndarray]:
+        """Alerts from the detections ``det`` on the last :meth:`look`'s frames (None: no frames):
+        (drone index, ground position), confirmed, plus the false emitters' alerts."""
+        t_s, sxy, emitter_xy, rng = self._look
+        idx = self.frame_drones
+        if det is None:
+            return np.zeros(0, dtype=np.int64), np.zeros((0, 2))
         ok = self.confirmer.confirm(t_s, det.xy_m)
         drones, points = [idx[det.frame[ok]]], [det.xy_m[ok]]
         if len(emitter_xy):
-            d2 = ((xy[idx][:, None, :] - emitter_xy[None]) ** 2).sum(-1)
+            d2 = ((sxy[:, None, :] - emitter_xy[None]) ** 2).sum(-1)
             near = d2 <= self.decoys.emitter_range_m**2
             lam = self.decoys.emitter_rate_per_h * self.dt_s / 3600.0
             k = rng.poisson(lam, near.shape) * near
@@ -297,8 +351,8 @@ class CameraSensor:
         return np.concatenate(drones).astype(np.int64), np.concatenate(points).reshape(-1, 2)
 
 
-def make_sensor(scenario: Scenario, border_map: BorderMap):
-    """The sensor ``scenario.sensor.kind`` names."""
+def make_sensor(scenario: Scenario, border_map: BorderMap, like=None):
+    """The sensor ``scenario.sensor.kind`` names (a camera shares ``like``'s camera and detector)."""
     if scenario.sensor.kind == "camera":
-        return CameraSensor(scenario, border_map)
+        return CameraSensor(scenario, border_map, like)
     return AnalyticSensor(scenario, border_map)

@@ -1,6 +1,7 @@
 """The simulated world: drones in a pymunk space, altitude, energy, wind, intruders.
 
-One :class:`World` per env; :meth:`World.reset` rebuilds the pymunk space.
+A :class:`WorldBatch` holds K worlds of one scenario and steps them as one (the PettingZoo
+env is a batch of one); each :class:`World` resets on its own and rebuilds its pymunk space.
 Horizontal motion is pymunk: each drone is a dynamic circle; each physics substep
 its speed loop asks for m (v_cmd - v) / tau plus a feed-forward of the drag at the
 commanded airspeed, limited to the tilt-limited thrust m g tan(tilt_max), and
@@ -23,7 +24,8 @@ Time is simulation time; everything random comes from the generator handed to
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import numbers
+from dataclasses import dataclass, fields, replace
 
 import numpy as np
 import pymunk
@@ -42,6 +44,7 @@ from twin.wind import WindField
 
 DRONE_CT, OBSTACLE_CT = 1, 2
 DOCK_AGL_M = 0.5
+WORLD_GAP_M = 1e9  # worlds of a batch sit this far apart in the contact search's third coordinate
 _PV_LAYOUT = pb.get_body_layout(pb.BodyFields.POSITION | pb.BodyFields.VELOCITY)
 _AP_LAYOUT = pb.get_body_layout(pb.BodyFields.ANGLE | pb.BodyFields.POSITION)
 
@@ -73,24 +76,69 @@ class WorldStep:
     actions: np.ndarray  # (N, 5) float32, the clipped actions applied (zeros for drones not active)
 
 
+class _PerDrone:
+    """A per-drone array of a :class:`World`: its rows of the batch's (K N, ...) array.
+
+    Reading gives a view (writes through it reach the batch); assigning copies into those rows."""
+
+    def __init__(self, name: str):
+        self.name = name
+
+    def __get__(self, world, owner=None):
+        if world is None:
+            return self
+        return getattr(world.batch, self.name)[world.rows]
+
+    def __set__(self, world, value) -> None:
+        getattr(world.batch, self.name)[world.rows] = value
+
+
+# (name, trailing shape, dtype) of the per-drone state a batch holds for all its worlds
+DRONE_FIELDS = (
+    ("pos", (2,), float), ("vel", (2,), float), ("vz", (), float), ("alt_msl", (), float), ("agl", (), float),
+    ("battery_wh", (), float), ("status", (), np.int8), ("scanning", (), bool), ("broadcasting", (), bool),
+    ("docked", (), bool), ("in_no_fly", (), bool), ("jam", (), float), ("was_jammed", (), bool),
+    ("had_links", (), bool), ("command_ok", (), bool), ("energy_used_wh", (), float),
+    ("total_energy_wh", (), float), ("landing", (), bool), ("docked_s", (), float), ("wind_est", (2,), float),
+    ("wind_now", (2,), float),
+)
+
+
+class _Routed:
+    """Where a phase run over every world's drones at once sends its events: an event's drone is
+    the flat index (world * N + drone); ``append`` files it in that world's list, at that world's time."""
+
+    def __init__(self, events: list[list[Event]], t_s: list[float], n: int):
+        self.events, self.t_s, self.n = events, t_s, n
+
+    def append(self, ev: Event) -> None:
+        k, i = divmod(ev.drone, self.n)
+        self.events[k].append(replace(ev, t_s=self.t_s[k], drone=i))
+
+
 class World:
+    """One world of a :class:`WorldBatch`: its pymunk space, intruders, coverage, alerts and random
+    streams, and views of its drones' rows of the batch's arrays. Phases that need only this world
+    (collisions, losses, zones, intruders, sensing, radio links) run here; the batch runs the rest
+    for all its worlds at once."""
+
     FENCE_MARGIN_M = 1.0  # the geofence sits this far inside the map's bounding box
 
-    def __init__(self, scenario: Scenario, border_map: BorderMap | None = None):
-        self.sc = scenario
-        self.map = border_map or build_map(scenario.map, scenario.source_path or scenario.name)
-        self.power = RotorPowerModel.from_config(scenario.drone)
+    def __init__(self, batch: WorldBatch, index: int, like: World | None = None):
+        self.batch, self.index = batch, index
+        self.sc = scenario = batch.sc
+        self.map = batch.map
+        self.power, self.comms, self.autopilot = batch.power, batch.comms, batch.autopilot
         self.wind = WindField(scenario.wind, self.map, scenario.map.terrain_seed)
         self.coverage = Coverage(scenario, self.map)
-        self.sensor = make_sensor(scenario, self.map)
-        self.comms = Comms(scenario.comms, self.map)
-        self.autopilot = Autopilot(scenario, self.map.base_xy, self.power)
+        self.sensor = make_sensor(scenario, self.map, like.sensor if like else None)
         self.intruders = Intruders(scenario.intruders, self.map)
         self.decoys = Decoys(scenario.decoys, self.map)
         self.n = scenario.swarm.n_drones
-        self.max_force_n = tilt_thrust_n(scenario)
+        self.rows = slice(index * self.n, (index + 1) * self.n)
         self.dt_s = scenario.episode.control_dt_s
-        self.sub = scenario.episode.physics_substeps
+        self.t_s = 0.0
+        self.step_count = 0
         self.alerts_xy = np.zeros((0, 2))
         self.alerts_t = np.zeros(0)
         self.alerts_known = np.zeros((self.n, 0), dtype=bool)
@@ -109,33 +157,29 @@ class World:
         base_i = np.arange(n) % len(m.base_xy)
         ang = rng.uniform(0, 2 * np.pi, n)
         rad = sc.swarm.launch_spread_m * np.sqrt(rng.uniform(0, 1, n))
-        self.pos = m.base_xy[base_i] + np.stack([np.cos(ang), np.sin(ang)], 1) * rad[:, None]
+        pos = m.base_xy[base_i] + np.stack([np.cos(ang), np.sin(ang)], 1) * rad[:, None]
         x0, y0, x1, y1 = m.bounds
-        self.pos[:, 0] = np.clip(self.pos[:, 0], x0 + 1, x1 - 1)
-        self.pos[:, 1] = np.clip(self.pos[:, 1], y0 + 1, y1 - 1)
-        self.vel = np.zeros((n, 2))
-        self.vz = np.zeros(n)
-        self.alt_msl = m.elevation_at(self.pos) + sc.drone.start_agl_m
-        self.agl = self.alt_msl - m.elevation_at(self.pos)
+        pos[:, 0] = np.clip(pos[:, 0], x0 + 1, x1 - 1)
+        pos[:, 1] = np.clip(pos[:, 1], y0 + 1, y1 - 1)
+        self.pos = pos
+        self.vel = 0.0
+        self.vz = 0.0
+        self.alt_msl = m.elevation_at(pos) + sc.drone.start_agl_m
+        self.agl = self.alt_msl - m.elevation_at(pos)
         cap = sc.battery.capacity_wh
         frac = sc.battery.initial_fraction - rng.uniform(0, sc.battery.initial_spread, n)
         self.battery_wh = np.clip(frac, 0.0, 1.0) * cap
-        self.status = np.full(n, ACTIVE, dtype=np.int8)
-        self.scanning = np.zeros(n, dtype=bool)
-        self.broadcasting = np.zeros(n, dtype=bool)
-        self.docked = np.zeros(n, dtype=bool)
-        self.in_no_fly = np.zeros(n, dtype=bool)
-        self.jam = m.jamming_at(self.pos)
+        self.status = ACTIVE
+        for name in ("scanning", "broadcasting", "docked", "in_no_fly", "had_links", "landing"):
+            setattr(self, name, False)
+        self.jam = m.jamming_at(pos)
         self.was_jammed = self.jam > 0
-        self.nbr = np.full((n, sc.comms.max_messages_per_step), -1, dtype=np.int64)
-        self.had_links = np.zeros(n, dtype=bool)
-        self.command_ok = np.ones(n, dtype=bool)
-        self.energy_used_wh = np.zeros(n)
-        self.total_energy_wh = np.zeros(n)
+        self.nbr = -1
+        self.command_ok = True
+        for name in ("energy_used_wh", "total_energy_wh", "docked_s"):
+            setattr(self, name, 0.0)
         self.wind.reset(self.rng_wind)
-        self.autopilot.reset(n)
-        self.landing = np.zeros(n, dtype=bool)
-        self.docked_s = np.zeros(n)
+        self.autopilot.reset_rows(self.rows)
         self.coverage.reset(n)
         self.decoys.reset(self.rng_intruders)
         spawned = self.intruders.reset(self.rng_intruders)
@@ -234,130 +278,13 @@ class World:
         out.set_float_buf(rows.tobytes())
         pb.set_space_bodies(self.space, pb.BodyFields.FORCE, out)
 
-    def _geofence(self) -> None:
-        x0, y0, x1, y1 = self.map.bounds
-        lo, hi = np.array([x0 + 1.0, y0 + 1.0]), np.array([x1 - 1.0, y1 - 1.0])
-        out = np.nonzero(((self.pos < lo) | (self.pos > hi)).any(1) & self.alive)[0]
-        for i in out:
+    def _fence(self, idx: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
+        """Stop drones ``idx`` (outside [lo, hi]) at the fence: clip the position, zero the outward speed."""
+        for i in idx:
             p = np.clip(self.pos[i], lo, hi)
             v = np.where((self.pos[i] < lo) | (self.pos[i] > hi), 0.0, self.vel[i])
             self.bodies[i].position, self.bodies[i].velocity = tuple(p), tuple(v)
             self.pos[i], self.vel[i] = p, v
-
-    def _swept_contacts(self, p_prev: np.ndarray, alive: np.ndarray) -> None:
-        idx = np.nonzero(alive & ~self.docked)[0]
-        if len(idx) < 2:
-            return
-        r2 = 2 * self.sc.drone.radius_m
-        move = _norm(self.pos[idx] - p_prev[idx]).max()
-        pairs = cKDTree(self.pos[idx]).query_pairs(r2 + 2 * move, output_type="ndarray")
-        if len(pairs) == 0:
-            return
-        a, b = idx[pairs[:, 0]], idx[pairs[:, 1]]
-        d0 = p_prev[a] - p_prev[b]
-        dd = (self.pos[a] - self.pos[b]) - d0
-        t = np.clip(-(d0 * dd).sum(1) / np.maximum((dd * dd).sum(1), 1e-12), 0.0, 1.0)
-        closest = _norm(d0 + t[:, None] * dd)
-        hit = (closest < r2) & (np.abs(self.alt_msl[a] - self.alt_msl[b]) < r2)
-        self._crashed_now.update(a[hit].tolist())
-        self._crashed_now.update(b[hit].tolist())
-
-    def step(self, actions: np.ndarray) -> WorldStep:
-        """Advance one control step. ``actions``: (N, 5) in [-1, 1]; rows of lost drones ignored.
-
-        Phases in order: actuate (the autopilot's failsafes override the policy), physics
-        substeps, docking and losses, zones, intruders, coverage and sensing, comms."""
-        t = self.t_s + self.dt_s
-        events: list[Event] = []
-        alive0, a, v_cmd, climb_cmd = self._actuate(t, actions, events)
-        over_base = self._physics(alive0, v_cmd, climb_cmd)
-        self.t_s = t
-        self.step_count += 1
-        self._dock(t, alive0, over_base, events)
-        lost = self._losses(t, alive0, events)
-        alive = self.alive
-        self._zones(t, alive, events)
-        self._move_intruders(t, alive, events)
-        new, red, refresh = self.coverage.scan(t, self.pos, self.agl, self.scanning)
-        detections, false_alarms, (a_xy, a_drone, a_match, a_first) = self._detect(t, events)
-        self._comms(t, alive, events)
-        return WorldStep(
-            alive_before=alive0,
-            lost=lost,
-            new_cells=new,
-            redundant_cells=red,
-            refresh_cells=refresh,
-            detections=detections,
-            false_alarms=false_alarms,
-            alert_xy_m=a_xy,
-            alert_drone=a_drone,
-            alert_intruder=a_match,
-            alert_first=a_first,
-            events=events,
-            actions=a.astype(np.float32),
-        )
-
-    def _actuate(self, t: float, actions: np.ndarray, events: list[Event]) -> tuple[np.ndarray, ...]:
-        """Clip the actions and turn them into commands: (alive before the step, clipped
-        actions, horizontal velocity command (N, 2) m/s, climb command (N,) m/s), after the
-        autopilot's overrides. Sets the scanning and broadcasting switches."""
-        d = self.sc.drone
-        alive0 = self.alive.copy()
-        a = np.clip(np.nan_to_num(actions, nan=0.0), -1.0, 1.0)
-        a[~alive0] = 0.0
-        v_cmd = a[:, 0:2] * d.max_speed_mps
-        sp = _norm(v_cmd)[:, None]
-        v_cmd = np.where(sp > d.max_speed_mps, v_cmd / np.maximum(sp, 1e-9) * d.max_speed_mps, v_cmd)
-        climb_cmd = a[:, 2] * d.max_climb_mps
-        self.scanning = alive0 & (a[:, 3] > 0)
-        self.broadcasting = alive0 & (a[:, 4] > 0)
-        self._wind_est = self.wind.mean_at(self.pos, self.agl)  # what the autopilot estimates
-        self.landing = self.autopilot.command(t, self, self._wind_est, v_cmd, climb_cmd, events)
-        return alive0, a, v_cmd, climb_cmd
-
-    def _physics(self, alive0: np.ndarray, v_cmd: np.ndarray, climb_cmd: np.ndarray) -> np.ndarray:
-        """Run the physics substeps of one control step; return which drones end it over a base."""
-        h = self.dt_s / self.sub
-        self.energy_used_wh = np.zeros(self.n)
-        over_base = np.zeros(self.n, dtype=bool)
-        self._get_bodies()
-        # the wind is sampled once per control step and held over the substeps (gusts change
-        # over seconds and hundreds of metres; a drone moves at most a few metres per substep)
-        self._wind = self._wind_est + self.wind.gust_at(self.pos)
-        self.wind.step(self.dt_s, self.rng_wind)
-        for _ in range(self.sub):
-            over_base = self._substep(h, alive0, v_cmd, climb_cmd)
-        self.total_energy_wh += self.energy_used_wh
-        return over_base
-
-    def _substep(self, h: float, alive0: np.ndarray, v_cmd: np.ndarray, climb_cmd: np.ndarray) -> np.ndarray:
-        """One physics substep of ``h`` seconds; return which drones are over a base."""
-        over_base, grounded = self._climb(h, alive0, climb_cmd)
-        air_speed = self._apply_forces(h, alive0, v_cmd, grounded)
-        p_prev = self.pos.copy()
-        self.space.step(h)
-        self._get_bodies()
-        self._geofence()
-        self._swept_contacts(p_prev, alive0)
-        self.alt_msl = self.alt_msl + self.vz * h
-        self._draw_energy(h, alive0, grounded, air_speed)
-        elev = self.map.elevation_at(self.pos)
-        ground_ok = (over_base | self.landing) & (self.alt_msl < elev)
-        self.alt_msl = np.where(ground_ok, elev, self.alt_msl)
-        self.agl = self.alt_msl - elev
-        return over_base
-
-    def _climb(self, h: float, alive0: np.ndarray, climb_cmd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Autopilot climb rate within the AGL band (down to the ground over a base); set ``vz``
-        and return (over a base, grounded on a pad)."""
-        d = self.sc.drone
-        over_base = self.over_base()
-        floor = np.where(over_base | self.landing, 0.0, d.min_agl_m)
-        lo = np.clip((floor - self.agl) / h, -d.max_climb_mps, d.max_climb_mps)
-        hi = np.clip((d.max_agl_m - self.agl) / h, -d.max_climb_mps, d.max_climb_mps)
-        self.vz = np.where(alive0, np.clip(climb_cmd, lo, np.maximum(lo, hi)), 0.0)
-        grounded = alive0 & over_base & (self.agl <= DOCK_AGL_M) & (self.vz <= 0.0)
-        return over_base, grounded
 
     def place(self, i: int, xy, agl_m: float) -> None:
         """Teleport drone ``i`` to ``xy`` at ``agl_m``, at rest (tests and the fidelity measurements)."""
@@ -369,52 +296,33 @@ class World:
 
     def over_base(self) -> np.ndarray:
         """(N,) bool: within a base's radius (horizontally)."""
-        m = self.map
-        db2 = ((self.pos[:, None, :] - m.base_xy[None]) ** 2).sum(-1)
-        return (db2 <= m.base_radius_m[None] ** 2).any(1)
+        return _over_base(self.map, self.pos)
 
     def on_pad(self) -> np.ndarray:
         """(N,) bool: live and on a pad now (over a base and low enough to dock)."""
         return self.alive & self.over_base() & (self.agl <= DOCK_AGL_M)
 
-    def _apply_forces(self, h: float, alive0: np.ndarray, v_cmd: np.ndarray, grounded: np.ndarray) -> np.ndarray:
-        """Set the speed loop's thrust plus drag on each body; return the airspeed (N,) m/s.
+    def step(self, actions: np.ndarray) -> WorldStep:
+        """Advance this world one control step (it must be its batch's only world): see :meth:`WorldBatch.step`."""
+        if self.batch.k != 1:
+            raise ValueError("World.step: this world is one of a batch of "
+                             f"{self.batch.k}; step the batch (WorldBatch.step)")
+        return self.batch.step(np.asarray(actions)[None])[0]
 
-        The speed loop is proportional with a drag feed-forward: it asks for
-        m (v_cmd - v) / tau + c |v_cmd - w_est| (v_cmd - w_est), w_est the mean wind it
-        estimates, so it holds the commanded ground velocity in steady wind; the total is
-        limited to the tilt-limited thrust, beyond which the drone loses ground."""
-        d = self.sc.drone
-        w_est, wind = self._wind_est, self._wind
-        air = self.vel - wind
-        air_speed = _norm(air)
-        air_cmd = v_cmd - w_est
-        c = self.power.parasite_coeff
-        f_ctrl = d.mass_kg * (v_cmd - self.vel) / d.velocity_time_constant_s
-        f_ctrl += c * _norm(air_cmd)[:, None] * air_cmd
-        fn = _norm(f_ctrl)[:, None]
-        f_ctrl = np.where(fn > self.max_force_n, f_ctrl / np.maximum(fn, 1e-9) * self.max_force_n, f_ctrl)
-        f_drag = -c * air_speed[:, None] * air
-        force = f_ctrl + f_drag
-        force[grounded] = -d.mass_kg * self.vel[grounded] / h  # on the pad: held in place
-        force[~alive0] = 0.0
-        self._set_forces(force)
-        return air_speed
-
-    def _draw_energy(self, h: float, alive0: np.ndarray, grounded: np.ndarray, air_speed: np.ndarray) -> None:
-        """Battery drain over ``h`` seconds (avionics only on a pad, which also charges, or
-        swaps the pack for a full one after ``swap_time_s`` on the pad)."""
-        bat = self.sc.battery
-        p_air = self.power.battery_power_w(air_speed, self.vz, self.scanning, self.broadcasting)
-        p = np.where(grounded, self.power.avionics_w, p_air) * alive0
-        self.energy_used_wh += p * h / 3600.0
-        self.docked_s = np.where(grounded, self.docked_s + h, 0.0)
-        if bat.swap_time_s > 0:
-            swapped = grounded & (self.docked_s >= bat.swap_time_s) & (self.docked_s - h < bat.swap_time_s)
-            self.battery_wh = np.where(swapped, bat.capacity_wh, self.battery_wh - p * h / 3600.0)
-            return
-        charge = np.where(grounded, bat.charge_w, 0.0)
-        self.battery_wh = np.minimum(self.battery_wh + (charge - p) * h / 3600.0, bat.capacity_wh)
+    def _after_physics(self, t: float, alive0: np.ndarray, over_base: np.ndarray, events: list[Event]):
+        """The phases of a step after the physics, up to the sensor's look: docking and losses,
+        zones, intruders, coverage. Returns ((lost, new, redundant, refresh), the camera frames
+        to detect on or None)."""
+        self.t_s = t
+        self.step_count += 1
+        self._dock(t, alive0, over_base, events)
+        lost = self._losses(t, alive0, events)
+        alive = self.alive
+        self._zones(t, alive, events)
+        self._move_intruders(t, alive, events)
+        new, red, refresh = self.coverage.scan(t, self.pos, self.agl, self.scanning)
+        frames = self._look(t)
+        return (lost, new, red, refresh), frames
 
     def _dock(self, t: float, alive0: np.ndarray, over_base: np.ndarray, events: list[Event]) -> None:
         """Drones on a pad dock (and stop scanning); events for the ones that docked or left."""
@@ -500,15 +408,22 @@ class World:
         for i in exited:
             events.append(Event(t, "exit", intruder=i, text="detected" if it.detected[i] else "missed"))
 
-    def _detect(self, t: float, events: list[Event]) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, ...]]:
-        """Sensing: alerts from the scanning drones, matched to intruders and merged with recent ones.
-        Returns per-drone detections and false alarms, and the kept alerts (xy, drone, intruder, first)."""
-        sc, it = self.sc, self.intruders
+    def _look(self, t: float):
+        """The sensor's look from the scanning drones: the camera's frames (None: no frames to detect on)."""
+        it = self.intruders
         half = self.coverage.half_width_m(self.agl)
         act = np.nonzero(it.active)[0]
-        a_drone, a_xy = self.sensor.detect(self.pos, self.agl, half, self.scanning, it.xy[act],
-                                           self.decoys.xy, self.decoys.emitter_xy, self.rng_sensor, vel_mps=self.vel,
-                                           jam=self.jam, intruder_ids=act, intruder_kind=it.kind[act], t_s=t)
+        return self.sensor.look(self.pos, self.agl, half, self.scanning, it.xy[act], self.decoys.xy,
+                                self.decoys.emitter_xy, self.rng_sensor, vel_mps=self.vel, jam=self.jam,
+                                intruder_ids=act, intruder_kind=it.kind[act], t_s=t)
+
+    def _detect(self, t: float, events: list[Event], det) -> tuple[np.ndarray, np.ndarray, tuple[np.ndarray, ...]]:
+        """Alerts from the look (``det``: the detector's detections on its frames), matched to intruders
+        and merged with recent ones. Returns per-drone detections and false alarms, and the kept
+        alerts (xy, drone, intruder, first)."""
+        sc, it = self.sc, self.intruders
+        act = np.nonzero(it.active)[0]
+        a_drone, a_xy = self.sensor.alerts(det)
         a_match = match_alerts(a_xy, it.xy[act], act, sc.sensor.match_radius_m)
         merged = np.zeros(len(a_xy), dtype=bool)
         if sc.sensor.alert_merge_s > 0:
@@ -544,13 +459,17 @@ class World:
                                     text=f"time to detect {t - it.spawn_t[j]:.0f} s"))
         return detections, false_alarms, a_first
 
-    def _comms(self, t: float, alive: np.ndarray, events: list[Event]) -> None:
-        """Links, knowledge and alert sharing, and orders from the bases."""
+    def _links(self, t: float, alive: np.ndarray, events: list[Event]) -> None:
+        """This step's radio links (``nbr``), with comms-loss events."""
         self.nbr, in_range = self.comms.links(self.pos, self.alt_msl, alive, self.broadcasting, self.rng_comms)
         heard = (self.nbr >= 0).any(1)
         for i in np.nonzero(alive & self.broadcasting & in_range & ~heard & self.had_links)[0]:
             events.append(Event(t, "comms_loss", drone=int(i)))
         self.had_links = heard
+
+    def _share(self, alive: np.ndarray) -> None:
+        """Coverage knowledge and alerts shared over this step's links, and whether the bases'
+        orders reach each drone."""
         self.coverage.knowledge = self.comms.merge(self.coverage.knowledge, self.nbr)
         if self.alerts_known.shape[1]:
             self.alerts_known = self.comms.merge(self.alerts_known, self.nbr, op=np.logical_or)
@@ -563,3 +482,258 @@ class World:
         known_new = np.zeros((self.n, len(xy)), dtype=bool)
         known_new[drone, np.arange(len(xy))] = True
         self.alerts_known = np.concatenate([self.alerts_known[:, keep], known_new], axis=1)
+
+
+for _field in (*(f[0] for f in DRONE_FIELDS), "nbr"):
+    setattr(World, _field, _PerDrone(_field))
+
+
+def _over_base(m: BorderMap, pos: np.ndarray) -> np.ndarray:
+    """(M,) bool: each point within a base's radius (horizontally)."""
+    db2 = ((pos[:, None, :] - m.base_xy[None]) ** 2).sum(-1)
+    return (db2 <= m.base_radius_m[None] ** 2).any(1)
+
+
+class WorldBatch:
+    """K worlds of one scenario stepped as one: the per-drone state of all of them in (K N, ...)
+    arrays (world k's drones are rows k N .. k N + N - 1), so the speed loop, drag, climb,
+    energy and autopilot run once for every drone of every world. Each
+    :class:`World` keeps what is its own (pymunk space, intruders, coverage, alerts, random
+    streams) and is reset on its own. Every operation on the batch's arrays is elementwise per
+    drone, and each world draws from its own streams in the order a single world does, so world k
+    of a batch is bit-identical to a single world reset with the same generator."""
+
+    def __init__(self, scenario: Scenario, n_worlds: int = 1, border_map: BorderMap | None = None):
+        if isinstance(n_worlds, bool) or not isinstance(n_worlds, numbers.Integral) or n_worlds < 1:
+            raise ValueError(f"WorldBatch: n_worlds must be an int >= 1, got {n_worlds!r:.40}")
+        self.sc, self.k = scenario, int(n_worlds)
+        self.map = border_map or build_map(scenario.map, scenario.source_path or scenario.name)
+        self.power = RotorPowerModel.from_config(scenario.drone)
+        self.comms = Comms(scenario.comms, self.map)
+        self.autopilot = Autopilot(scenario, self.map.base_xy, self.power)
+        self.n = n = scenario.swarm.n_drones
+        self.max_force_n = tilt_thrust_n(scenario)
+        self.dt_s = scenario.episode.control_dt_s
+        self.sub = scenario.episode.physics_substeps
+        self.FENCE_MARGIN_M = World.FENCE_MARGIN_M
+        self.shared: dict = {}  # what the env views of its worlds derive from the scenario alike, built once
+        rows = self.k * n
+        for name, shape, dtype in DRONE_FIELDS:
+            setattr(self, name, np.zeros((rows, *shape), dtype=dtype))
+        self.nbr = np.full((rows, scenario.comms.max_messages_per_step), -1, dtype=np.int64)
+        self.autopilot.reset(rows)
+        self.worlds = [World(self, 0)]
+        self.worlds += [World(self, k, like=self.worlds[0]) for k in range(1, self.k)]
+        self._mean_wind = self.worlds[0].wind  # the mean field is the scenario's, the same in every world
+
+    @property
+    def alive(self) -> np.ndarray:
+        return self.status == ACTIVE
+
+    def over_base(self) -> np.ndarray:
+        """(K N,) bool: within a base's radius (horizontally)."""
+        return _over_base(self.map, self.pos)
+
+    def on_pad(self) -> np.ndarray:
+        """(K N,) bool: live and on a pad now (over a base and low enough to dock)."""
+        return self.alive & self.over_base() & (self.agl <= DOCK_AGL_M)
+
+    def reset(self, k: int, rng: np.random.Generator) -> list[Event]:
+        """Start a new episode in world ``k`` from ``rng``; the others go on."""
+        return self.worlds[k].reset(rng)
+
+    def step(self, actions: np.ndarray) -> list[WorldStep]:
+        """Advance every world one control step. ``actions``: (K, N, 5) in [-1, 1]; rows of lost
+        drones ignored. Returns one :class:`WorldStep` per world.
+
+        Phases in order: actuate (the autopilot's failsafes override the policy), physics
+        substeps, docking and losses, zones, intruders, coverage and sensing, comms."""
+        actions = np.asarray(actions).reshape(self.k * self.n, -1)
+        t = [w.t_s + self.dt_s for w in self.worlds]
+        events: list[list[Event]] = [[] for _ in self.worlds]
+        alive0, a, v_cmd, climb_cmd = self._actuate(actions, _Routed(events, t, self.n))
+        over_base = self._physics(alive0, v_cmd, climb_cmd)
+        after = [w._after_physics(t[k], alive0[w.rows], over_base[w.rows], events[k])
+                 for k, w in enumerate(self.worlds)]
+        dets = self._detect_all([frames for _, frames in after])
+        after = [(*cov, *w._detect(t[k], events[k], det))
+                 for k, (w, (cov, _), det) in enumerate(zip(self.worlds, after, dets, strict=True))]
+        self._comms(t, events)
+        a = a.astype(np.float32)
+        return [WorldStep(alive_before=alive0[w.rows], lost=lost, new_cells=new, redundant_cells=red,
+                          refresh_cells=refresh, detections=det, false_alarms=fa, alert_xy_m=a_xy,
+                          alert_drone=a_drone, alert_intruder=a_match, alert_first=a_first, events=events[k],
+                          actions=a[w.rows])
+                for k, (w, (lost, new, red, refresh, det, fa, (a_xy, a_drone, a_match, a_first)))
+                in enumerate(zip(self.worlds, after, strict=True))]
+
+    def _detect_all(self, frames: list) -> list:
+        """The detector on every world's frames in one call; per world its detections (frame
+        indices its own), or None where it had no frames."""
+        have = [f for f in frames if f is not None]
+        if not have:
+            return [None] * self.k
+        from twin.camera import Frames
+        from twin.detector import Detections
+
+        detector = self.worlds[0].sensor.detector
+        if len(have) == 1:
+            det = detector.detect(have[0], self.sc.sensor.threshold)
+            return [det if f is not None else None for f in frames]
+        joined = Frames(**{f.name: np.concatenate([getattr(x, f.name) for x in have]) for f in fields(Frames)})
+        det = detector.detect(joined, self.sc.sensor.threshold)
+        out, start = [], 0
+        for f in frames:
+            if f is None:
+                out.append(None)
+                continue
+            stop = start + len(f.images)
+            k = (det.frame >= start) & (det.frame < stop)
+            out.append(Detections(det.frame[k] - start, det.score[k], det.uv_px[k], det.xy_m[k]))
+            start = stop
+        return out
+
+    def _actuate(self, actions: np.ndarray, events: _Routed) -> tuple[np.ndarray, ...]:
+        """Clip the actions and turn them into commands: (alive before the step, clipped
+        actions, horizontal velocity command (K N, 2) m/s, climb command (K N,) m/s), after the
+        autopilot's overrides. Sets the scanning and broadcasting switches."""
+        d = self.sc.drone
+        alive0 = self.alive.copy()
+        a = np.clip(np.nan_to_num(actions, nan=0.0), -1.0, 1.0)
+        a[~alive0] = 0.0
+        v_cmd = a[:, 0:2] * d.max_speed_mps
+        sp = _norm(v_cmd)[:, None]
+        v_cmd = np.where(sp > d.max_speed_mps, v_cmd / np.maximum(sp, 1e-9) * d.max_speed_mps, v_cmd)
+        climb_cmd = a[:, 2] * d.max_climb_mps
+        self.scanning = alive0 & (a[:, 3] > 0)
+        self.broadcasting = alive0 & (a[:, 4] > 0)
+        self.wind_est = self._mean_wind.mean_at(self.pos, self.agl)  # what the autopilot estimates
+        self.landing = self.autopilot.command(float("nan"), self, self.wind_est, v_cmd, climb_cmd, events)
+        return alive0, a, v_cmd, climb_cmd
+
+    def _physics(self, alive0: np.ndarray, v_cmd: np.ndarray, climb_cmd: np.ndarray) -> np.ndarray:
+        """Run the physics substeps of one control step; return which drones end it over a base."""
+        h = self.dt_s / self.sub
+        self.energy_used_wh = np.zeros(self.k * self.n)
+        over_base = np.zeros(self.k * self.n, dtype=bool)
+        # the wind is sampled once per control step and held over the substeps (gusts change
+        # over seconds and hundreds of metres; a drone moves at most a few metres per substep)
+        for w in self.worlds:
+            w._get_bodies()
+            w.wind_now = w.wind_est + w.wind.gust_at(w.pos)
+            w.wind.step(self.dt_s, w.rng_wind)
+        for _ in range(self.sub):
+            over_base = self._substep(h, alive0, v_cmd, climb_cmd)
+        self.total_energy_wh += self.energy_used_wh
+        return over_base
+
+    def _substep(self, h: float, alive0: np.ndarray, v_cmd: np.ndarray, climb_cmd: np.ndarray) -> np.ndarray:
+        """One physics substep of ``h`` seconds; return which drones are over a base."""
+        over_base, grounded = self._climb(h, alive0, climb_cmd)
+        air_speed, force = self._forces(h, alive0, v_cmd, grounded)
+        p_prev = self.pos.copy()
+        for w in self.worlds:
+            w._set_forces(force[w.rows])
+            w.space.step(h)
+            w._get_bodies()
+        self._geofence()
+        self._swept_contacts(p_prev, alive0)
+        self.alt_msl = self.alt_msl + self.vz * h
+        self._draw_energy(h, alive0, grounded, air_speed)
+        elev = self.map.elevation_at(self.pos)
+        ground_ok = (over_base | self.landing) & (self.alt_msl < elev)
+        self.alt_msl = np.where(ground_ok, elev, self.alt_msl)
+        self.agl = self.alt_msl - elev
+        return over_base
+
+    def _geofence(self) -> None:
+        """Stop the live drones that left the map's box (less 1 m) at its edge."""
+        x0, y0, x1, y1 = self.map.bounds
+        lo, hi = np.array([x0 + 1.0, y0 + 1.0]), np.array([x1 - 1.0, y1 - 1.0])
+        out = np.nonzero(((self.pos < lo) | (self.pos > hi)).any(1) & self.alive)[0]
+        if len(out):
+            k = out // self.n
+            for kk in np.unique(k).tolist():
+                self.worlds[kk]._fence(out[k == kk] - kk * self.n, lo, hi)
+
+    def _swept_contacts(self, p_prev: np.ndarray, alive: np.ndarray) -> None:
+        """Crashes between drones whose straight paths over the substep came within two radii at
+        overlapping altitude. Candidate pairs come from one k-d tree over every world, the world
+        index as a third coordinate 1e9 m apart (no pair joins two worlds; within a world the
+        distances are the 2D ones), searched within the largest move of any drone: a superset of
+        each world's own candidates, and the exact test below decides."""
+        idx = np.nonzero(alive & ~self.docked)[0]
+        if len(idx) < 2:
+            return
+        r2 = 2 * self.sc.drone.radius_m
+        move = _norm(self.pos[idx] - p_prev[idx]).max()
+        pts = np.column_stack([self.pos[idx], (idx // self.n) * WORLD_GAP_M])
+        pairs = cKDTree(pts).query_pairs(r2 + 2 * move, output_type="ndarray")
+        if len(pairs) == 0:
+            return
+        a, b = idx[pairs[:, 0]], idx[pairs[:, 1]]
+        d0 = p_prev[a] - p_prev[b]
+        dd = (self.pos[a] - self.pos[b]) - d0
+        t = np.clip(-(d0 * dd).sum(1) / np.maximum((dd * dd).sum(1), 1e-12), 0.0, 1.0)
+        closest = _norm(d0 + t[:, None] * dd)
+        hit = (closest < r2) & (np.abs(self.alt_msl[a] - self.alt_msl[b]) < r2)
+        for i in (*a[hit].tolist(), *b[hit].tolist()):
+            k, j = divmod(i, self.n)
+            self.worlds[k]._crashed_now.add(j)
+
+    def _climb(self, h: float, alive0: np.ndarray, climb_cmd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Autopilot climb rate within the AGL band (down to the ground over a base); set ``vz``
+        and return (over a base, grounded on a pad)."""
+        d = self.sc.drone
+        over_base = self.over_base()
+        floor = np.where(over_base | self.landing, 0.0, d.min_agl_m)
+        lo = np.clip((floor - self.agl) / h, -d.max_climb_mps, d.max_climb_mps)
+        hi = np.clip((d.max_agl_m - self.agl) / h, -d.max_climb_mps, d.max_climb_mps)
+        self.vz = np.where(alive0, np.clip(climb_cmd, lo, np.maximum(lo, hi)), 0.0)
+        grounded = alive0 & over_base & (self.agl <= DOCK_AGL_M) & (self.vz <= 0.0)
+        return over_base, grounded
+
+    def _forces(self, h: float, alive0: np.ndarray, v_cmd: np.ndarray, grounded: np.ndarray):
+        """The speed loop's thrust plus drag on each body, (K N, 2) N, and the airspeed (K N,) m/s.
+
+        The speed loop is proportional with a drag feed-forward: it asks for
+        m (v_cmd - v) / tau + c |v_cmd - w_est| (v_cmd - w_est), w_est the mean wind it
+        estimates, so it holds the commanded ground velocity in steady wind; the total is
+        limited to the tilt-limited thrust, beyond which the drone loses ground."""
+        d = self.sc.drone
+        air = self.vel - self.wind_now
+        air_speed = _norm(air)
+        air_cmd = v_cmd - self.wind_est
+        c = self.power.parasite_coeff
+        f_ctrl = d.mass_kg * (v_cmd - self.vel) / d.velocity_time_constant_s
+        f_ctrl += c * _norm(air_cmd)[:, None] * air_cmd
+        fn = _norm(f_ctrl)[:, None]
+        f_ctrl = np.where(fn > self.max_force_n, f_ctrl / np.maximum(fn, 1e-9) * self.max_force_n, f_ctrl)
+        f_drag = -c * air_speed[:, None] * air
+        force = f_ctrl + f_drag
+        force[grounded] = -d.mass_kg * self.vel[grounded] / h  # on the pad: held in place
+        force[~alive0] = 0.0
+        return air_speed, force
+
+    def _draw_energy(self, h: float, alive0: np.ndarray, grounded: np.ndarray, air_speed: np.ndarray) -> None:
+        """Battery drain over ``h`` seconds (avionics only on a pad, which also charges, or
+        swaps the pack for a full one after ``swap_time_s`` on the pad)."""
+        bat = self.sc.battery
+        p_air = self.power.battery_power_w(air_speed, self.vz, self.scanning, self.broadcasting)
+        p = np.where(grounded, self.power.avionics_w, p_air) * alive0
+        self.energy_used_wh += p * h / 3600.0
+        self.docked_s = np.where(grounded, self.docked_s + h, 0.0)
+        if bat.swap_time_s > 0:
+            swapped = grounded & (self.docked_s >= bat.swap_time_s) & (self.docked_s - h < bat.swap_time_s)
+            self.battery_wh = np.where(swapped, bat.capacity_wh, self.battery_wh - p * h / 3600.0)
+            return
+        charge = np.where(grounded, bat.charge_w, 0.0)
+        self.battery_wh = np.minimum(self.battery_wh + (charge - p) * h / 3600.0, bat.capacity_wh)
+
+    def _comms(self, t: list[float], events: list[list[Event]]) -> None:
+        """Links, knowledge and alert sharing, and orders from the bases: each world's own (a
+        merge over one world's rows keeps in cache; over the whole batch it was 6x slower)."""
+        alive = self.alive
+        for k, w in enumerate(self.worlds):
+            w._links(t[k], alive[w.rows], events[k])
+            w._share(alive[w.rows])

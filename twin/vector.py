@@ -1,0 +1,109 @@
+"""``BatchEnv``: K copies of the border env stepped as one batch, with dense array I/O for learners.
+
+    env = BatchEnv("normal", seeds=[11, 12, 13])     # K = 3 worlds, one seed stream each
+    obs, alive, state = env.reset()                  # (K, N, obs_dim) float32, (K, N) bool, (K, state_dim)
+    (obs, alive, state), done = env.step(actions)    # actions (K, N, 5); discrete=True: (K, N) ints
+    acted, reward, terminated, truncated, next_obs, next_state, infos = done
+
+The K worlds live in one :class:`twin.world.WorldBatch` (physics, energy and the autopilot run
+once for all K x N drones); each world has its own :class:`twin.env.BorderEnv` view for
+observations, rewards and records, so a world of the batch is bit-identical to a single env
+reset with the same seed and given the same actions (``tests/test_vector.py``).
+
+Copy k draws its episode seeds from ``numpy.random.default_rng(seeds[k])``; a finished episode
+resets that copy at once and the others go on. ``acted[k, i]``: drone i was flying before the
+step (the transition is for it); ``terminated[k, i]``: it was lost in the step;
+``truncated[k, i]``: the episode hit its time limit with it flying (bootstrap from
+``next_obs``, its real final observation, while ``obs`` is already the next episode's).
+``infos[k]`` is {} unless copy k's episode ended in the step, then ``"episode"`` (the metrics
+summary, :meth:`twin.metrics.EpisodeMetrics.summary`, plus ``episode_reward``, the team's
+summed reward) and ``"reward_terms"`` (each term summed over drones and steps).
+Rows of drones not flying are ignored in ``actions``; the caller checks the rest
+(``agents.vec.VecEnv`` does, naming the copy and the drone).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from twin.config import Scenario, load_scenario
+from twin.env import REWARD_TERMS, BorderEnv
+from twin.metrics import EpisodeMetrics
+from twin.records import ACTIVE
+from twin.world import WorldBatch
+from twin.wrappers import action_table
+
+
+class BatchEnv:
+    def __init__(self, scenario: str | Scenario, seeds: list[int], discrete: bool = False):
+        sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
+        self.scenario = sc
+        self.batch = WorldBatch(sc, len(seeds))
+        self.envs = [BorderEnv(sc, self.batch, k) for k in range(self.batch.k)]
+        self.rngs = [np.random.default_rng(s) for s in seeds]
+        self.metrics = [EpisodeMetrics() for _ in self.envs]
+        for env, m in zip(self.envs, self.metrics, strict=True):
+            env.add_listener(m)
+        self.n = self.batch.n
+        self.obs_dim, self.state_dim = self.envs[0].obs_dim, self.envs[0].state_dim
+        self.table = action_table() if discrete else None
+        self.alive = np.zeros((self.batch.k, self.n), dtype=bool)
+        self._ep_reward = [0.0] * self.batch.k
+        self._ep_terms = [dict.fromkeys(REWARD_TERMS, 0.0) for _ in self.envs]
+
+    def reset(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Start a new episode in every copy: (obs, alive, state)."""
+        cur = [self._reset_copy(k) for k in range(self.batch.k)]
+        return tuple(np.stack(x) for x in zip(*cur, strict=True))
+
+    def _reset_copy(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        env = self.envs[k]
+        self._ep_reward[k] = 0.0
+        self._ep_terms[k] = dict.fromkeys(REWARD_TERMS, 0.0)
+        obs, _ = env.reset(seed=int(self.rngs[k].integers(0, 2**31 - 1)))
+        self.alive[k] = env.world.alive
+        return self._dense(env, obs), self.alive[k].copy(), env.state()
+
+    def _dense(self, env: BorderEnv, obs: dict) -> np.ndarray:
+        o = np.zeros((self.n, self.obs_dim), dtype=np.float32)
+        for a, v in obs.items():
+            o[env.agent_index[a]] = v
+        return o
+
+    def step(self, actions: np.ndarray):
+        """Step every copy; see the module docstring for what comes back."""
+        a = self.table[np.asarray(actions, dtype=np.intp)] if self.table is not None else np.asarray(actions)
+        a = np.where((self.batch.status == ACTIVE).reshape(self.batch.k, self.n, 1), a, 0.0).astype(np.float64)
+        outs = self.batch.step(a)
+        cur, done = [], []
+        for k, (env, out) in enumerate(zip(self.envs, outs, strict=True)):
+            c, d = self._finish(k, env, env._finish_step(out))
+            cur.append(c)
+            done.append(d)
+        cur = tuple(np.stack(x) for x in zip(*cur, strict=True))
+        acted, rew, term, trunc, nobs, nstate, infos = zip(*done, strict=True)
+        return cur, (np.stack(acted), np.stack(rew), np.stack(term), np.stack(trunc), np.stack(nobs),
+                     np.stack(nstate), list(infos))
+
+    def _finish(self, k: int, env: BorderEnv, result):
+        obs, rew, term, trunc, infos = result
+        acted = self.alive[k].copy()
+        r = np.zeros(self.n, dtype=np.float32)
+        terminated, truncated = np.zeros(self.n, dtype=bool), np.zeros(self.n, dtype=bool)
+        terms = self._ep_terms[k]
+        for a, v in rew.items():
+            i = env.agent_index[a]
+            r[i], terminated[i], truncated[i] = v, term[a], trunc[a]
+            for name, x in infos[a]["reward_terms"].items():
+                terms[name] += x
+        self._ep_reward[k] += float(r.sum())
+        next_obs, next_state = self._dense(env, obs), env.state()
+        info = {}
+        if env.agents:
+            self.alive[k] = env.world.alive
+            cur = (next_obs, self.alive[k].copy(), next_state)
+        else:
+            info = {"episode": {**self.metrics[k].summary(), "episode_reward": self._ep_reward[k]},
+                    "reward_terms": dict(terms)}
+            cur = self._reset_copy(k)
+        return cur, (acted, r, terminated, truncated, next_obs, next_state, info)
