@@ -23,7 +23,8 @@ approximation of the teacher, not a copy; its own measured coverage is logged ea
   MAPPO fine-tune then starts exploring from.
 * Episodes run in ``n_envs`` worker processes, each with its own env and teacher, seeded
   from ``numpy.random.SeedSequence(seed)``; a curriculum's stages take turns, so the data
-  spans them. Deterministic given ``seed``.
+  spans them. Deterministic given ``seed``. Always on this machine: ``--backend ray``
+  (``agents.ray_vec``) is for the MAPPO, MADDPG and QMIX rollouts.
 * Output in the MAPPO format (``algo = "mappo"``): ``checkpoints/last.pt`` after every
   round (one scaffold iteration is one round), ``policy_round{r}.pt`` (the student
   after round r) and ``policy.pt`` at the end; it flies as ``--policies

@@ -14,7 +14,7 @@ import dataclasses
 import json
 import math
 from dataclasses import dataclass, field
-from typing import Annotated
+from typing import Annotated, Literal, get_args
 
 import tyro
 
@@ -46,6 +46,9 @@ MAX_HIDDEN = 4096
 SEED_MAX = 2**32 - 1
 """Largest seed any command accepts (seeds are 0..SEED_MAX: what every generator and env reset takes)."""
 
+BACKENDS = Literal["local", "ray"]
+"""Where a run's env copies step (``ExperimentConfig.backend``)."""
+
 EVAL_SEED_OFFSET = 10_000
 """Evaluation episodes use ``seed + EVAL_SEED_OFFSET``: seeds no training episode draws first."""
 
@@ -69,6 +72,14 @@ class ExperimentConfig:
     """env copies collecting experience in parallel"""
     subprocess: bool = True
     """run each env copy in its own process (False: inline; the data is the same)"""
+    backend: BACKENDS = "local"
+    """where the env copies step: local (this machine, see --subprocess) or ray (Ray actors, agents.ray_vec;
+    the learner stays here and the data is the same). MAPPO, MADDPG and QMIX; BC's episodes always run locally"""
+    workers: int = 2
+    """--backend ray: Ray actors (1 CPU each) the n_envs env copies are split over (1 <= workers <= n_envs)"""
+    ray_address: str | None = None
+    """--backend ray: the cluster to connect to (HOST:PORT of its head, ray://HOST:PORT or auto; None:
+    RAY_ADDRESS if set, else a local Ray instance with --workers CPUs)"""
     stage_budget: int = 0
     """curriculum: agent-steps after which a stage is promoted anyway (0: only by its metric)"""
     curriculum_stages: int = 0
@@ -82,6 +93,14 @@ class ExperimentConfig:
         require(self, 1, "n_envs", "n_drones", "episode_steps")
         require(self, 0, "total_steps", "stage_budget", "curriculum_stages", "eval_every", "checkpoint_every")
         require(self, 0, "seed", at_most=SEED_MAX)
+        if self.backend not in get_args(BACKENDS):
+            raise ConfigError(f"ExperimentConfig.backend: expected one of {get_args(BACKENDS)}, got {self.backend!r}")
+        require(self, 1, "workers")
+        if self.backend == "ray" and self.workers > self.n_envs:
+            raise ConfigError(f"ExperimentConfig.workers: expected <= n_envs ({self.n_envs}; each Ray worker holds "
+                              f">= 1 env copy), got {self.workers}")
+        if self.ray_address is not None and not isinstance(self.ray_address, str):
+            raise ConfigError(f"ExperimentConfig.ray_address: expected an address or None, got {self.ray_address!r}")
 
     @property
     def eval_seed(self) -> int:
@@ -102,7 +121,8 @@ class ExperimentConfig:
         return o
 
 
-RESUMABLE_CHANGES = ("total_steps", "eval_every", "checkpoint_every", "subprocess")
+RESUMABLE_CHANGES = ("total_steps", "eval_every", "checkpoint_every", "subprocess", "backend", "workers",
+                     "ray_address")
 """Experiment fields a resumed run may change (they do not change what is learned so far)."""
 
 

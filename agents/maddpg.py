@@ -30,7 +30,7 @@ from torch import nn
 
 from agents.experiment import MAX_HIDDEN, ExperimentConfig, require
 from agents.marl_policy import DeterministicActor, MarlPolicy, mlp, polyak
-from agents.vec import VecEnv
+from agents.ray_vec import make_vec
 from twin import make_env
 
 EXPERIMENT = ExperimentConfig(scenario="normal", total_steps=1_000_000)
@@ -181,8 +181,7 @@ class Learner:
         return MarlPolicy("maddpg", self.actor, "maddpg")
 
     def start(self, scenario) -> None:
-        self.vec = VecEnv(scenario, self.exp.n_envs, seed=self.exp.worker_seed(self.joint_steps),
-                          subprocess=self.exp.subprocess)
+        self.vec = make_vec(self.exp, scenario, seed=self.exp.worker_seed(self.joint_steps))
         self.n = self.vec.n_agents
         self.buf = Replay(self.cfg.buffer_steps, self.vec.n_envs, self.n, self.obs_dim, self.cfg.k_neighbors)
         obs, alive, state = self.vec.reset()

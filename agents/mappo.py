@@ -36,7 +36,7 @@ from torch import nn
 from agents import checkpoint
 from agents.experiment import MAX_HIDDEN, ExperimentConfig, require
 from agents.marl_policy import GaussianActor, MarlPolicy, mlp
-from agents.vec import VecEnv
+from agents.ray_vec import make_vec
 from twin import make_env
 
 EXPERIMENT = ExperimentConfig(scenario="curriculum", total_steps=4_000_000, eval_every=500_000)
@@ -213,8 +213,7 @@ class Learner:
         return MarlPolicy("mappo", self.actor, "mappo")
 
     def start(self, scenario) -> None:
-        self.vec = VecEnv(scenario, self.exp.n_envs, seed=self.exp.worker_seed(self.update),
-                          subprocess=self.exp.subprocess)
+        self.vec = make_vec(self.exp, scenario, seed=self.exp.worker_seed(self.update))
         self.cur = self.vec.reset()
         self.shield = None
         if self.cfg.shield:

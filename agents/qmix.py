@@ -45,7 +45,7 @@ from torch import nn
 
 from agents.experiment import MAX_HIDDEN, ExperimentConfig, require
 from agents.marl_policy import MarlPolicy, QNetwork, discrete_rows, polyak
-from agents.vec import VecEnv
+from agents.ray_vec import make_vec
 from twin import ScenarioError, make_env
 
 EXPERIMENT = ExperimentConfig(scenario="normal", total_steps=1_000_000)
@@ -218,8 +218,7 @@ class Learner:
         return MarlPolicy("qmix", self.qnet, "qmix", action=self.spec["action"])
 
     def start(self, scenario) -> None:
-        self.vec = VecEnv(scenario, self.exp.n_envs, seed=self.exp.worker_seed(self.joint_steps), discrete=True,
-                          subprocess=self.exp.subprocess)
+        self.vec = make_vec(self.exp, scenario, seed=self.exp.worker_seed(self.joint_steps), discrete=True)
         self.cur = self.vec.reset()
         self.buf.cut()
 

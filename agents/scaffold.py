@@ -46,6 +46,7 @@ from agents import checkpoint
 from agents.curriculum import Schedule
 from agents.episode import run_episode
 from agents.experiment import RESUMABLE_CHANGES, ExperimentConfig, config_changes, flat_config
+from agents.ray_vec import session as ray_session
 from twin import REWARD_TERMS, make_env
 
 PROGRESS_EVERY_S = 0.5
@@ -257,7 +258,9 @@ def train(learner_cls, exp: ExperimentConfig, cfg, out_dir: Path | str, resume: 
     ``out_dir``; return the path of policy.pt. ``eval_recorder(env, folder, name)`` may attach
     recorders to each evaluation episode and return the function that finishes them.
     ``prepare_out(out_dir)`` creates the folder (default: mkdir) once the learner is built and any
-    checkpoint restored, before anything is written: a caller's output-path checks go there."""
+    checkpoint restored, before anything is written: a caller's output-path checks go there.
+    With ``exp.backend == "ray"`` Ray is started (or its address found not to answer:
+    ``agents.ray_cluster.RayUnavailable``) before that, and held until the run ends."""
     torch.set_num_threads(1)
     torch.manual_seed(exp.seed)
     schedule = Schedule.from_arg(exp.scenario, exp.stage_budget, exp.curriculum_stages, **exp.scenario_overrides())
@@ -265,5 +268,6 @@ def train(learner_cls, exp: ExperimentConfig, cfg, out_dir: Path | str, resume: 
     if resume:
         for k, (a, b) in run.restore().items():
             print(f"resume: {k} {a!r} -> {b!r}")
-    return run.run(eval_recorder)
+    with ray_session(exp):
+        return run.run(eval_recorder)
 

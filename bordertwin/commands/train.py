@@ -20,6 +20,11 @@ with; options given with it may only change ``agents.experiment.RESUMABLE_CHANGE
 in flight at the checkpoint are restarted. ``--algo bc`` distils a baseline into the
 MAPPO actor (``agents/bc.py``; ``--teacher idleness``), a warm start for ``--algo mappo
 --init-actor PATH``.
+
+``--backend ray --workers N`` steps the env copies in N Ray actors (``agents.ray_vec``; the
+learner stays in this process; the data is the same as local): a local Ray instance, or the
+cluster at ``--ray-address`` / ``RAY_ADDRESS``, which must answer at once or the run stops
+before it writes anything.
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ import tyro
 
 from agents import bc, checkpoint, maddpg, mappo, qmix
 from agents.experiment import ConfigError, ExperimentConfig, split_config
+from agents.ray_cluster import RayUnavailable
 from agents.scaffold import train
 from bordertwin.cli import CliError, seed_arg
 from bordertwin.keyvalues import parse_key_values
@@ -153,10 +159,16 @@ def run(args) -> int:
     last = out / "checkpoints" / "last.pt"
     if not opts.resume and last.is_file():
         raise CliError(f"{out} already holds a run (use --resume to continue it, or another --out)")
+    if opts.algo == "bc" and exp.backend == "ray":
+        raise CliError("--algo bc runs its episodes in a local process pool: --backend ray is for mappo, maddpg "
+                       "and qmix")
     rec = eval_recorder(opts.algo) if opts.record else None
     mod = ALGOS[opts.algo]
-    path = train(mod.Learner, exp, cfg, out, resume=opts.resume, progress=opts.progress, eval_recorder=rec,
-                 prepare_out=output_dir)
+    try:
+        path = train(mod.Learner, exp, cfg, out, resume=opts.resume, progress=opts.progress, eval_recorder=rec,
+                     prepare_out=output_dir)
+    except RayUnavailable as e:
+        raise CliError(str(e)) from None
     print(f"policy: {path}")
     print(f"logs:   tensorboard --logdir {out / 'tb'}")
     print(f"use:    bordertwin simulate --policy {path}   |   bordertwin eval --policies rule,{path}")

@@ -12,9 +12,10 @@ are (re)written from everything finished so far, each through a temporary file a
 an atomic rename.
 
 Backends: ``process`` (default) is a local process pool of ``jobs`` workers (inline
-when jobs = 1); ``ray`` sends each episode as a Ray task, to ``ray.init(address=...)``
-for a real cluster or a local Ray instance with ``jobs`` CPUs otherwise (Ray is the
-optional ``ray`` extra: ``pip install -e '.[ray]'``).
+when jobs = 1); ``ray`` sends each episode as a Ray task, to the cluster at ``--ray-address``
+(or ``RAY_ADDRESS``; one that does not answer is an error at once) or a local Ray instance
+with ``jobs`` CPUs otherwise (``agents.ray_cluster.start_ray``; Ray is the optional ``ray``
+extra: ``pip install -e '.[ray]'``).
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from agents.ray_cluster import start_ray
 from bordertwin.evaluation.grid import EpisodeKey, EvalSpec, run_one_safe
 from bordertwin.outputs import to_json
 
@@ -144,16 +146,9 @@ def _pool_run(todo, jobs, record_dir, on_done):
 
 
 def _ray_run(todo, jobs, record_dir, on_done, address):
-    try:
-        import ray
-    except ImportError:
-        raise RuntimeError("--backend ray needs Ray: pip install -e '.[ray]'") from None
-    started = not ray.is_initialized()
-    if started:
-        if address:
-            ray.init(address=address, log_to_driver=False)
-        else:
-            ray.init(num_cpus=jobs, include_dashboard=False, log_to_driver=False)
+    started = start_ray(address, jobs)  # RayUnavailable (a RuntimeError) when Ray is missing or does not answer
+    import ray
+
     pending: dict = {}
     try:
         task = ray.remote(num_cpus=1, max_retries=0)(run_one_safe)
