@@ -153,3 +153,21 @@ def test_camera_worlds_of_a_batch_share_one_detector_call_and_stay_bit_identical
     p_joined = inner.__self__.probabilities(joined)[0]
     p_apart = np.concatenate([inner.__self__.probabilities(f)[0] for f in frames])
     assert _same(p_joined, p_apart)  # the net's output for a frame does not depend on the batch around it
+
+
+def test_inline_and_worker_process_copies_give_the_same_data_on_a_full_map():
+    """Worker processes run one BLAS thread; no observation or state sum may depend on that."""
+    from agents.vec import VecEnv
+
+    sc = twin.make_env("normal", n_drones=6).scenario
+    inline, procs = VecEnv(sc, 2, seed=3), VecEnv(sc, 2, seed=3, subprocess=True)
+    try:
+        for x, y in zip(inline.reset(), procs.reset(), strict=True):
+            assert _same(x, y)
+        rng = np.random.default_rng(0)
+        for _ in range(6):
+            a = rng.uniform(-1, 1, (2, 6, 5)).astype(np.float32)
+            for x, y in zip(inline.step(a)[:9], procs.step(a)[:9], strict=True):
+                assert _same(x, y)
+    finally:
+        procs.close()

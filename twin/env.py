@@ -181,6 +181,29 @@ def make_env(scenario: str | Scenario = "normal", *, seed: int | None = None, **
     return env
 
 
+class BlockMean:
+    """The mean of values over blocks of cells (cells outside ``mask`` left out, an empty block 0),
+    as float32: sums in a fixed order, so the result does not depend on BLAS or its thread count
+    (a matrix product's float32 sums did, and inline and worker-process envs differed)."""
+
+    def __init__(self, block: np.ndarray, mask: np.ndarray, n_blocks: int):
+        cells = np.nonzero(mask)[0]
+        self.order = cells[np.argsort(block[cells], kind="stable")]
+        counts = np.bincount(block[cells], minlength=n_blocks)
+        self.blocks = np.nonzero(counts)[0]
+        self.starts = (np.cumsum(counts) - counts)[self.blocks]
+        self.inv_count = 1.0 / counts[self.blocks]
+        self.n_blocks = n_blocks
+
+    def __call__(self, values: np.ndarray) -> np.ndarray:
+        """``values`` (..., cells) -> (..., n_blocks) float32."""
+        out = np.zeros((*values.shape[:-1], self.n_blocks), dtype=np.float32)
+        if len(self.order):
+            sums = np.add.reduceat(np.asarray(values, dtype=np.float64)[..., self.order], self.starts, axis=-1)
+            out[..., self.blocks] = sums * self.inv_count
+        return out
+
+
 class BorderEnv(ParallelEnv):
     metadata = {"name": "bordertwin_v0", "render_modes": [], "is_parallelizable": True}
 
@@ -237,17 +260,12 @@ class BorderEnv(ParallelEnv):
                 self._block_matrix(gx.ravel(), gy.ravel(), self.map.corridor.ravel(), o.state_rows, o.state_cols))
         self._summary, self._state_map = shared["summaries"]
 
-    def _block_matrix(self, x, y, mask, rows, cols) -> np.ndarray:
-        """(cells, rows*cols) averaging matrix over corridor blocks (along x, across from the border)."""
+    def _block_matrix(self, x, y, mask, rows, cols) -> BlockMean:
+        """The mean over corridor blocks (along x, across from the border) of values on these cells."""
         m = self.map
         bc = np.clip((x / m.length_m * cols).astype(int), 0, cols - 1)
         br = np.clip(((y - m.border_y(x)) / m.depth_m * rows).astype(int), 0, rows - 1)
-        block = br * cols + bc
-        mat = np.zeros((len(x), rows * cols), dtype=np.float32)
-        idx = np.nonzero(mask)[0]
-        mat[idx, block[idx]] = 1.0
-        counts = mat.sum(0)
-        return mat / np.maximum(counts, 1.0)
+        return BlockMean(br * cols + bc, mask, rows * cols)
 
     def add_listener(self, listener) -> None:
         """Attach an object with ``on_reset(header)``, ``on_step(record)`` and optionally
@@ -423,7 +441,7 @@ class BorderEnv(ParallelEnv):
         flat = (np.clip(rr, 0, kg.n_rows - 1) * kg.n_cols + np.clip(cc, 0, kg.n_cols - 1)).reshape(len(idx), -1)
         patch = np.take_along_axis(stale, flat, axis=1)
         patch = np.where(valid.reshape(len(idx), -1), patch, -1.0)
-        summary = frac_to_unit(((stale + 1) / 2) @ self._summary)
+        summary = frac_to_unit(self._summary((stale + 1) / 2))
         return patch, summary
 
     def _neighbor_obs(self, idx: np.ndarray, pos: np.ndarray) -> np.ndarray:
@@ -453,7 +471,7 @@ class BorderEnv(ParallelEnv):
         w, sc = self.world, self.scenario
         cov = w.coverage
         stale = np.clip((w.t_s - cov.last_seen.ravel()) / cov.tau_s, 0.0, 1.0).astype(np.float32)
-        cmap = frac_to_unit(stale @ self._state_map)
+        cmap = frac_to_unit(self._state_map(stale))
         per = np.zeros((w.n, 7))
         per[:, 0:6] = self.obs_codec.encode_kinematics(w.pos, w.vel, w.agl, w.battery_wh)
         per[:, 6] = flag(w.alive)
