@@ -71,7 +71,8 @@ class ExperimentConfig:
     n_envs: Annotated[int, tyro.conf.arg(aliases=("--envs",))] = 2
     """env copies collecting experience in parallel"""
     subprocess: bool = True
-    """run each env copy in its own process (False: inline; the data is the same)"""
+    """step the env copies in worker processes, one per core, each stepping its share as one batch of the
+    batched twin (False: all of them as one batch in this process; the data is the same)"""
     backend: BACKENDS = "local"
     """where the env copies step: local (this machine, see --subprocess) or ray (Ray actors, agents.ray_vec;
     the learner stays here and the data is the same). MAPPO, MADDPG and QMIX; BC's episodes always run locally"""

@@ -17,8 +17,8 @@
 * Death masking: a lost drone's trajectory ends with a terminal transition and
   its later slots are masked out of every loss. Time limits are not deaths: at a
   truncation GAE bootstraps from V(final observation, final state).
-* Rollouts from ``n_envs`` env copies, each in its own subprocess
-  (``agents.vec``); the run is deterministic given ``seed`` (all sampling uses
+* Rollouts from ``n_envs`` env copies of the batched twin, in worker processes or
+  Ray actors (``agents.vec``, ``agents.ray_vec``); the run is deterministic given ``seed`` (all sampling uses
   the seeded torch generator in the learner, env seeds come from
   ``numpy.random.SeedSequence``).
 * Run folder, resume, checkpoints, evaluation, curriculum and logs: ``agents.scaffold``.

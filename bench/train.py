@@ -1,12 +1,14 @@
 """Training throughput of MAPPO, MADDPG and QMIX, and time-to-baseline of a training run.
 
-    .venv/bin/python bench/train.py                                # throughput, 20 and 50 drones
+    .venv/bin/python bench/train.py [--envs 2,8] [--inline]        # throughput, 20 and 50 drones
     .venv/bin/python bench/train.py --run runs/mappo-ship --skip-throughput --plot docs/training_curves.png
 
 Throughput: each algorithm trains on ``normal`` for ``--steps`` agent-steps with
-2 env copies in subprocesses (the trainers' defaults otherwise), and the table
-gives agent-steps/s over the whole call (worker start-up included; with
-``--steps`` large enough it is a small share) at each swarm size.
+``--envs`` env copies (default each trainer's own) in worker processes, one per core,
+each stepping its copies as one batch of the batched twin (``--inline``: also with all
+copies as one batch in this process), the trainers' defaults otherwise; the table
+gives agent-steps/s over the whole call (worker start-up included; with ``--steps``
+large enough it is a small share) at each swarm size.
 
 Time-to-baseline (``--run``): the best baseline's coverage on a full ``normal``
 episode (seeds ``--seeds``) against the run's training episodes on that
@@ -29,12 +31,14 @@ import numpy as np
 ALGOS = ("mappo", "maddpg", "qmix")
 
 
-def throughput(algo: str, n: int, steps: int, seed: int = 0, envs: int | None = None) -> float:
+def throughput(algo: str, n: int, steps: int, seed: int = 0, envs: int | None = None,
+               subprocess: bool = True) -> float:
     from agents.scaffold import train
 
     mod = importlib.import_module(f"agents.{algo}")
     exp = dataclasses.replace(mod.EXPERIMENT, scenario="normal", n_drones=n, total_steps=steps, seed=seed,
-                              eval_every=0, checkpoint_every=0, n_envs=envs or mod.EXPERIMENT.n_envs)
+                              eval_every=0, checkpoint_every=0, n_envs=envs or mod.EXPERIMENT.n_envs,
+                              subprocess=subprocess)
     cfg = mod.Learner.Config()
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
@@ -142,18 +146,23 @@ def main() -> None:
     ap.add_argument("--run", type=Path, default=None, help="a training run folder for time-to-baseline")
     ap.add_argument("--baselines", default="rule,central,idleness")
     ap.add_argument("--seeds", default="0")
+    ap.add_argument("--inline", action="store_true", help="also measure with the env copies inline (one batch in "
+                    "this process) beside worker processes (one batch per core)")
     ap.add_argument("--skip-throughput", action="store_true")
     ap.add_argument("--plot", type=Path, default=None, help="with --run: write its training curves to this PNG")
     args = ap.parse_args()
     if not args.skip_throughput:
-        print("| algo | N | env copies | agent-steps/s |")
-        print("| --- | ---: | ---: | ---: |")
+        print("| algo | N | env copies | where | agent-steps/s |")
+        print("| --- | ---: | ---: | --- | ---: |")
         envs = [int(x) for x in args.envs.split(",")] if args.envs else [None]
+        modes = (True, False) if args.inline else (True,)
         for algo in args.algos.split(","):
             for n in (int(x) for x in args.drones.split(",")):
                 for e in envs:
-                    rate = throughput(algo, n, args.steps, envs=e)
-                    print(f"| {algo} | {n} | {e or 'default'} | {rate:,.0f} |", flush=True)
+                    for sub in modes:
+                        rate = throughput(algo, n, args.steps, envs=e, subprocess=sub)
+                        where = "workers" if sub else "inline"
+                        print(f"| {algo} | {n} | {e or 'default'} | {where} | {rate:,.0f} |", flush=True)
     if args.run is not None:
         seeds = [int(s) for s in args.seeds.split(",")]
         base = baseline_coverage(args.baselines.split(","), seeds)

@@ -53,6 +53,11 @@ SNR_CLIP = 30.0
 DEFAULT_WEIGHTS = "detector_cnn.pt"
 WEIGHTS_KEYS = ("width", "state_dict", "logit_offset")
 MAX_WIDTH = 1024
+NET_CHUNK = 8
+"""Frames per forward pass of the CNN. The kernels oneDNN picks depend on the batch size, and so
+does a frame's output in its last bits; a fixed size makes each frame's output its own, whatever
+else is detected with it (the worlds of a batch share one call and stay bit-identical to single
+worlds). Calls are padded to whole chunks."""
 
 
 class DetectorWeightsError(ScenarioError):
@@ -247,8 +252,12 @@ class CNNDetector:
         import torch
 
         x, snr = net_input(frames)
+        n = len(x)
+        if n % NET_CHUNK:  # pad to whole chunks (zero frames, dropped below)
+            x = torch.cat([x, x.new_zeros((NET_CHUNK - n % NET_CHUNK, *x.shape[1:]))])
         with torch.inference_mode():
-            logit = self.net(x)[:, 0].numpy()
+            logit = torch.cat([self.net(x[i : i + NET_CHUNK])[:, 0] for i in range(0, len(x), NET_CHUNK)])
+        logit = logit[:n].numpy()
         p = 1.0 / (1.0 + np.exp(-(logit + self.logit_offset)))
         p[~frames.valid] = 0.0
         return p, snr
