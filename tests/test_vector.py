@@ -105,10 +105,13 @@ def test_a_batch_env_world_is_the_pettingzoo_env_with_that_seed():
     rng = np.random.default_rng(2)
     for _ in range(10):
         a = rng.uniform(-1, 1, (2, N, 5))
-        (_, _, state), (_, rew, *_rest) = batch.step(a)
-        _, r1, *_ = env.step({ag: a[1, env.agent_index[ag]] for ag in env.agents})
-        assert _same(state[1], env.state())
-        assert _same(rew[1][[env.agent_index[ag] for ag in r1]], np.float32(list(r1.values())))
+        (_, _, state), (acted, rew, term, trunc, next_obs, *_rest) = batch.step(a)
+        o1, r1, te1, tr1, _ = env.step({ag: a[1, env.agent_index[ag]] for ag in env.agents})
+        rows = [env.agent_index[ag] for ag in r1]
+        assert _same(state[1], env.state()) and _same(np.nonzero(acted[1])[0], rows)
+        assert _same(rew[1][rows], np.float32(list(r1.values())))
+        assert _same(next_obs[1][rows], np.stack(list(o1.values())))
+        assert _same(term[1][rows], list(te1.values())) and _same(trunc[1][rows], list(tr1.values()))
 
 
 @pytest.mark.parametrize("k", [0, -1, 1.5, True, "2"])

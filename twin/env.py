@@ -308,20 +308,15 @@ class BorderEnv(ParallelEnv):
 
     def _finish_step(self, out: WorldStep):
         """Rewards, observations, infos and records of the step ``out`` that the world just took."""
-        w, sc = self.world, self.scenario
-        if self.pixels and w.sensor.frames is not None:
-            self._latest_frames[w.sensor.frame_drones] = w.sensor.frames.images
-        terms, rewards = self._rewards(out)
-        alive0 = out.alive_before
-        lost = out.lost
-        trunc = w.step_count >= sc.episode.max_steps
-        obs = self._observations(include=alive0)
+        w = self.world
+        idx, full, rewards, terms, trunc = self._step_arrays(out)
+        obs = self._obs_dict(idx, full)
         rew, term, truncd, infos = {}, {}, {}, {}
         # Python floats for the whole swarm at once (tolist), then one dict per live agent
         term_lists = {k: np.asarray(v, dtype=float).tolist() for k, v in terms.items()}
-        rew_l, lost_l, batt_l, status_l = (np.asarray(rewards, dtype=float).tolist(), lost.tolist(),
+        rew_l, lost_l, batt_l, status_l = (np.asarray(rewards, dtype=float).tolist(), out.lost.tolist(),
                                            w.battery_wh.tolist(), w.status.tolist())
-        for i in np.nonzero(alive0)[0].tolist():
+        for i in idx.tolist():
             a = self.possible_agents[i]
             rew[a] = rew_l[i]
             term[a] = bool(lost_l[i])
@@ -331,12 +326,26 @@ class BorderEnv(ParallelEnv):
                 "battery_wh": batt_l[i],
                 "status": status_l[i],
             }
+        return obs, rew, term, truncd, infos
+
+    def _step_arrays(self, out: WorldStep):
+        """The step ``out``'s side effects (latest frames, ``agents``, listeners) and its results as
+        arrays: (the drones that acted (A,), their observations (A, obs_dim), rewards (N,), reward
+        terms {name: (N,)}, whether the episode hit its time limit)."""
+        w, sc = self.world, self.scenario
+        if self.pixels and w.sensor.frames is not None:
+            self._latest_frames[w.sensor.frame_drones] = w.sensor.frames.images
+        terms, rewards = self._rewards(out)
+        trunc = w.step_count >= sc.episode.max_steps
+        idx = np.nonzero(out.alive_before)[0]
+        full = self._obs_matrix(idx) if len(idx) else np.zeros((0, self.obs_dim), np.float32)
+        lost = out.lost
         self.agents = [] if trunc else [a for a in self.agents if not lost[self.agent_index[a]]]
         if self._listeners:
             rec = self._record(out, rewards, terms)
             for lis in self._listeners:
                 lis.on_step(rec)
-        return obs, rew, term, truncd, infos
+        return idx, full, rewards, terms, trunc
 
     def _require_reset(self, call: str) -> None:
         if self.rng is None:
@@ -403,11 +412,11 @@ class BorderEnv(ParallelEnv):
 
     def _observations(self, include=None) -> dict:
         w = self.world
-        include = w.alive if include is None else include
-        idx = np.nonzero(include)[0]
-        if len(idx) == 0:
-            return {}
-        full = self._obs_matrix(idx)
+        idx = np.nonzero(w.alive if include is None else include)[0]
+        return self._obs_dict(idx, self._obs_matrix(idx)) if len(idx) else {}
+
+    def _obs_dict(self, idx: np.ndarray, full: np.ndarray) -> dict:
+        """{agent: observation} for drones ``idx`` from their rows ``full`` of the observation matrix."""
         if self.pixels:
             return {self.possible_agents[i]: {"vector": full[k], "pixels": self._latest_frames[i].copy()}
                     for k, i in enumerate(idx)}

@@ -40,6 +40,9 @@ class BatchEnv:
         self.scenario = sc
         self.batch = WorldBatch(sc, len(seeds))
         self.envs = [BorderEnv(sc, self.batch, k) for k in range(self.batch.k)]
+        if self.envs[0].pixels:
+            raise ValueError(f"BatchEnv: {sc.name}: sensor.obs_mode 'pixels' gives dict observations; the "
+                             "batched twin returns vector observations only (obs_mode 'vector')")
         self.rngs = [np.random.default_rng(s) for s in seeds]
         self.metrics = [EpisodeMetrics() for _ in self.envs]
         for env, m in zip(self.envs, self.metrics, strict=True):
@@ -77,7 +80,7 @@ class BatchEnv:
         outs = self.batch.step(a)
         cur, done = [], []
         for k, (env, out) in enumerate(zip(self.envs, outs, strict=True)):
-            c, d = self._finish(k, env, env._finish_step(out))
+            c, d = self._finish(k, env, out, *env._step_arrays(out))
             cur.append(c)
             done.append(d)
         cur = tuple(np.stack(x) for x in zip(*cur, strict=True))
@@ -85,25 +88,26 @@ class BatchEnv:
         return cur, (np.stack(acted), np.stack(rew), np.stack(term), np.stack(trunc), np.stack(nobs),
                      np.stack(nstate), list(infos))
 
-    def _finish(self, k: int, env: BorderEnv, result):
-        obs, rew, term, trunc, infos = result
+    def _finish(self, k: int, env: BorderEnv, out, idx, full, rewards, terms, trunc: bool):
+        """Copy k's dense results of the step ``out`` (and its reset, if its episode ended)."""
         acted = self.alive[k].copy()
         r = np.zeros(self.n, dtype=np.float32)
-        terminated, truncated = np.zeros(self.n, dtype=bool), np.zeros(self.n, dtype=bool)
-        terms = self._ep_terms[k]
-        for a, v in rew.items():
-            i = env.agent_index[a]
-            r[i], terminated[i], truncated[i] = v, term[a], trunc[a]
-            for name, x in infos[a]["reward_terms"].items():
-                terms[name] += x
+        r[idx] = rewards[idx]
+        terminated = out.lost & acted
+        truncated = acted & ~out.lost & trunc
+        sums = self._ep_terms[k]
+        for name, v in terms.items():
+            sums[name] += float(np.asarray(v, dtype=float)[idx].sum())
         self._ep_reward[k] += float(r.sum())
-        next_obs, next_state = self._dense(env, obs), env.state()
+        next_obs = np.zeros((self.n, self.obs_dim), dtype=np.float32)
+        next_obs[idx] = full
+        next_state = env.state()
         info = {}
         if env.agents:
             self.alive[k] = env.world.alive
             cur = (next_obs, self.alive[k].copy(), next_state)
         else:
             info = {"episode": {**self.metrics[k].summary(), "episode_reward": self._ep_reward[k]},
-                    "reward_terms": dict(terms)}
+                    "reward_terms": dict(sums)}
             cur = self._reset_copy(k)
         return cur, (acted, r, terminated, truncated, next_obs, next_state, info)
