@@ -130,8 +130,7 @@ class RayVecEnv:
         a = VecEnv._checked_actions(self, actions)  # the whole batch, before any actor moves
         res = self._gather([w.call.remote("step", a[lo:hi]) for w, (lo, hi) in zip(self.actors, self.slices,
                                                                                       strict=True)])
-        infos = [i for r in res for i in r.infos]
-        st = VecStep(*(np.concatenate(x) for x in zip(*(r[:-1] for r in res), strict=True)), infos)
+        st = VecStep.concat(res)
         self._alive = st.alive
         return st
 

@@ -65,6 +65,18 @@ class VecStep(NamedTuple):
     next_state: np.ndarray
     infos: list[dict]
 
+    @classmethod
+    def of_batch(cls, result) -> VecStep:
+        """From what :meth:`twin.vector.BatchEnv.step` returns."""
+        cur, done = result
+        return cls(*cur, *done[:-1], list(done[-1]))
+
+    @classmethod
+    def concat(cls, steps: list[VecStep]) -> VecStep:
+        """One step of all the copies from the steps of consecutive slices of them."""
+        return cls(*(np.concatenate(x) for x in zip(*(s[:-1] for s in steps), strict=True)),
+                   [i for s in steps for i in s.infos])
+
     @property
     def next_alive(self) -> np.ndarray:
         """Drones whose trajectory goes on from ``next_obs`` (acted, not lost): the bootstrap mask."""
@@ -189,16 +201,13 @@ class VecEnv:
     def step(self, actions: np.ndarray) -> VecStep:
         actions = self._checked_actions(actions)
         if self.batch is not None:
-            cur, done = self.batch.step(actions)
+            st = VecStep.of_batch(self.batch.step(actions))
         else:
             for c, sl in zip(self.conns, self._slices, strict=True):
                 c.send(("step", actions[sl]))
-            res = self._gather()
-            cur = tuple(np.concatenate(x) for x in zip(*[r[0] for r in res], strict=True))
-            parts = list(zip(*[r[1] for r in res], strict=True))
-            done = (*(np.concatenate(x) for x in parts[:-1]), [i for infos in parts[-1] for i in infos])
-        self._alive = cur[1]
-        return VecStep(*cur, *done[:-1], list(done[-1]))
+            st = VecStep.concat([VecStep.of_batch(r) for r in self._gather()])
+        self._alive = st.alive
+        return st
 
     def close(self) -> None:
         for c in self.conns:
