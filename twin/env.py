@@ -248,19 +248,19 @@ class BorderEnv(ParallelEnv):
         return self._act_space
 
     def _build_summaries(self) -> None:
-        """The block-averaging matrices of the observation summary and the state map, built once per
-        batch of worlds (the state map's is 8 MiB on ``normal``) and shared by its envs."""
+        """The block means of the observation summary and of the state map, built once per batch of
+        worlds and shared by its envs."""
         shared = self.world.batch.shared
         if "summaries" not in shared:
             o, cov = self.scenario.observation, self.world.coverage
             kx, ky = cov.kgrid.centers()
             gx, gy = self.map.grid.centers()
             shared["summaries"] = (
-                self._block_matrix(kx.ravel(), ky.ravel(), cov.k_corridor, o.summary_rows, o.summary_cols),
-                self._block_matrix(gx.ravel(), gy.ravel(), self.map.corridor.ravel(), o.state_rows, o.state_cols))
+                self._block_mean(kx.ravel(), ky.ravel(), cov.k_corridor, o.summary_rows, o.summary_cols),
+                self._block_mean(gx.ravel(), gy.ravel(), self.map.corridor.ravel(), o.state_rows, o.state_cols))
         self._summary, self._state_map = shared["summaries"]
 
-    def _block_matrix(self, x, y, mask, rows, cols) -> BlockMean:
+    def _block_mean(self, x, y, mask, rows, cols) -> BlockMean:
         """The mean over corridor blocks (along x, across from the border) of values on these cells."""
         m = self.map
         bc = np.clip((x / m.length_m * cols).astype(int), 0, cols - 1)

@@ -294,14 +294,6 @@ class World:
         self.alt_msl[i] = self.map.elevation_at(np.asarray(xy, dtype=float)[None])[0] + agl_m
         self.agl[i] = agl_m
 
-    def over_base(self) -> np.ndarray:
-        """(N,) bool: within a base's radius (horizontally)."""
-        return _over_base(self.map, self.pos)
-
-    def on_pad(self) -> np.ndarray:
-        """(N,) bool: live and on a pad now (over a base and low enough to dock)."""
-        return self.alive & self.over_base() & (self.agl <= DOCK_AGL_M)
-
     def step(self, actions: np.ndarray) -> WorldStep:
         """Advance this world one control step (it must be its batch's only world): see :meth:`WorldBatch.step`."""
         if self.batch.k != 1:
@@ -488,12 +480,6 @@ for _field in (*(f[0] for f in DRONE_FIELDS), "nbr"):
     setattr(World, _field, _PerDrone(_field))
 
 
-def _over_base(m: BorderMap, pos: np.ndarray) -> np.ndarray:
-    """(M,) bool: each point within a base's radius (horizontally)."""
-    db2 = ((pos[:, None, :] - m.base_xy[None]) ** 2).sum(-1)
-    return (db2 <= m.base_radius_m[None] ** 2).any(1)
-
-
 class WorldBatch:
     """K worlds of one scenario stepped as one: the per-drone state of all of them in (K N, ...)
     arrays (world k's drones are rows k N .. k N + N - 1), so the speed loop, drag, climb,
@@ -532,7 +518,9 @@ class WorldBatch:
 
     def over_base(self) -> np.ndarray:
         """(K N,) bool: within a base's radius (horizontally)."""
-        return _over_base(self.map, self.pos)
+        m = self.map
+        db2 = ((self.pos[:, None, :] - m.base_xy[None]) ** 2).sum(-1)
+        return (db2 <= m.base_radius_m[None] ** 2).any(1)
 
     def on_pad(self) -> np.ndarray:
         """(K N,) bool: live and on a pad now (over a base and low enough to dock)."""
