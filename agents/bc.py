@@ -21,9 +21,11 @@ approximation of the teacher, not a copy; its own measured coverage is logged ea
   the action box) by mean-squared error, and its log-std set to the log of the per-dim
   residual RMS (the maximum-likelihood Gaussian), floored at ``min_std``: the spread a
   MAPPO fine-tune then starts exploring from.
-* Episodes run in ``n_envs`` worker processes, each with its own env and teacher, seeded
-  from ``numpy.random.SeedSequence(seed)``; a curriculum's stages take turns, so the data
-  spans them. Deterministic given ``seed``. Always on this machine: ``--backend ray``
+* ``n_envs`` episodes at a time, seeded from ``numpy.random.SeedSequence(seed)``, each with
+  its own teacher; the episodes of one scenario fly together on one batch of worlds
+  (:func:`agents.episode.run_episodes`), inline or split over one worker process per core
+  (``--subprocess``). A curriculum's stages take turns, so the data spans them.
+  Deterministic given ``seed``, and the same data inline or in workers. Always on this machine: ``--backend ray``
   (``agents.ray_vec``) is for the MAPPO, MADDPG and QMIX rollouts.
 * Output in the MAPPO format (``algo = "mappo"``): ``checkpoints/last.pt`` after every
   round (one scaffold iteration is one round), ``policy_round{r}.pt`` (the student
@@ -38,16 +40,17 @@ from __future__ import annotations
 
 import math
 import multiprocessing as mp
+import os
 from dataclasses import dataclass
 
 import numpy as np
 import torch
 
-from agents.episode import run_episode
+from agents.episode import run_episodes
 from agents.experiment import MAX_HIDDEN, ExperimentConfig, require
 from agents.marl_policy import GaussianActor, MarlPolicy
 from agents.registry import make_policy
-from twin import make_env
+from twin import make_env, make_envs
 
 EXPERIMENT = ExperimentConfig(scenario="normal", total_steps=480_000, eval_every=480_000, checkpoint_every=1)
 """BC's experiment defaults: a checkpoint after every round, one evaluation at the end."""
@@ -105,22 +108,39 @@ class Labeller:
         return act
 
 
-def _episode(job):
-    """Fly one episode; return every live drone's (observation, teacher action) and the metrics."""
-    scenario, seed, teacher_name, actor_state, hidden, p_teacher = job
+def _episodes(job):
+    """Fly a group of episodes of one scenario on one batch of worlds; return each one's every live
+    drone's (observation, teacher action) and its metrics, in order."""
+    scenario, seeds, teacher_name, actor_state, hidden, p_teacher = job
     torch.set_num_threads(1)
-    env = make_env(scenario)
+    envs = make_envs(scenario, len(seeds))
     student = None
     if actor_state is not None:
-        actor = GaussianActor(env.obs_dim, 5, hidden)
+        actor = GaussianActor(envs[0].obs_dim, 5, hidden)
         actor.load_state_dict(actor_state)
         student = MarlPolicy("mappo", actor, "student")  # flies its raw actor (act_array), no shields
-    labels = Labeller(student, p_teacher, np.random.default_rng(seed))
-    metrics = run_episode(env, make_policy(teacher_name, env), seed=seed, on_act=labels)
-    env.close()
-    x = np.concatenate(labels.xs).astype(np.float32)
-    y = np.clip(np.concatenate(labels.ys), -1.0, 1.0).astype(np.float32)
-    return x, y, metrics
+    labels = [Labeller(student, p_teacher, np.random.default_rng(seed)) for seed in seeds]
+    metrics = run_episodes(envs, [make_policy(teacher_name, env) for env in envs], seeds, on_act=labels)
+    out = []
+    for lab, m in zip(labels, metrics, strict=True):
+        x = np.concatenate(lab.xs).astype(np.float32)
+        y = np.clip(np.concatenate(lab.ys), -1.0, 1.0).astype(np.float32)
+        out.append((x, y, m))
+    return out
+
+
+def _groups(episodes: list[tuple], n_workers: int) -> list[list[tuple]]:
+    """(scenario, seed) episodes in order, cut into ``n_workers`` contiguous shares and each share
+    into runs of one scenario: the batches the workers fly."""
+    out: list[list[tuple]] = []
+    for share in np.array_split(np.arange(len(episodes)), n_workers):
+        first = len(out)
+        for i in share.tolist():
+            if len(out) > first and out[-1][-1][0] is episodes[i][0]:
+                out[-1].append(episodes[i])
+            else:
+                out.append([episodes[i]])
+    return out
 
 
 def fit(actor: GaussianActor, opt, x: torch.Tensor, y: torch.Tensor, cfg: BCConfig, gen: torch.Generator) -> float:
@@ -178,7 +198,10 @@ class Learner:
 
     def start(self, scenario) -> None:
         if self.exp.subprocess and self.pool is None:
-            self.pool = mp.get_context("spawn").Pool(self.exp.n_envs)
+            self.pool = mp.get_context("spawn").Pool(self._n_workers())
+
+    def _n_workers(self) -> int:
+        return min(self.exp.n_envs, os.cpu_count() or 1) if self.exp.subprocess else 1
 
     def stop(self) -> None:
         if self.pool is not None:
@@ -190,11 +213,13 @@ class Learner:
         state = None if self.round == 0 else {k: v.clone() for k, v in self.actor.state_dict().items()}
         who, got = ("teacher" if self.round == 0 else "student"), 0
         while got < quota:
-            jobs = [(self.scenarios[(self.episode + j) % len(self.scenarios)],
-                     int(self.seeds[(self.episode + j) % len(self.seeds)]), self.cfg.teacher, state,
-                     self.cfg.hidden, self.cfg.beta**self.round) for j in range(self.exp.n_envs)]
-            self.episode += len(jobs)
-            for x, y, m in (self.pool.map(_episode, jobs) if self.pool else [_episode(j) for j in jobs]):
+            episodes = [(self.scenarios[(self.episode + j) % len(self.scenarios)],
+                         int(self.seeds[(self.episode + j) % len(self.seeds)])) for j in range(self.exp.n_envs)]
+            self.episode += len(episodes)
+            jobs = [(g[0][0], [seed for _, seed in g], self.cfg.teacher, state, self.cfg.hidden,
+                     self.cfg.beta**self.round) for g in _groups(episodes, self._n_workers())]
+            done = self.pool.map(_episodes, jobs) if self.pool else [_episodes(j) for j in jobs]
+            for x, y, m in (ep for group in done for ep in group):
                 self.xs.append(torch.from_numpy(x))
                 self.ys.append(torch.from_numpy(y))
                 got += len(x)

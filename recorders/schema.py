@@ -56,6 +56,15 @@ ARRAY_FIELDS = (
     ("alert_intruder", "int64", np.int64, ()),
     ("alert_first", "bool", np.bool_, ()),
 )
+# added with the tracker (issue 14): numbered after every older field, so older files still decode
+TRACK_FIELDS = (
+    ("track_id", "int64", np.int64, ()),
+    ("track_xy", "double", np.float64, (2,)),
+    ("track_cov", "double", np.float64, (2, 2)),
+    ("track_state", "int32", np.int8, ()),
+    ("track_intruder", "int64", np.int64, ()),
+)
+STEP_ARRAYS = ARRAY_FIELDS + TRACK_FIELDS  # every StepRecord array the state message carries
 # StepRecord scalars: (field, protobuf type, python type)
 SCALAR_FIELDS = (
     ("step", "int64", int),
@@ -92,7 +101,8 @@ def _build_classes():
                                              syntax="proto3")
     _message(fdp, "EventRecord", [("t_s", "double", False), ("kind", "string", False), ("drone", "int32", False),
                                   ("intruder", "int32", False), ("x_m", "double", False),
-                                  ("y_m", "double", False), ("text", "string", False)])
+                                  ("y_m", "double", False), ("text", "string", False),
+                                  ("track_ref", "int32", False)])  # track id + 1; 0: none (files before it)
     _message(fdp, "RewardTerm", [("name", "string", False), ("values", "double", True)])
     _message(fdp, "StepState", [
         *[(n, t, False) for n, t, _ in SCALAR_FIELDS],
@@ -102,6 +112,7 @@ def _build_classes():
         ("coverage_rows", "int32", False),
         ("coverage_cols", "int32", False),
         ("seen_cells", "bytes", False),
+        *[(n, t, True) for n, t, _, _ in TRACK_FIELDS],
     ])
     _message(fdp, "Metrics", [(n, "double", False) for n in METRIC_FIELDS])
     pool = descriptor_pool.DescriptorPool()
@@ -120,13 +131,13 @@ def encode_step(rec: StepRecord) -> bytes:
     msg = StepState()
     for name, _, _ in SCALAR_FIELDS:
         setattr(msg, name, getattr(rec, name))
-    for name, _, _, _ in ARRAY_FIELDS:
+    for name, _, _, _ in STEP_ARRAYS:
         getattr(msg, name).extend(np.asarray(getattr(rec, name)).ravel().tolist())
     for name, values in rec.reward_terms.items():
         msg.reward_terms.add(name=name, values=np.asarray(values).tolist())
     for ev in rec.events:
         msg.events.add(t_s=ev.t_s, kind=ev.kind, drone=ev.drone, intruder=ev.intruder, x_m=ev.x_m,
-                       y_m=ev.y_m, text=ev.text)
+                       y_m=ev.y_m, text=ev.text, track_ref=ev.track + 1)
     grid = rec.coverage_last_seen
     if grid is not None:
         msg.coverage_rows, msg.coverage_cols = grid.shape
@@ -138,11 +149,11 @@ def decode_step(msg) -> StepRecord:
     """Rebuild the StepRecord from a decoded ``bordertwin.StepState`` (without the coverage
     grid: that needs the steps before, see :class:`CoverageReplay`)."""
     kw = {name: kind(getattr(msg, name)) for name, _, kind in SCALAR_FIELDS}
-    for name, _, dtype, trail in ARRAY_FIELDS:
+    for name, _, dtype, trail in STEP_ARRAYS:
         kw[name] = np.array(getattr(msg, name), dtype=dtype).reshape(-1, *trail)
     kw["reward_terms"] = {t.name: np.array(t.values, dtype=np.float64) for t in msg.reward_terms}
     kw["events"] = tuple(Event(t_s=e.t_s, kind=e.kind, drone=e.drone, intruder=e.intruder, x_m=e.x_m,
-                               y_m=e.y_m, text=e.text) for e in msg.events)
+                               y_m=e.y_m, text=e.text, track=e.track_ref - 1) for e in msg.events)
     return StepRecord(**kw)
 
 
@@ -245,6 +256,8 @@ def header_from_json(text: str) -> EpisodeHeader:
     kw = {k: _unplain(v) for k, v in data.items() if k in names}
     for name, check in HEADER_CHECKS.items():
         _check_header_field(name, kw.get(name), check)
+    if "match_radius_m" in kw:  # recorded since the tracker (issue 14); older files go without
+        _check_header_field("match_radius_m", kw["match_radius_m"], ("float", 1e-6, 1e9))
     bounds = np.asarray(kw.get("bounds_m"), dtype=object)
     if bounds.shape != (4,) or not all(isinstance(b, int | float) and np.isfinite(b) for b in bounds):
         raise ValueError("field bounds_m is not 4 finite numbers")

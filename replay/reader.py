@@ -34,8 +34,8 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from recorders.integrity import EndRecord
 from recorders.mcap_recorder import EPOCH_NS, METADATA_NAME, topic_class
 from recorders.schema import (
-    ARRAY_FIELDS,
     STATE_TOPIC,
+    STEP_ARRAYS,
     CoverageReplay,
     decode_seen_cells,
     decode_step,
@@ -248,9 +248,10 @@ def _step_of(sc: Scan, msg, m: RawMessage, header: EpisodeHeader):
     except (ValueError, TypeError) as e:
         raise RecordingError(f"{sc.path}: state message at t = {_t_s(m)} s is malformed ({first_line(e)})") from None
     where = f"{sc.path}: state of step {rec.step}"
-    n, n_int, n_alert = header.n_drones, len(rec.intruder_id), len(rec.alert_xy)
-    for name, *_ in ARRAY_FIELDS:
-        want = n_int if name.startswith("intruder_") else n_alert if name.startswith("alert_") else n
+    rows = {"intruder": len(rec.intruder_id), "alert": len(rec.alert_xy), "track": len(rec.track_id)}
+    n = header.n_drones
+    for name, *_ in STEP_ARRAYS:
+        want = rows.get(name.split("_", 1)[0], n)
         got = len(getattr(rec, name))
         if got != want:
             raise RecordingError(f"{where}: {name} has {got} rows, expected {want}")

@@ -37,13 +37,13 @@ from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
 from google.protobuf.json_format import MessageToDict
 
 from recorders.mcap_recorder import EPOCH_NS, EpisodeEncoder, sim_ns, topic_class
-from recorders.schema import ARRAY_FIELDS, SCALAR_FIELDS, STATE_TOPIC, header_to_json
+from recorders.schema import SCALAR_FIELDS, STATE_TOPIC, STEP_ARRAYS, header_to_json
 from replay.reader import RawMessage, Recording, RecordingError, decoder_for_scan, first_line, read_recording
 from twin.config import Scenario, ScenarioError, apply_overrides, load_scenario, scenario_to_dict
 from twin.env import BorderEnv, EnvUsageError
 from twin.records import StepRecord
 
-DRONE_FIELDS = {n for n, *_ in ARRAY_FIELDS if not n.startswith(("intruder_", "alert_"))}
+DRONE_FIELDS = {n for n, *_ in STEP_ARRAYS if not n.startswith(("intruder_", "alert_", "track_"))}
 
 
 @dataclass(frozen=True)
@@ -150,6 +150,8 @@ def _entity(name: str, k: int, rec: StepRecord) -> str:
         return f"intruder_{int(rec.intruder_id[k])}" if k < len(rec.intruder_id) else f"intruder #{k}"
     if name.startswith("alert_"):
         return f"alert_{k}"
+    if name.startswith("track_"):
+        return f"track_{int(rec.track_id[k])}" if k < len(rec.track_id) else f"track #{k}"
     return "episode"
 
 
@@ -164,7 +166,7 @@ def compare_steps(rec: StepRecord, got: StepRecord) -> Divergence | None:
         a, b = getattr(rec, name), getattr(got, name)
         if not (a == b or (a != a and b != b)):
             return Divergence(rec.step, "episode", name, a, b)
-    for name, *_ in ARRAY_FIELDS:
+    for name, *_ in STEP_ARRAYS:
         a, b = np.asarray(getattr(rec, name)), np.asarray(getattr(got, name))
         if a.shape[0] != b.shape[0]:
             return Divergence(rec.step, "episode", f"{name} (count)", a.shape[0], b.shape[0])

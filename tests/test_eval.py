@@ -10,7 +10,7 @@ import pytest
 import bordertwin.evaluation.harness as harness
 from bordertwin.cli import main
 from bordertwin.commands.eval import parse_seeds, parse_sweeps
-from bordertwin.evaluation import EvalSpec, run_grid
+from bordertwin.evaluation import EvalSpec, groups_of, run_grid
 from bordertwin.evaluation.report import mean_ci, paired_p
 
 TINY = ["--scenarios", "normal", "--drones", "3", "--steps", "30", "--no-progress"]
@@ -75,6 +75,19 @@ def test_process_pool_matches_inline(tmp_path):
     assert strip == [{k: v for k, v in r.items() if k != "wall_s"} for r in pooled]
 
 
+def test_batched_worlds_give_the_records_of_single_episodes(tmp_path):
+    """--worlds 3: the seeds of one policy fly on one batch of worlds; every record is that of the
+    episode flown alone (a sweep's two settings are two env keys, so two batches)."""
+    spec = EvalSpec(policies=["idleness", "rule"], scenarios=["normal"], seeds=[0, 1, 2], drones=[4], steps=30,
+                    sweeps=[[("wind.mean_speed_mps", 2.0)], [("wind.mean_speed_mps", 6.0)]])
+    single = run_grid(spec, tmp_path / "a", jobs=1, progress=False)
+    batched = run_grid(spec, tmp_path / "b", jobs=1, progress=False, worlds=3)
+    assert len(groups_of(spec.episodes(), 3)) == 4
+    strip = [{k: v for k, v in r.items() if k != "wall_s"} for r in single]
+    assert strip == [{k: v for k, v in r.items() if k != "wall_s"} for r in batched]
+    assert len({r["coverage_pct"] for r in single}) > 3  # the seeds and settings differ
+
+
 def test_resume_runs_only_missing_episodes(tmp_path, monkeypatch):
     out = tmp_path / "ev"
     assert cli("--policies", "rule", "--seeds", "3", "--jobs", "1", "--out", str(out), *TINY) == 0
@@ -82,8 +95,8 @@ def test_resume_runs_only_missing_episodes(tmp_path, monkeypatch):
     (out / "episodes.jsonl").write_text("\n".join(lines[:2]) + "\n")
     assert cli("--policies", "rule", "--seeds", "3", "--jobs", "1", "--out", str(out), *TINY) == 2  # refuses
     ran = []
-    real = harness.run_one_safe
-    monkeypatch.setattr(harness, "run_one_safe", lambda k, d: ran.append(k.seed) or real(k, d))
+    real = harness.run_group_safe
+    monkeypatch.setattr(harness, "run_group_safe", lambda g, d: ran.extend(k.seed for k in g) or real(g, d))
     assert cli("--policies", "rule", "--seeds", "3", "--jobs", "1", "--out", str(out), "--resume", *TINY) == 0
     assert ran == [2]
     assert len(read_csv(out / "results.csv")) == 3
@@ -91,16 +104,16 @@ def test_resume_runs_only_missing_episodes(tmp_path, monkeypatch):
 
 def test_interrupt_keeps_finished_episodes(tmp_path, monkeypatch):
     out = tmp_path / "ev"
-    real = harness.run_one_safe
+    real = harness.run_group_safe
     calls = []
 
-    def flaky(k, d):
-        calls.append(k)
+    def flaky(g, d):
+        calls.append(g)
         if len(calls) == 3:
             raise KeyboardInterrupt
-        return real(k, d)
+        return real(g, d)
 
-    monkeypatch.setattr(harness, "run_one_safe", flaky)
+    monkeypatch.setattr(harness, "run_group_safe", flaky)
     assert cli("--policies", "rule", "--seeds", "4", "--jobs", "1", "--out", str(out), *TINY) == 130
     assert len(read_csv(out / "results.csv")) == 2
     assert "2 of 4 planned episodes finished" in (out / "report.md").read_text()
@@ -108,9 +121,10 @@ def test_interrupt_keeps_finished_episodes(tmp_path, monkeypatch):
 
 def test_failing_episode_is_reported_not_fatal(tmp_path, monkeypatch, capsys):
     out = tmp_path / "ev"
-    real = harness.run_one_safe
-    monkeypatch.setattr(harness, "run_one_safe",
-                        lambda k, d: {**real(k, d), "error": "RuntimeError: boom"} if k.seed == 1 else real(k, d))
+    real = harness.run_group_safe
+    monkeypatch.setattr(harness, "run_group_safe",
+                        lambda g, d: [{**r, "error": "RuntimeError: boom"} if r["seed"] == 1 else r
+                                          for r in real(g, d)])
     assert cli("--policies", "rule", "--seeds", "3", "--jobs", "1", "--out", str(out), *TINY) == 2
     assert "1 of 3 episodes failed" in capsys.readouterr().err
     assert len(read_csv(out / "results.csv")) == 2

@@ -397,6 +397,22 @@ def test_mappo_critic_warmup_holds_a_warm_started_actor(tmp_path):
     assert not all(torch.equal(w0[k], w2[k]) for k in w0)
 
 
+def test_bc_episodes_flown_as_one_batch_give_the_data_of_each_alone():
+    from agents import bc
+    from agents.marl_policy import GaussianActor
+
+    sc = twin.make_env("normal", n_drones=3, max_steps=25, **{"sensor.kind": "analytic"}).scenario
+    actor = GaussianActor(twin.make_env(sc).obs_dim, 5, 32)
+    state = {k: v.clone() for k, v in actor.state_dict().items()}
+    for student, p_teacher in ((None, 1.0), (state, 0.5)):  # round 0, then a DAgger round mixing student and teacher
+        together = bc._episodes((sc, [4, 5, 6], "rule", student, 32, p_teacher))
+        alone = [bc._episodes((sc, [seed], "rule", student, 32, p_teacher))[0] for seed in (4, 5, 6)]
+        for (x, y, m), (xa, ya, ma) in zip(together, alone, strict=True):
+            assert np.array_equal(x, xa) and np.array_equal(y, ya) and m == ma
+        assert not np.array_equal(together[0][0], together[1][0])
+    assert bc._groups([(sc, 1), (sc, 2), ("other", 3), (sc, 4)], 2) == [[(sc, 1), (sc, 2)], [("other", 3)], [(sc, 4)]]
+
+
 def test_bc_with_an_unknown_teacher_exits_2_and_writes_nothing(tmp_path, capsys):
     out = tmp_path / "bc"
     assert main(["train", "--algo", "bc", "--teacher", "nope", "--drones", "3", "--episode-steps", "20",

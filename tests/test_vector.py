@@ -21,15 +21,13 @@ def _same(x, y) -> bool:
     return np.array_equal(np.asarray(x), np.asarray(y), equal_nan=True)
 
 
-def test_world_k_of_a_batch_is_bit_identical_to_a_single_world():
-    sc, k = _scenario(), 3
-    batch, singles = WorldBatch(sc, k), [WorldBatch(sc, 1) for _ in range(k)]
-    for i in range(k):
-        batch.reset(i, np.random.default_rng(10 + i))
-        singles[i].reset(0, np.random.default_rng(10 + i))
+def _step_alongside(batch, singles, steps: int, reset_at: int) -> tuple[int, int]:
+    """Step a batch and one single-world batch per world with the same random actions, asserting
+    each world equals its single world field by field; returns (drones lost, events) seen."""
+    k = batch.k
     rng, lost, events = np.random.default_rng(0), 0, 0
-    for step in range(60):
-        if step == 25:  # one world starts anew while the others go on
+    for step in range(steps):
+        if step == reset_at:  # one world starts anew while the others go on
             batch.reset(1, np.random.default_rng(99))
             singles[1].reset(0, np.random.default_rng(99))
         a = rng.uniform(-1, 1, (k, N, 5))
@@ -48,7 +46,40 @@ def test_world_k_of_a_batch_is_bit_identical_to_a_single_world():
             assert wb.t_s == ws.t_s and wb.step_count == ws.step_count
             lost += int(got.lost.sum())
             events += len(got.events)
+    return lost, events
+
+
+def test_world_k_of_a_batch_is_bit_identical_to_a_single_world():
+    sc, k = _scenario(), 3
+    batch, singles = WorldBatch(sc, k), [WorldBatch(sc, 1) for _ in range(k)]
+    for i in range(k):
+        batch.reset(i, np.random.default_rng(10 + i))
+        singles[i].reset(0, np.random.default_rng(10 + i))
+    lost, events = _step_alongside(batch, singles, 60, reset_at=25)
     assert lost >= 3 and events >= 10  # the comparison covered losses and events, not only flight
+
+
+def test_a_batch_of_different_maps_matches_each_scenario_alone():
+    """adversarial's map (border, bases, zones) differs from agent_loss's: world k of a mixed
+    batch is still its own scenario's single world, bit for bit."""
+    scs = [_scenario(), twin.make_env("adversarial", **LOSSY).scenario, _scenario()]
+    assert scs[1].map != scs[0].map
+    batch, singles = WorldBatch(scs), [WorldBatch(sc, 1) for sc in scs]
+    assert batch.worlds[0].map is batch.worlds[2].map and batch.worlds[1].map is not batch.worlds[0].map
+    for i in range(3):
+        batch.reset(i, np.random.default_rng(20 + i))
+        singles[i].reset(0, np.random.default_rng(20 + i))
+    lost, events = _step_alongside(batch, singles, 50, reset_at=20)
+    assert lost >= 2 and events >= 10
+
+
+@pytest.mark.parametrize("key,value", [("drone.mass_kg", 2.5), ("swarm.n_drones", N + 1),
+                                       ("sensor.kind", "analytic"), ("observation.summary_rows", 3)])
+def test_a_batch_refuses_scenarios_that_cannot_share_it_naming_the_key(key, value):
+    other = twin.make_env("normal", **{**LOSSY, key: value}).scenario
+    with pytest.raises(twin.ScenarioError, match=f"key '{key}' differs") as e:
+        BatchEnv([_scenario(), other], [1, 2])
+    assert "\n" not in str(e.value)
 
 
 def test_drone_collisions_in_a_batch_are_those_of_single_worlds():

@@ -13,7 +13,7 @@ from twin.config import (
     load_curriculum,
     load_scenario,
 )
-from twin.env import ACTION_DIM, REWARD_TERMS, BorderEnv, EnvUsageError, OracleView, make_env
+from twin.env import ACTION_DIM, REWARD_TERMS, BorderEnv, EnvUsageError, OracleView, make_env, make_envs
 from twin.records import EpisodeHeader, Event, StepRecord
 
 __all__ = [
@@ -34,4 +34,5 @@ __all__ = [
     "load_curriculum",
     "load_scenario",
     "make_env",
+    "make_envs",
 ]

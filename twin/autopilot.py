@@ -63,8 +63,9 @@ def best_range_airspeed_mps(power: RotorPowerModel, top_mps: float) -> float:
 
 
 class Autopilot:
-    def __init__(self, sc: Scenario, base_xy: np.ndarray, power: RotorPowerModel):
-        self.cfg, self.sc, self.base_xy, self.power = sc.failsafe, sc, base_xy, power
+    def __init__(self, sc: Scenario, maps, power: RotorPowerModel):
+        """``maps``: the batch's :class:`twin.world.RowMaps` (bases and bounds per drone row)."""
+        self.cfg, self.sc, self.maps, self.power = sc.failsafe, sc, maps, power
         self.top_airspeed_mps = top_airspeed_mps(sc, power)
         self.return_airspeed_mps = best_range_airspeed_mps(power, self.top_airspeed_mps)
         self.wind_limit_mps = self.top_airspeed_mps / self.cfg.gust_factor
@@ -97,7 +98,7 @@ class Autopilot:
         base in the wind ``wind_mps`` (N, 2) and descend onto it, at the airspeed (from the
         best-range one up to the top) that costs the least energy per ground metre, and the
         ground speed it makes; inf energy where no airspeed makes headway."""
-        d = self.base_xy[None] - xy[:, None]  # (N, B, 2)
+        d = self.maps.base_xy - xy[:, None]  # (N, B, 2)
         dist = np.sqrt((d * d).sum(-1))
         u = d / np.maximum(dist, 1e-9)[..., None]
         w_along = (wind_mps[:, None] * u).sum(-1)[..., None]  # (N, B, 1)
@@ -107,7 +108,7 @@ class Autopilot:
         ok = (w_cross2 < va2) & (ground > MIN_GROUND_SPEED_MPS)
         per_m = np.where(ok, self.leg_power_w / np.maximum(ground, MIN_GROUND_SPEED_MPS), np.inf)
         best = np.argmin(per_m, axis=-1)[..., None]
-        cruise_wh = dist * np.take_along_axis(per_m, best, -1)[..., 0] / 3600.0
+        cruise_wh = np.where(self.maps.base_ok, dist * np.take_along_axis(per_m, best, -1)[..., 0] / 3600.0, np.inf)
         descend_wh = self.hover_power_w * np.maximum(agl_m, 0.0) / self.sc.drone.max_climb_mps / 3600.0
         return cruise_wh + descend_wh[:, None], np.take_along_axis(ground, best, -1)[..., 0]
 
@@ -176,25 +177,24 @@ class Autopilot:
         if cfg.link_loss_action == "hold":
             self._enter(t, np.nonzero(new)[0], HOLD, "data-link loss", events, w)
         elif cfg.link_loss_action == "return":
-            self.target[new] = self._nearest_base(w.pos[new])
+            self.target[new] = self._nearest_base(new, w.pos[new])
             self._enter(t, np.nonzero(new)[0], RETURN, "data-link loss", events, w)
         self.mode[~lost & (self.mode == HOLD)] = POLICY
         self.link_lost = lost
 
     def _geofence(self, t: float, w, airborne: np.ndarray, v_cmd: np.ndarray, events: list[Event]) -> None:
         """At the fence: hold (only commands pointing back inside pass) or return."""
-        x0, y0, x1, y1 = w.map.bounds
-        m = w.FENCE_MARGIN_M
-        low = w.pos <= np.array([x0, y0]) + m
-        high = w.pos >= np.array([x1, y1]) - m
+        lo, hi, m = self.maps.lo, self.maps.hi, w.FENCE_MARGIN_M
+        low = w.pos <= lo + m
+        high = w.pos >= hi - m
         at = airborne & (low | high).any(1)
-        near = (w.pos <= np.array([x0, y0]) + m + FENCE_CLEAR_M) | (w.pos >= np.array([x1, y1]) - m - FENCE_CLEAR_M)
+        near = (w.pos <= lo + m + FENCE_CLEAR_M) | (w.pos >= hi - m - FENCE_CLEAR_M)
         for i in np.nonzero(at & ~self.fenced)[0]:
             events.append(Event(t, "geofence", drone=int(i), x_m=float(w.pos[i, 0]), y_m=float(w.pos[i, 1]),
                                 text=f"action {self.cfg.geofence_action}"))
         if self.cfg.geofence_action == "return":
             new = at & ~self.fenced & (self.mode == POLICY)
-            self.target[new] = self._nearest_base(w.pos[new])
+            self.target[new] = self._nearest_base(new, w.pos[new])
             self._enter(t, np.nonzero(new)[0], RETURN, "geofence", events, w)
         else:
             outward = (low & (v_cmd < 0)) | (high & (v_cmd > 0))
@@ -211,8 +211,9 @@ class Autopilot:
         sp = np.sqrt((back * back).sum(1))[:, None]
         v_cmd[still] = back * np.minimum(1.0, HOLD_MAX_MPS / np.maximum(sp, 1e-9))
 
-    def _nearest_base(self, xy: np.ndarray) -> np.ndarray:
-        return np.argmin(((xy[:, None] - self.base_xy[None]) ** 2).sum(-1), axis=1)
+    def _nearest_base(self, rows: np.ndarray, xy: np.ndarray) -> np.ndarray:
+        """The nearest base of each of the drones ``rows`` (a mask), at ``xy``."""
+        return np.argmin(((xy[:, None] - self.maps.base_xy[rows]) ** 2).sum(-1), axis=1)
 
     def _fly(self, w, v_cmd: np.ndarray, climb_cmd: np.ndarray) -> None:
         """Commands of the drones the autopilot flies."""
@@ -224,11 +225,12 @@ class Autopilot:
         climb_cmd[land] = -d.max_climb_mps
         if not ret.any():
             return
-        to = self.base_xy[self.target[ret]] - w.pos[ret]
+        rows = np.nonzero(ret)[0]
+        to = self.maps.base_xy[rows, self.target[ret]] - w.pos[ret]
         dist = np.sqrt((to * to).sum(1))
-        ground = self._ground_mps[np.nonzero(ret)[0], self.target[ret]]
+        ground = self._ground_mps[rows, self.target[ret]]
         ground = np.where(ground > MIN_GROUND_SPEED_MPS, ground, d.max_speed_mps)  # no headway: try anyway
         speed = np.minimum(np.minimum(ground, d.max_speed_mps), dist / 2.0)  # slow down over the last metres
         v_cmd[ret] = to / np.maximum(dist, 1e-9)[:, None] * speed[:, None]
-        over = dist <= 0.5 * w.map.base_radius_m[self.target[ret]]
+        over = dist <= 0.5 * self.maps.base_radius_m[rows, self.target[ret]]
         climb_cmd[ret] = np.where(over, -d.max_climb_mps, 0.0)

@@ -181,6 +181,24 @@ def make_env(scenario: str | Scenario = "normal", *, seed: int | None = None, **
     return env
 
 
+def make_envs(scenario: str | Scenario | list[str | Scenario] = "normal", k: int | None = None,
+              **overrides) -> list[BorderEnv]:
+    """K PettingZoo envs that are the worlds of one :class:`WorldBatch`: ``scenario`` for each of
+    ``k``, or a list of one per world (each with ``overrides``). Step them together with
+    :func:`agents.episode.run_episodes` (or ``twin.vector.BatchEnv`` for arrays); one alone
+    cannot step (``World.step``)."""
+    names = [scenario] * (1 if k is None else k) if isinstance(scenario, str | Scenario) else list(scenario)
+    loaded: dict = {}
+    scs = []
+    for s in names:
+        key = s if isinstance(s, str) else id(s)
+        if key not in loaded:
+            loaded[key] = apply_overrides(s if isinstance(s, Scenario) else load_scenario(s), **overrides)
+        scs.append(loaded[key])
+    batch = WorldBatch(scs)
+    return [BorderEnv(sc, batch, i) for i, sc in enumerate(scs)]
+
+
 class BlockMean:
     """The mean of values over blocks of cells (cells outside ``mask`` left out, an empty block 0),
     as float32: sums in a fixed order, so the result does not depend on BLAS or its thread count
@@ -212,6 +230,9 @@ class BorderEnv(ParallelEnv):
         ``scenario`` that its owner steps (``twin.vector.BatchEnv``); by default a batch of one."""
         self.scenario = sc = scenario
         self.world = (batch or WorldBatch(sc, 1)).worlds[index]
+        if self.world.sc is not sc:
+            raise ValueError(f"BorderEnv: world {index} of the batch runs scenario '{self.world.sc.name}', "
+                             f"not '{sc.name}'")
         self.map = self.world.map
         n = sc.swarm.n_drones
         self.possible_agents = [f"drone_{i}" for i in range(n)]
@@ -248,17 +269,17 @@ class BorderEnv(ParallelEnv):
         return self._act_space
 
     def _build_summaries(self) -> None:
-        """The block means of the observation summary and of the state map, built once per batch of
-        worlds and shared by its envs."""
-        shared = self.world.batch.shared
-        if "summaries" not in shared:
+        """The block means of the observation summary and of the state map, built once per map of a
+        batch of worlds and shared by the envs on it."""
+        shared, key = self.world.batch.shared, ("summaries", id(self.map))
+        if key not in shared:
             o, cov = self.scenario.observation, self.world.coverage
             kx, ky = cov.kgrid.centers()
             gx, gy = self.map.grid.centers()
-            shared["summaries"] = (
+            shared[key] = (
                 self._block_mean(kx.ravel(), ky.ravel(), cov.k_corridor, o.summary_rows, o.summary_cols),
                 self._block_mean(gx.ravel(), gy.ravel(), self.map.corridor.ravel(), o.state_rows, o.state_cols))
-        self._summary, self._state_map = shared["summaries"]
+        self._summary, self._state_map = shared[key]
 
     def _block_mean(self, x, y, mask, rows, cols) -> BlockMean:
         """The mean over corridor blocks (along x, across from the border) of values on these cells."""
@@ -540,6 +561,7 @@ class BorderEnv(ParallelEnv):
             revisit_window_s=sc.coverage.revisit_window_s,
             hover_power_w=w.power.hover_power_w,
             battery_capacity_wh=sc.battery.capacity_wh,
+            match_radius_m=sc.sensor.match_radius_m,
         )
 
     def _record(self, out: WorldStep, rewards, terms) -> StepRecord:

@@ -12,8 +12,15 @@ Definitions (names are the keys of :meth:`EpisodeMetrics.summary`, units in the 
   / intruders that entered (the paper's TP / total intrusions); intruders still
   inside at the end and undetected count as missed.
 * ``ttd_median_s`` / ``ttd_p90_s``: time from entering the corridor to first true alert.
-* ``false_alarms_per_h``: false alerts per hour of episode; ``alert_precision_pct``:
-  true alerts / all alerts.
+* ``alerts``, ``false_alarms_per_h``, ``alert_precision_pct``: alerts, false alerts per hour
+  of episode, true alerts / all alerts. An alert is a confirmed track (``track_confirmed``
+  events, true when its ``intruder`` >= 0) in an episode with track events; in records without
+  any (before the tracker) it is a row of the step's ``alert_*`` arrays, as it was then. One
+  source per episode, never both.
+* tracking (``twin.track_metrics``): ``tracking_mota``, ``tracking_motp_m``, ``tracking_idf1``,
+  ``id_switches``, ``track_fp_steps``, ``track_miss_steps`` by motmetrics over confirmed
+  tracks against the intruders; ``time_to_confirm_s``;
+  ``tracks_started``, ``tracks_rejected``, ``tracks_lost``.
 * ``idleness_mean_s`` / ``idleness_worst_s``: time-averaged mean and the maximum over
   the episode of per-cell idleness (Machado et al., "Multi-agent patrolling: an
   empirical analysis of alternative architectures", MABS 2002).
@@ -49,20 +56,29 @@ import math
 
 import numpy as np
 
+from twin.config import SensorConfig
 from twin.records import ACTIVE, LOSS_KINDS, EpisodeHeader, StepRecord
+from twin.track_metrics import TrackMetrics
 
 
 class EpisodeMetrics:
-    """A listener (``env.add_listener``) that accumulates one episode's metrics."""
+    """A listener (``env.add_listener``) that accumulates one episode's metrics.
+
+    ``match_radius_m``: how close a confirmed track must be to an intruder to pair with it in
+    the tracking metrics; None: the header's ``match_radius_m`` (the scenario's
+    ``sensor.match_radius_m``), or the sensor default for headers without one.
+    ``tracking_stride``: feed motmetrics every this many steps (1: every step; 0: no MOT metrics)."""
 
     wants_coverage_grid = True
 
     def __init__(self, segment_m: float = 100.0, crossing_speed_mps: float = 1.5,
-                 crossing_every_s: float = 10.0):
+                 crossing_every_s: float = 10.0, match_radius_m: float | None = None, tracking_stride: int = 1):
         self.header: EpisodeHeader | None = None
         self.segment_m = segment_m
         self.crossing_speed_mps = crossing_speed_mps
         self.crossing_every_s = crossing_every_s
+        self.match_radius_m = match_radius_m
+        self.tracking_stride = tracking_stride
 
     def on_reset(self, header: EpisodeHeader) -> None:
         self.header = header
@@ -82,6 +98,12 @@ class EpisodeMetrics:
         self.lost_per_step: list[int] = []
         self.agl_sum = 0.0
         self.agl_count = 0
+        radius = self.match_radius_m
+        if radius is None:
+            radius = header.match_radius_m
+            if not np.isfinite(radius):
+                radius = SensorConfig().match_radius_m
+        self.tracks = TrackMetrics(radius, self.tracking_stride)
         self._setup_crossings(header)
 
     def _setup_crossings(self, h: EpisodeHeader) -> None:
@@ -140,6 +162,7 @@ class EpisodeMetrics:
         airborne = (rec.status == ACTIVE) & ~rec.docked
         self.agl_sum += float(rec.agl_m[airborne].sum())
         self.agl_count += int(airborne.sum())
+        self.tracks.on_step(rec)
         self._observe_crossings(rec)
 
     def coverage_series(self) -> tuple[np.ndarray, np.ndarray]:
@@ -191,6 +214,13 @@ class EpisodeMetrics:
         })
         return out
 
+    def _alerts(self) -> tuple[int, int]:
+        """(true, false) alerts: confirmed tracks when the episode has track events, else the alert arrays."""
+        tr = self.tracks
+        if tr.tracker_seen:
+            return tr.confirmed_true, tr.confirmed_false
+        return self.alerts_true, self.alerts_false
+
     def summary(self) -> dict[str, float]:
         h = self.header
         tau = h.revisit_window_s
@@ -200,7 +230,8 @@ class EpisodeMetrics:
         hours = max(self.t_s, 1e-9) / 3600.0
         total_e = float(self.energy_wh.sum())
         cov_pct = 100.0 * float(np.mean(cov))
-        n_alerts = self.alerts_true + self.alerts_false
+        a_true, a_false = self._alerts()
+        n_alerts = a_true + a_false
         return {
             "coverage_pct": cov_pct,
             "energy_wh_per_drone": total_e / h.n_drones,
@@ -208,8 +239,10 @@ class EpisodeMetrics:
             "detection_accuracy_pct": 100.0 * len(ttd) / n_int if n_int else math.nan,
             "ttd_median_s": float(np.median(ttd)) if len(ttd) else math.nan,
             "ttd_p90_s": float(np.percentile(ttd, 90)) if len(ttd) else math.nan,
-            "false_alarms_per_h": self.alerts_false / hours,
-            "alert_precision_pct": 100.0 * self.alerts_true / n_alerts if n_alerts else math.nan,
+            "alerts": float(n_alerts),
+            "false_alarms_per_h": a_false / hours,
+            "alert_precision_pct": 100.0 * a_true / n_alerts if n_alerts else math.nan,
+            **self.tracks.summary(),
             "idleness_mean_s": float(np.mean(self.idle_mean)) if self.idle_mean else math.nan,
             "idleness_worst_s": self.idle_max,
             **self._crossings(),

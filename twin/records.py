@@ -35,7 +35,12 @@ EVENT_KINDS = (
     "link_lost",  # no ground-station link for longer than the failsafe timeout
     "geofence",  # the drone reached the map's edge
     "battery_low",  # low-battery warning (failsafe action "warn")
+    "track_new",  # a tentative track started from a detection nobody's picture explained (track: its id)
+    "track_confirmed",  # a track passed confirmation: it is an alert (intruder: the matched one, -1 false)
+    "track_rejected",  # a track judged a static object (decoy) by its behaviour over time
+    "track_lost",  # a track that was looked for and not found, or not seen for too long
 )
+TRACK_STATES = ("tentative", "confirmed", "lost", "rejected")  # values of StepRecord.track_state, by index
 
 ACTIVE, FAILED, BATTERY_EMPTY, CRASHED, LANDED_OUT = 0, 1, 2, 3, 4  # values of StepRecord.status
 DRONE_STATUS = ("active", "failed", "battery_empty", "crashed", "landed_out")  # their names, by value
@@ -54,6 +59,7 @@ class Event:
     x_m: float = float("nan")
     y_m: float = float("nan")
     text: str = ""
+    track: int = -1  # track id (twin.tracking) for track_* events and alerts, -1 otherwise
 
 
 @dataclass(frozen=True)
@@ -82,6 +88,7 @@ class EpisodeHeader:
     revisit_window_s: float
     hover_power_w: float
     battery_capacity_wh: float
+    match_radius_m: float = float("nan")  # sensor.match_radius_m (NaN: a file from before it was recorded)
 
 
 @dataclass(frozen=True)
@@ -123,3 +130,9 @@ class StepRecord:
     events: tuple[Event, ...] = field(default=())
     coverage_last_seen: np.ndarray | None = None  # (rows, cols) float32, only when asked for
     camera_frames: dict[int, np.ndarray] | None = None  # drone -> (H, W) uint8 frame, camera sensor, when asked for
+    # tracks (twin.tracking) after this step: every live track, tentative or confirmed
+    track_id: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (T,)
+    track_xy: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # (T, 2) estimated ground position
+    track_cov: np.ndarray = field(default_factory=lambda: np.zeros((0, 2, 2)))  # (T, 2, 2) its covariance, m^2
+    track_state: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int8))  # (T,) index into TRACK_STATES
+    track_intruder: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))  # (T,) truth match or -1

@@ -10,6 +10,11 @@ once for all K x N drones); each world has its own :class:`twin.env.BorderEnv` v
 observations, rewards and records, so a world of the batch is bit-identical to a single env
 reset with the same seed and given the same actions (``tests/test_vector.py``).
 
+``scenario`` is one scenario (a name, a path or a :class:`Scenario`) for every copy, or a list of
+one per copy: copies may run different maps, weather and intruders, as long as the scenarios
+agree on what the batch shares (:data:`twin.world.BATCH_SHARED`; otherwise a one-line
+:class:`ScenarioError` naming the key before anything is built).
+
 Copy k draws its episode seeds from ``numpy.random.default_rng(seeds[k])``; a finished episode
 resets that copy at once and the others go on. ``acted[k, i]``: drone i was flying before the
 step (the transition is for it); ``terminated[k, i]``: it was lost in the step;
@@ -26,7 +31,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from twin.config import Scenario, load_scenario
+from twin.config import Scenario, ScenarioError, load_scenario
 from twin.env import REWARD_TERMS, BorderEnv
 from twin.metrics import EpisodeMetrics
 from twin.records import ACTIVE
@@ -34,21 +39,40 @@ from twin.world import WorldBatch
 from twin.wrappers import action_table
 
 
+def _scenarios(scenario, n: int) -> list[Scenario]:
+    """One loaded scenario per copy (each distinct name or path loaded once)."""
+    if isinstance(scenario, str | Scenario):
+        scenario = [scenario] * n
+    scenario = list(scenario)
+    if len(scenario) != n:
+        raise ValueError(f"BatchEnv: {len(scenario)} scenarios for {n} seeds")
+    loaded: dict[str, Scenario] = {}
+    for s in scenario:
+        if isinstance(s, str) and s not in loaded:
+            loaded[s] = load_scenario(s)
+    return [loaded[s] if isinstance(s, str) else s for s in scenario]
+
+
 class BatchEnv:
-    def __init__(self, scenario: str | Scenario, seeds: list[int], discrete: bool = False):
-        sc = scenario if isinstance(scenario, Scenario) else load_scenario(scenario)
-        self.scenario = sc
-        self.batch = WorldBatch(sc, len(seeds))
-        self.envs = [BorderEnv(sc, self.batch, k) for k in range(self.batch.k)]
+    def __init__(self, scenario: str | Scenario | list[str | Scenario], seeds: list[int], discrete: bool = False):
+        scenarios = _scenarios(scenario, len(seeds))
+        self.scenario = sc = scenarios[0]
+        self.batch = WorldBatch(scenarios)
+        self.envs = [BorderEnv(s, self.batch, k) for k, s in enumerate(scenarios)]
         if self.envs[0].pixels:
             raise ValueError(f"BatchEnv: {sc.name}: sensor.obs_mode 'pixels' gives dict observations; the "
                              "batched twin returns vector observations only (obs_mode 'vector')")
         self.rngs = [np.random.default_rng(s) for s in seeds]
-        self.metrics = [EpisodeMetrics() for _ in self.envs]
+        self.metrics = [EpisodeMetrics(tracking_stride=0) for _ in self.envs]  # learners log no tracking quality
         for env, m in zip(self.envs, self.metrics, strict=True):
             env.add_listener(m)
         self.n = self.batch.n
         self.obs_dim, self.state_dim = self.envs[0].obs_dim, self.envs[0].state_dim
+        for env in self.envs[1:]:
+            if (env.obs_dim, env.state_dim) != (self.obs_dim, self.state_dim):
+                raise ScenarioError(f"BatchEnv: scenario '{env.scenario.name}' has observations of "
+                                    f"{env.obs_dim} and state of {env.state_dim} values, '{sc.name}' "
+                                    f"{self.obs_dim} and {self.state_dim}: they cannot share a batch")
         self.table = action_table() if discrete else None
         self.alive = np.zeros((self.batch.k, self.n), dtype=bool)
         self._ep_reward = [0.0] * self.batch.k

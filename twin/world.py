@@ -1,7 +1,9 @@
 """The simulated world: drones in a pymunk space, altitude, energy, wind, intruders.
 
-A :class:`WorldBatch` holds K worlds of one scenario and steps them as one (the PettingZoo
-env is a batch of one); each :class:`World` resets on its own and rebuilds its pymunk space.
+A :class:`WorldBatch` holds K worlds and steps them as one (the PettingZoo env is a batch of
+one); each :class:`World` resets on its own and rebuilds its pymunk space. The worlds may have
+different scenarios (maps, weather, intruders, zones) when those agree on what the batch computes
+for all of them at once (:data:`BATCH_SHARED`); :func:`check_batchable` says which key differs.
 Horizontal motion is pymunk: each drone is a dynamic circle; each physics substep
 its speed loop asks for m (v_cmd - v) / tau plus a feed-forward of the drag at the
 commanded airspeed, limited to the tilt-limited thrust m g tan(tilt_max), and
@@ -25,7 +27,7 @@ Time is simulation time; everything random comes from the generator handed to
 from __future__ import annotations
 
 import numbers
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass, fields, is_dataclass, replace
 
 import numpy as np
 import pymunk
@@ -34,7 +36,7 @@ from scipy.spatial import cKDTree
 
 from twin.autopilot import Autopilot, tilt_thrust_n
 from twin.comms import Comms
-from twin.config import Scenario
+from twin.config import Scenario, ScenarioError
 from twin.energy import RotorPowerModel
 from twin.intruders import Decoys, Intruders
 from twin.records import ACTIVE, BATTERY_EMPTY, CRASHED, FAILED, LANDED_OUT, Event
@@ -104,6 +106,96 @@ DRONE_FIELDS = (
 )
 
 
+# what every world of a batch must share: the sections the batch computes with for all its drones
+# at once (physics, energy, autopilot, camera and detector, observation layout), the swarm size
+# and the radio's message budget (the shape of the link table)
+BATCH_SHARED = ("episode", "drone", "battery", "failsafe", "sensor", "observation", "swarm.n_drones",
+                "comms.max_messages_per_step")
+FAR_M = 1e12  # where a map with fewer bases than another's pads its rows of the batch's base table
+
+
+def _differing_key(a, b, prefix: str) -> str | None:
+    """The first dotted key at which two config values differ (None if they are equal)."""
+    if a == b:
+        return None
+    if not (is_dataclass(a) and is_dataclass(b)):
+        return prefix
+    for f in fields(a):
+        key = _differing_key(getattr(a, f.name), getattr(b, f.name), f"{prefix}.{f.name}")
+        if key:
+            return key
+    return prefix
+
+
+def check_batchable(scenarios: list[Scenario]) -> None:
+    """Raise :class:`ScenarioError` (one line) unless every scenario agrees with the first on
+    :data:`BATCH_SHARED`."""
+    first = scenarios[0]
+    for sc in scenarios[1:]:
+        for path in BATCH_SHARED:
+            a, b = first, sc
+            for part in path.split("."):
+                a, b = getattr(a, part), getattr(b, part)
+            key = _differing_key(a, b, path)
+            if key:
+                raise ScenarioError(
+                    f"WorldBatch: scenario '{sc.source_path or sc.name}' cannot share a batch with "
+                    f"'{first.source_path or first.name}': key '{key}' differs ({_value_at(sc, key)!r:.40} vs "
+                    f"{_value_at(first, key)!r:.40}); a batch needs the same {', '.join(BATCH_SHARED)}")
+
+
+def _value_at(sc: Scenario, key: str):
+    v = sc
+    for part in key.split("."):
+        v = getattr(v, part)
+    return v
+
+
+class RowMaps:
+    """The worlds' maps as the batch's drone rows see them: each distinct map with its mean wind
+    field and the rows of the worlds on it, and per-row tables of the bases (B = the most bases of
+    any map; a map with fewer pads its rows at ``FAR_M`` with radius 0, ``base_ok`` False) and of
+    the map's bounds. A batch of one map computes exactly what the map itself does."""
+
+    def __init__(self, maps: list[BorderMap], winds: list[WindField], n: int):
+        groups: dict[int, tuple] = {}
+        for k, (m, w) in enumerate(zip(maps, winds, strict=True)):
+            groups.setdefault(id(m), (m, w, []))[2].append(k)
+        if len(groups) == 1:
+            self.groups = [(maps[0], winds[0], slice(None))]
+        else:
+            self.groups = [(m, w, np.concatenate([np.arange(k * n, (k + 1) * n) for k in ks]))
+                           for m, w, ks in groups.values()]
+        rows, nb = len(maps) * n, max(len(m.base_xy) for m in maps)
+        self.base_xy = np.full((rows, nb, 2), FAR_M)
+        self.base_radius_m = np.zeros((rows, nb))
+        self.base_ok = np.zeros((rows, nb), dtype=bool)
+        self.lo, self.hi = np.zeros((rows, 2)), np.zeros((rows, 2))
+        for k, m in enumerate(maps):
+            r, b = slice(k * n, (k + 1) * n), len(m.base_xy)
+            self.base_xy[r, :b], self.base_radius_m[r, :b], self.base_ok[r, :b] = m.base_xy, m.base_radius_m, True
+            x0, y0, x1, y1 = m.bounds
+            self.lo[r], self.hi[r] = (x0, y0), (x1, y1)
+
+    def elevation_at(self, pos: np.ndarray) -> np.ndarray:
+        return self._per_map(lambda m, w, p, a: m.elevation_at(p), pos)
+
+    def mean_wind(self, pos: np.ndarray, agl_m: np.ndarray) -> np.ndarray:
+        return self._per_map(lambda m, w, p, a: w.mean_at(p, a), pos, agl_m)
+
+    def _per_map(self, fn, pos: np.ndarray, agl_m: np.ndarray | None = None) -> np.ndarray:
+        if len(self.groups) == 1:
+            m, w, _ = self.groups[0]
+            return fn(m, w, pos, agl_m)
+        out = None
+        for m, w, r in self.groups:
+            v = fn(m, w, pos[r], None if agl_m is None else agl_m[r])
+            if out is None:
+                out = np.empty((len(pos), *v.shape[1:]), dtype=v.dtype)
+            out[r] = v
+        return out
+
+
 class _Routed:
     """Where a phase run over every world's drones at once sends its events: an event's drone is
     the flat index (world * N + drone); ``append`` files it in that world's list, at that world's time."""
@@ -116,6 +208,38 @@ class _Routed:
         self.events[k].append(replace(ev, t_s=self.t_s[k], drone=i))
 
 
+def _scenarios_of(scenario: Scenario | list[Scenario], n_worlds) -> list[Scenario]:
+    """One scenario per world, from one scenario and a count or from a list (and a matching count)."""
+    if isinstance(scenario, Scenario):
+        n_worlds = 1 if n_worlds is None else n_worlds
+        if isinstance(n_worlds, bool) or not isinstance(n_worlds, numbers.Integral) or n_worlds < 1:
+            raise ValueError(f"WorldBatch: n_worlds must be an int >= 1, got {n_worlds!r:.40}")
+        return [scenario] * int(n_worlds)
+    scenarios = list(scenario)
+    if not scenarios or not all(isinstance(sc, Scenario) for sc in scenarios):
+        raise ValueError("WorldBatch: give a Scenario or a non-empty list of them")
+    if n_worlds is not None and n_worlds != len(scenarios):
+        raise ValueError(f"WorldBatch: {len(scenarios)} scenarios for n_worlds = {n_worlds!r:.40}")
+    return scenarios
+
+
+def _maps_of(scenarios: list[Scenario], border_map: BorderMap | None) -> list[BorderMap]:
+    """Each world's map, built once per distinct map config (``border_map``: the map of them all)."""
+    if border_map is not None:
+        if any(sc.map != scenarios[0].map for sc in scenarios):
+            raise ValueError("WorldBatch: border_map given for scenarios with different maps")
+        return [border_map] * len(scenarios)
+    built: list[tuple[Scenario, BorderMap]] = []
+    out = []
+    for sc in scenarios:
+        m = next((bm for s, bm in built if s is sc or s.map == sc.map), None)
+        if m is None:
+            m = build_map(sc.map, sc.source_path or sc.name)
+            built.append((sc, m))
+        out.append(m)
+    return out
+
+
 class World:
     """One world of a :class:`WorldBatch`: its pymunk space, intruders, coverage, alerts and random
     streams, and views of its drones' rows of the batch's arrays. Phases that need only this world
@@ -124,11 +248,14 @@ class World:
 
     FENCE_MARGIN_M = 1.0  # the geofence sits this far inside the map's bounding box
 
-    def __init__(self, batch: WorldBatch, index: int, like: World | None = None):
+    def __init__(self, batch: WorldBatch, index: int, scenario: Scenario, border_map: BorderMap,
+                 like: World | None = None):
+        """``like``: a world of the same scenario and map, whose radio model and camera this one shares."""
         self.batch, self.index = batch, index
-        self.sc = scenario = batch.sc
-        self.map = batch.map
-        self.power, self.comms, self.autopilot = batch.power, batch.comms, batch.autopilot
+        self.sc, self.map = scenario, border_map
+        self.power = batch.power
+        self.autopilot: Autopilot | None = None  # the batch's, set once it has built every world
+        self.comms = like.comms if like else Comms(scenario.comms, border_map)
         self.wind = WindField(scenario.wind, self.map, scenario.map.terrain_seed)
         self.coverage = Coverage(scenario, self.map)
         self.sensor = make_sensor(scenario, self.map, like.sensor if like else None)
@@ -481,22 +608,26 @@ for _field in (*(f[0] for f in DRONE_FIELDS), "nbr"):
 
 
 class WorldBatch:
-    """K worlds of one scenario stepped as one: the per-drone state of all of them in (K N, ...)
-    arrays (world k's drones are rows k N .. k N + N - 1), so the speed loop, drag, climb,
-    energy and autopilot run once for every drone of every world. Each
-    :class:`World` keeps what is its own (pymunk space, intruders, coverage, alerts, random
-    streams) and is reset on its own. Every operation on the batch's arrays is elementwise per
-    drone, and each world draws from its own streams in the order a single world does, so world k
-    of a batch is bit-identical to a single world reset with the same generator."""
+    """K worlds stepped as one: the per-drone state of all of them in (K N, ...) arrays (world k's
+    drones are rows k N .. k N + N - 1), so the speed loop, drag, climb, energy and autopilot run
+    once for every drone of every world. Each :class:`World` keeps what is its own (scenario, map,
+    pymunk space, intruders, coverage, alerts, random streams) and is reset on its own. Every
+    operation on the batch's arrays is elementwise per drone, and each world draws from its own
+    streams in the order a single world does, so world k of a batch is bit-identical to a single
+    world of its scenario reset with the same generator.
 
-    def __init__(self, scenario: Scenario, n_worlds: int = 1, border_map: BorderMap | None = None):
-        if isinstance(n_worlds, bool) or not isinstance(n_worlds, numbers.Integral) or n_worlds < 1:
-            raise ValueError(f"WorldBatch: n_worlds must be an int >= 1, got {n_worlds!r:.40}")
-        self.sc, self.k = scenario, int(n_worlds)
-        self.map = border_map or build_map(scenario.map, scenario.source_path or scenario.name)
+    ``scenario``: one scenario for all ``n_worlds`` worlds, or a list of one per world (then
+    ``n_worlds`` may be left out); they must agree on :data:`BATCH_SHARED`."""
+
+    def __init__(self, scenario: Scenario | list[Scenario], n_worlds: int | None = None,
+                 border_map: BorderMap | None = None):
+        scenarios = _scenarios_of(scenario, n_worlds)
+        check_batchable(scenarios)
+        self.scenarios, self.k = scenarios, len(scenarios)
+        self.sc = scenario = scenarios[0]
+        maps = _maps_of(scenarios, border_map)
+        self.map = maps[0]
         self.power = RotorPowerModel.from_config(scenario.drone)
-        self.comms = Comms(scenario.comms, self.map)
-        self.autopilot = Autopilot(scenario, self.map.base_xy, self.power)
         self.n = n = scenario.swarm.n_drones
         self.max_force_n = tilt_thrust_n(scenario)
         self.dt_s = scenario.episode.control_dt_s
@@ -507,20 +638,26 @@ class WorldBatch:
         for name, shape, dtype in DRONE_FIELDS:
             setattr(self, name, np.zeros((rows, *shape), dtype=dtype))
         self.nbr = np.full((rows, scenario.comms.max_messages_per_step), -1, dtype=np.int64)
+        self.worlds: list[World] = []
+        for k, (sc, m) in enumerate(zip(scenarios, maps, strict=True)):
+            like = next((w for w in self.worlds if w.sc is sc and w.map is m), None)
+            self.worlds.append(World(self, k, sc, m, like=like))
+        # each world's wind field draws its own gusts; the mean field is its scenario's
+        self.maps = RowMaps(maps, [w.wind for w in self.worlds], n)
+        self.autopilot = Autopilot(scenario, self.maps, self.power)
         self.autopilot.reset(rows)
-        self.worlds = [World(self, 0)]
-        self.worlds += [World(self, k, like=self.worlds[0]) for k in range(1, self.k)]
-        self._mean_wind = self.worlds[0].wind  # the mean field is the scenario's, the same in every world
+        for w in self.worlds:
+            w.autopilot = self.autopilot
 
     @property
     def alive(self) -> np.ndarray:
         return self.status == ACTIVE
 
     def over_base(self) -> np.ndarray:
-        """(K N,) bool: within a base's radius (horizontally)."""
-        m = self.map
-        db2 = ((self.pos[:, None, :] - m.base_xy[None]) ** 2).sum(-1)
-        return (db2 <= m.base_radius_m[None] ** 2).any(1)
+        """(K N,) bool: within a base of its world's map (horizontally)."""
+        m = self.maps
+        db2 = ((self.pos[:, None, :] - m.base_xy) ** 2).sum(-1)
+        return (db2 <= m.base_radius_m**2).any(1)
 
     def on_pad(self) -> np.ndarray:
         """(K N,) bool: live and on a pad now (over a base and low enough to dock)."""
@@ -595,7 +732,7 @@ class WorldBatch:
         climb_cmd = a[:, 2] * d.max_climb_mps
         self.scanning = alive0 & (a[:, 3] > 0)
         self.broadcasting = alive0 & (a[:, 4] > 0)
-        self.wind_est = self._mean_wind.mean_at(self.pos, self.agl)  # what the autopilot estimates
+        self.wind_est = self.maps.mean_wind(self.pos, self.agl)  # what the autopilot estimates
         self.landing = self.autopilot.command(float("nan"), self, self.wind_est, v_cmd, climb_cmd, events)
         return alive0, a, v_cmd, climb_cmd
 
@@ -628,21 +765,21 @@ class WorldBatch:
         self._swept_contacts(p_prev, alive0)
         self.alt_msl = self.alt_msl + self.vz * h
         self._draw_energy(h, alive0, grounded, air_speed)
-        elev = self.map.elevation_at(self.pos)
+        elev = self.maps.elevation_at(self.pos)
         ground_ok = (over_base | self.landing) & (self.alt_msl < elev)
         self.alt_msl = np.where(ground_ok, elev, self.alt_msl)
         self.agl = self.alt_msl - elev
         return over_base
 
     def _geofence(self) -> None:
-        """Stop the live drones that left the map's box (less 1 m) at its edge."""
-        x0, y0, x1, y1 = self.map.bounds
-        lo, hi = np.array([x0 + 1.0, y0 + 1.0]), np.array([x1 - 1.0, y1 - 1.0])
+        """Stop the live drones that left their map's box (less 1 m) at its edge."""
+        lo, hi = self.maps.lo + 1.0, self.maps.hi - 1.0
         out = np.nonzero(((self.pos < lo) | (self.pos > hi)).any(1) & self.alive)[0]
         if len(out):
             k = out // self.n
             for kk in np.unique(k).tolist():
-                self.worlds[kk]._fence(out[k == kk] - kk * self.n, lo, hi)
+                r = kk * self.n
+                self.worlds[kk]._fence(out[k == kk] - r, lo[r], hi[r])
 
     def _swept_contacts(self, p_prev: np.ndarray, alive: np.ndarray) -> None:
         """Crashes between drones whose straight paths over the substep came within two radii at

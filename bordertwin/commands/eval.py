@@ -59,6 +59,9 @@ def register(sub) -> None:
     p.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2",
                    help="sensitivity sweep over a scenario key or policy.<param>; repeatable")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel workers (default: all CPUs)")
+    p.add_argument("--worlds", type=int, default=1,
+                   help="episodes of one scenario and setting flown together on one batch of worlds, per "
+                        "worker (same results; default: 1)")
     p.add_argument("--backend", choices=("process", "ray"), default="process",
                    help="process pool (default) or Ray tasks")
     p.add_argument("--ray-address", default=None, help="Ray cluster address (default: a local Ray instance)")
@@ -129,7 +132,7 @@ def canonical_command(args, spec: EvalSpec) -> str:
     if spec.steps:
         parts.append(f"--steps {spec.steps}")
     parts += [f"--sweep {s}" for s in args.sweep]
-    parts += [f"--jobs {args.jobs}", f"--backend {args.backend}", f"--out {args.out}"]
+    parts += [f"--jobs {args.jobs}", f"--worlds {args.worlds}", f"--backend {args.backend}", f"--out {args.out}"]
     return " ".join(parts)
 
 
@@ -152,6 +155,8 @@ def run(args) -> int:
                     drones=drones, sweeps=parse_sweeps(args.sweep), steps=args.steps, record_dir=record_dir)
     if args.jobs < 1:
         raise CliError("--jobs must be >= 1")
+    if args.worlds < 1:
+        raise CliError("--worlds must be >= 1")
     validate(spec)
     try:
         if not args.resume and load_done(out):
@@ -165,7 +170,7 @@ def run(args) -> int:
     previous = signal.signal(signal.SIGTERM, _terminate)
     try:
         records = run_grid(spec, out, jobs=args.jobs, backend=args.backend, ray_address=args.ray_address,
-                           resume=args.resume, progress=not args.no_progress)
+                           resume=args.resume, progress=not args.no_progress, worlds=args.worlds)
     except (KeyboardInterrupt, WorkerLost) as e:
         keys = {k.id: k for k in spec.episodes()}
         done = load_done(out)

@@ -12,7 +12,7 @@ parallel (process pool or Ray) and keeps finished episodes across interruptions,
 
 from pathlib import Path
 
-from bordertwin.evaluation.grid import EpisodeKey, EvalSpec, run_one
+from bordertwin.evaluation.grid import EpisodeKey, EvalSpec, groups_of, run_one
 from bordertwin.evaluation.harness import (
     WorkerLost,
     load_done,
@@ -32,5 +32,5 @@ def write_outputs(out_dir, records: list[dict], command: str, total_planned: int
     write_report(Path(out_dir) / "report.md", records, command, total_planned, failed or [])
 
 
-__all__ = ["EpisodeKey", "EvalSpec", "WorkerLost", "load_done", "load_errors", "run_grid", "run_one", "write_outputs",
-           "write_plots", "write_report", "write_results"]
+__all__ = ["EpisodeKey", "EvalSpec", "WorkerLost", "groups_of", "load_done", "load_errors", "run_grid", "run_one",
+           "write_outputs", "write_plots", "write_report", "write_results"]

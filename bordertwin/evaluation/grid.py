@@ -1,7 +1,8 @@
 """The evaluation grid: what to run (:class:`EvalSpec`), one cell of it (:class:`EpisodeKey`),
-and :func:`run_one`, which flies one episode in whatever process it is sent to.
+and :func:`run_group`, which flies a few episodes of one env key on one batch of worlds
+(:func:`groups_of`; ``bordertwin eval --worlds K``) in whatever process it is sent to.
 
-Every episode goes through :func:`agents.episode.run_episode`, so metrics are
+Every episode goes through :func:`agents.episode.run_episodes`, so metrics are
 computed one way everywhere. Seeds are paired: episode (scenario, n_drones, seed,
 sweep) is the same world for every policy.
 """
@@ -14,10 +15,10 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from agents.episode import run_episode
+from agents.episode import run_episodes
 from agents.registry import make_policy
 from bordertwin.keyvalues import parse_key_values
-from twin.env import make_env
+from twin.env import make_env, make_envs
 
 CURVE_EVERY_S = 10.0  # coverage-over-time samples kept per episode
 
@@ -124,51 +125,91 @@ class _CoverageCurve:
             self.next_t += CURVE_EVERY_S
 
 
-_ENV_CACHE: dict[tuple, object] = {}
+_ENV_CACHE: dict[tuple, list] = {}
 
 
-def run_one_safe(key: EpisodeKey, record_dir: str = "") -> dict:
-    """:func:`run_one`, but an exception comes back as ``{"error": ..., **key}`` instead of
-    ending the whole grid (the harness reports it and ``--resume`` retries it)."""
+def env_key(key: EpisodeKey) -> tuple:
+    """What an episode's env is built from: episodes that share it can fly on one batch of worlds."""
+    return (key.scenario, key.n_drones, key.sweep, key.steps)
+
+
+def groups_of(keys: list[EpisodeKey], worlds: int) -> list[list[EpisodeKey]]:
+    """The keys in order, cut into runs of at most ``worlds`` consecutive keys with one env key."""
+    out: list[list[EpisodeKey]] = []
+    for k in keys:
+        if out and len(out[-1]) < worlds and env_key(out[-1][0]) == env_key(k):
+            out[-1].append(k)
+        else:
+            out.append([k])
+    return out
+
+
+def run_group_safe(keys: list[EpisodeKey], record_dir: str = "") -> list[dict]:
+    """:func:`run_group`, but an exception comes back as ``{"error": ..., **key}`` for each of its
+    episodes instead of ending the whole grid (the harness reports it and ``--resume`` retries it)."""
     try:
-        return run_one(key, record_dir)
+        return run_group(keys, record_dir)
     except Exception as e:
         _ENV_CACHE.clear()
-        return asdict(key) | {"error": f"{type(e).__name__}: {e}"}
+        return [asdict(key) | {"error": f"{type(e).__name__}: {e}"} for key in keys]
 
 
-def run_one(key: EpisodeKey, record_dir: str = "") -> dict:
-    """Fly one episode and return its record: the key's fields, every metric, the coverage curve.
-    Torch (camera CNN, learned policies) gets one thread: the grid runs one episode per
-    CPU, and several multi-threaded workers on the same cores run 5x slower."""
+def _envs(keys: list[EpisodeKey]) -> list:
+    """K envs for the keys (one env key), the worlds of one batch; kept for the next group."""
+    ck = (*env_key(keys[0]), len(keys))
+    if ck not in _ENV_CACHE:
+        _ENV_CACHE.clear()
+        if len(keys) == 1:
+            _ENV_CACHE[ck] = [build_env(keys[0])]
+        else:
+            env = build_env(keys[0])
+            _ENV_CACHE[ck] = make_envs(env.scenario, len(keys))
+    return _ENV_CACHE[ck]
+
+
+def run_group(keys: list[EpisodeKey], record_dir: str = "") -> list[dict]:
+    """Fly the keys' episodes (one env key) on one batch of worlds and return their records: each
+    key's fields, every metric, the coverage curve; ``wall_s`` is the group's wall time over its
+    episodes. Results are those of flying each alone (:func:`agents.episode.run_episodes`).
+    Torch (camera CNN, learned policies) gets one thread: the grid runs one group per CPU, and
+    several multi-threaded workers on the same cores run 5x slower."""
     import torch
 
     torch.set_num_threads(1)
-    ck = (key.scenario, key.n_drones, key.sweep, key.steps)
-    if ck not in _ENV_CACHE:
-        _ENV_CACHE.clear()
-        _ENV_CACHE[ck] = build_env(key)
-    env = _ENV_CACHE[ck]
-    policy = build_policy(key, env)
-    curve = _CoverageCurve()
+    envs = _envs(keys)
+    policies = [build_policy(key, env) for key, env in zip(keys, envs, strict=True)]
+    curves = [_CoverageCurve() for _ in keys]
     recs = []
     if record_dir:
         from recorders import attach_recorders, close_recorders  # rerun is slow to import: only when recording
 
-        name = f"{key.policy.replace('/', '_')}-{key.scenario.replace('/', '_')}-n{key.n_drones}-s{key.seed}"
-        if key.sweep:
-            name += "-" + "".join(c if c.isalnum() or c in ".=_" else "_" for c in key.sweep)
-        recs = attach_recorders(env, record_dir, name, policy_name=key.policy, images=False, force=True)
+        recs = [attach_recorders(env, record_dir, _record_name(key), policy_name=key.policy, images=False, force=True)
+                for key, env in zip(keys, envs, strict=True)]
     t0 = time.perf_counter()
     try:
-        metrics = run_episode(env, policy, seed=key.seed, listeners=[curve])
+        results = run_episodes(envs, policies, [key.seed for key in keys], [[c] for c in curves])
     finally:
-        if recs:
-            close_recorders(env, recs)
-    wall = time.perf_counter() - t0
-    values = {k: (None if isinstance(v, float) and np.isnan(v) else float(v)) for k, v in metrics.items()}
-    values["steps_flown"] = values.pop("steps")
-    rec = asdict(key) | values
-    rec["wall_s"] = round(wall, 3)
-    rec["coverage_curve_pct"] = curve.points
-    return rec
+        for env, r in zip(envs, recs, strict=False):
+            close_recorders(env, r)
+    wall = (time.perf_counter() - t0) / len(keys)
+    out = []
+    for key, metrics, curve in zip(keys, results, curves, strict=True):
+        values = {k: (None if isinstance(v, float) and np.isnan(v) else float(v)) for k, v in metrics.items()}
+        values["steps_flown"] = values.pop("steps")
+        rec = asdict(key) | values
+        rec["wall_s"] = round(wall, 3)
+        rec["coverage_curve_pct"] = curve.points
+        out.append(rec)
+    return out
+
+
+def run_one(key: EpisodeKey, record_dir: str = "") -> dict:
+    """Fly one episode and return its record (:func:`run_group` of one)."""
+    return run_group([key], record_dir)[0]
+
+
+def _record_name(key: EpisodeKey) -> str:
+    name = f"{key.policy.replace('/', '_')}-{key.scenario.replace('/', '_')}-n{key.n_drones}-s{key.seed}"
+    if key.sweep:
+        name += "-" + "".join(c if c.isalnum() or c in ".=_" else "_" for c in key.sweep)
+    return name

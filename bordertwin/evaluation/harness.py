@@ -33,7 +33,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from agents.ray_cluster import start_ray
-from bordertwin.evaluation.grid import EpisodeKey, EvalSpec, run_one_safe
+from bordertwin.evaluation.grid import EpisodeKey, EvalSpec, groups_of, run_group_safe
 from bordertwin.outputs import to_json
 
 EPISODES_FILE = "episodes.jsonl"
@@ -129,12 +129,13 @@ def _pool_run(todo, jobs, record_dir, on_done):
     pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx)
     finished_all = False
     try:
-        pending = {pool.submit(run_one_safe, k, record_dir): k for k in todo}
+        pending = {pool.submit(run_group_safe, g, record_dir): g for g in todo}
         while pending:
             finished, _ = wait(pending, return_when=FIRST_COMPLETED)
             for fut in finished:
                 pending.pop(fut)
-                on_done(fut.result())
+                for rec in fut.result():
+                    on_done(rec)
         finished_all = True
     except BrokenProcessPool as e:
         raise WorkerLost(str(e) or "a worker process died") from None
@@ -151,16 +152,18 @@ def _ray_run(todo, jobs, record_dir, on_done, address):
 
     pending: dict = {}
     try:
-        task = ray.remote(num_cpus=1, max_retries=0)(run_one_safe)
-        pending = {task.remote(k, record_dir): k for k in todo}
+        task = ray.remote(num_cpus=1, max_retries=0)(run_group_safe)
+        pending = {task.remote(g, record_dir): g for g in todo}
         while pending:
             finished, _ = ray.wait(list(pending), num_returns=1)
             for ref in finished:
                 pending.pop(ref)
                 try:
-                    on_done(ray.get(ref))
+                    recs = ray.get(ref)
                 except ray.exceptions.WorkerCrashedError as e:
                     raise WorkerLost(str(e)) from None
+                for rec in recs:
+                    on_done(rec)
     finally:
         for ref in pending:
             ray.cancel(ref, force=True)
@@ -169,16 +172,18 @@ def _ray_run(todo, jobs, record_dir, on_done, address):
 
 
 def run_grid(spec: EvalSpec, out_dir: str | Path, *, jobs: int = 1, backend: str = "process",
-             ray_address: str | None = None, resume: bool = False, progress: bool = True) -> list[dict]:
-    """Run every episode of ``spec`` not already in ``out_dir``; return all records in grid order."""
+             ray_address: str | None = None, resume: bool = False, progress: bool = True,
+             worlds: int = 1) -> list[dict]:
+    """Run every episode of ``spec`` not already in ``out_dir``; return all records in grid order.
+    Up to ``worlds`` episodes of one env key fly together on one batch of worlds (same results)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     done = load_done(out, repair=True) if resume else {}
     if not resume:
         (out / EPISODES_FILE).unlink(missing_ok=True)
     keys = spec.episodes()
-    todo = [k for k in keys if k.id not in done]
-    bar = tqdm(total=len(keys), initial=len(keys) - len(todo), desc="eval", unit="ep",
+    todo = groups_of([k for k in keys if k.id not in done], worlds)
+    bar = tqdm(total=len(keys), initial=len(keys) - sum(map(len, todo)), desc="eval", unit="ep",
                disable=not progress, file=sys.stderr)
     path, err_path = out / EPISODES_FILE, out / ERRORS_FILE
     err_path.unlink(missing_ok=True)
@@ -195,8 +200,9 @@ def run_grid(spec: EvalSpec, out_dir: str | Path, *, jobs: int = 1, backend: str
         if todo and backend == "ray":
             _ray_run(todo, jobs, spec.record_dir, on_done, ray_address)
         elif todo and jobs <= 1:
-            for k in todo:
-                on_done(run_one_safe(k, spec.record_dir))
+            for g in todo:
+                for rec in run_group_safe(g, spec.record_dir):
+                    on_done(rec)
         elif todo:
             _pool_run(todo, jobs, spec.record_dir, on_done)
     finally:
