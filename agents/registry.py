@@ -10,7 +10,6 @@ from pathlib import Path
 from agents.baselines import RandomWalk, RulePatrol
 from agents.central import CentralControl
 from agents.idleness import IdlenessPatroller
-from agents.marl_policy import load_checkpoint, load_shipped
 from agents.policy import Policy, PolicyError
 
 BUILTIN = {
@@ -18,7 +17,7 @@ BUILTIN = {
     "rule": RulePatrol,  # fixed lawnmower per corridor segment
     "central": CentralControl,  # central planner over the comms model
     "idleness": IdlenessPatroller,  # decentralized idleness-greedy Voronoi patrol
-    "marl": load_shipped,  # the shipped MAPPO policy (reads the env's observation size)
+    "marl": None,  # the shipped MAPPO policy (agents.marl_policy.load_shipped; reads the env's observation size)
 }
 
 __all__ = ["BUILTIN", "PolicyError", "make_policy", "policy_names"]
@@ -30,9 +29,12 @@ def policy_names() -> list[str]:
 
 def make_policy(name: str, env=None) -> Policy:
     """A built-in name, or a path to a checkpoint (``.pt``) of a trained policy."""
-    if name in BUILTIN:
-        factory = BUILTIN[name]
-        return factory(env) if factory is load_shipped else factory()
+    if name in BUILTIN and BUILTIN[name] is not None:
+        return BUILTIN[name]()
+    from agents.marl_policy import load_checkpoint, load_shipped  # torch: imported only for learned policies
+
+    if name == "marl":
+        return load_shipped(env)
     p = Path(name)
     if p.suffix == ".pt" or p.exists():
         if not p.is_file():

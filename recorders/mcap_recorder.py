@@ -18,6 +18,12 @@ File layout (zstd chunks, Foxglove protobuf schemas; log times are simulation ti
   MSL; blue cruising, green scanning, grey docked),
   ``intruders`` (red cubes, orange once detected) and ``alerts`` (yellow true,
   magenta false).
+* ``/tracks`` ``foxglove.SceneUpdate``: one entity ``track_<id>`` per live track of the step
+  (``StepRecord.track_*``): a sphere at its estimated position coloured by state (cyan
+  tentative, lime confirmed), its 2-sigma covariance ellipse as a line loop and a text
+  label; metadata ``state`` and ``intruder`` (the truth match, for analysts: not known
+  live). A track that is no longer listed is deleted (``SceneEntityDeletion`` by id) in
+  the step it ends. Written only in steps with a live or an ending track.
 * ``/drones/drone_<i>/image`` ``foxglove.CompressedImage`` (JPEG): with ``images=True``
   the recorder sets ``wants_camera_frames`` and writes the step record's
   ``camera_frames`` (drone index -> H x W grey or H x W x 3 RGB uint8, or JPEG
@@ -38,6 +44,7 @@ the next episode to ``<stem>-1.mcap``, ``<stem>-2.mcap``, ...
 
 from __future__ import annotations
 
+import functools
 import importlib.metadata
 import re
 from pathlib import Path
@@ -45,12 +52,17 @@ from pathlib import Path
 import numpy as np
 from foxglove_schemas_protobuf.Color_pb2 import Color
 from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
+from foxglove_schemas_protobuf.KeyValuePair_pb2 import KeyValuePair
+from foxglove_schemas_protobuf.LinePrimitive_pb2 import LinePrimitive
 from foxglove_schemas_protobuf.Log_pb2 import Log
+from foxglove_schemas_protobuf.Point3_pb2 import Point3
 from foxglove_schemas_protobuf.Pose_pb2 import Pose
 from foxglove_schemas_protobuf.Quaternion_pb2 import Quaternion
 from foxglove_schemas_protobuf.SceneEntity_pb2 import SceneEntity
+from foxglove_schemas_protobuf.SceneEntityDeletion_pb2 import SceneEntityDeletion
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
 from foxglove_schemas_protobuf.SpherePrimitive_pb2 import SpherePrimitive
+from foxglove_schemas_protobuf.TextPrimitive_pb2 import TextPrimitive
 from foxglove_schemas_protobuf.Vector3_pb2 import Vector3
 from mcap.writer import CompressionType, Writer
 from mcap_protobuf.schema import register_schema
@@ -67,11 +79,12 @@ from recorders.schema import (
     header_to_json,
 )
 from recorders.wire import PackedItems, field_record
-from twin.records import ACTIVE, EpisodeHeader, StepRecord
+from twin.records import ACTIVE, TRACK_STATES, EpisodeHeader, StepRecord
 
 EPOCH_NS = 1_767_225_600 * 10**9  # 2026-01-01T00:00:00Z, time zero of every episode
 METADATA_NAME = "bordertwin"
 SCENE_TOPIC = "/scene"
+TRACKS_TOPIC = "/tracks"
 EVENTS_TOPIC = "/events"
 FRAME = "world"
 LEVELS = {"failure": Log.ERROR, "crash": Log.ERROR, "battery_empty": Log.ERROR, "false_alarm": Log.WARNING,
@@ -81,6 +94,13 @@ LEVELS = {"failure": Log.ERROR, "crash": Log.ERROR, "battery_empty": Log.ERROR, 
           "geofence": Log.WARNING, "battery_low": Log.WARNING, "detection": Log.INFO, "spawn": Log.INFO}
 DRONE_SIZE_M = 25.0  # drawn size, far larger than a real drone so it shows on a 5 km map
 INTRUDER_SIZE_M = 20.0
+TRACK_SIZE_M = 15.0  # drawn marker of a track
+TRACK_SIGMA = 2.0  # the ellipse drawn: this many standard deviations
+ELLIPSE_POINTS = 24  # points of the drawn ellipse (a multiple of 4: the axes' ends are among them)
+TRACK_RGBA = {"tentative": (0.0, 0.85, 1.0, 0.8), "confirmed": (0.7, 1.0, 0.0, 1.0),
+              "lost": (0.5, 0.5, 0.5, 0.6), "rejected": (0.35, 0.35, 0.35, 0.6)}  # by TRACK_STATES name
+
+
 def _version() -> str:
     try:
         return importlib.metadata.version("bordertwin")
@@ -104,11 +124,108 @@ _SPHERES = PackedItems(SceneEntity, "spheres", SpherePrimitive(
     {"x": 1.0e9 + 1, "y": 1.0e9 + 2, "z": 1.0e9 + 3, "r": 1e9 + 4, "g": 1e9 + 5, "b": 1e9 + 6})
 
 
+_S = 1.0e9  # sentinels of the packed track templates (recorders.wire)
+_RGBA_SENTINELS = {"r": _S + 3, "g": _S + 4, "b": _S + 5, "a": _S + 6}
+_SENTINEL_COLOR = Color(**_RGBA_SENTINELS)
+
+
+def _at(x: float, y: float, z: float) -> Pose:
+    return Pose(position=Vector3(x=x, y=y, z=z), orientation=Quaternion(w=1.0))
+
+
+_TRACK_SPHERE = PackedItems(SceneEntity, "spheres", SpherePrimitive(
+    pose=_at(_S + 1, _S + 2, TRACK_SIZE_M / 2), size=Vector3(x=TRACK_SIZE_M, y=TRACK_SIZE_M, z=TRACK_SIZE_M),
+    color=_SENTINEL_COLOR), {"x": _S + 1, "y": _S + 2, **_RGBA_SENTINELS})
+_TRACK_LOOP = PackedItems(SceneEntity, "lines", LinePrimitive(
+    type=LinePrimitive.LINE_LOOP, thickness=2.0, scale_invariant=True, color=_SENTINEL_COLOR,
+    points=[Point3(x=_S + 10 + 2 * k, y=_S + 11 + 2 * k, z=1.0) for k in range(ELLIPSE_POINTS)]),
+    {**{f"{c}{k}": _S + 10 + 2 * k + (c == "y") for k in range(ELLIPSE_POINTS) for c in "xy"}, **_RGBA_SENTINELS})
+_LOOP_BYTES = np.concatenate([_TRACK_LOOP.dtype.fields[f"{c}{k}"][1] + np.arange(8)
+                              for k in range(ELLIPSE_POINTS) for c in "xy"])  # where the points' doubles are
+_TEXT = TextPrimitive(pose=_at(_S + 1, _S + 2, 2 * TRACK_SIZE_M), billboard=True, font_size=14.0, scale_invariant=True,
+                      color=_SENTINEL_COLOR)
+_TRACK_TEXT = PackedItems(SceneEntity, "texts", _TEXT, {"x": _S + 1, "y": _S + 2, **_RGBA_SENTINELS})
+_TEXT_PREFIX = len(SceneEntity(texts=[_TEXT]).SerializeToString()) - len(_TEXT.SerializeToString())
+_STATE_META = {name: field_record(6, KeyValuePair(key="state", value=name).SerializeToString())
+               for name in TRACK_STATES}
+_INTRUDER_META = {-1: field_record(6, KeyValuePair(key="intruder", value="none").SerializeToString())}
+
+
+@functools.cache
+def _unit_circle(n: int) -> np.ndarray:
+    phase = np.linspace(0.0, 2 * np.pi, n, endpoint=False)
+    return np.stack([np.cos(phase), np.sin(phase)])  # (2, n)
+
+
+def track_ellipses(cov: np.ndarray, sigma: float = TRACK_SIGMA,
+                   n: int = ELLIPSE_POINTS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The ``sigma`` ellipses of (T, 2, 2) position covariances: semi-axes (T, 2) m, major first; the
+    major axis' angle from +x (T,) rad in [-pi/2, pi/2); and the outline (T, n, 2) relative to the
+    centre, starting at the major axis' end, counter-clockwise. A non-finite covariance draws as a point.
+    Closed form of the symmetric 2 x 2 eigenproblem (no per-matrix LAPACK call)."""
+    c = np.asarray(cov, dtype=np.float64).reshape(-1, 4)
+    if not np.isfinite(c).all():
+        c = np.where(np.isfinite(c).all(axis=1, keepdims=True), c, 0.0)
+    a, b, d = c[:, 0], 0.5 * (c[:, 1] + c[:, 2]), c[:, 3]
+    mid, half = 0.5 * (a + d), np.hypot(0.5 * (a - d), b)
+    semi = sigma * np.sqrt(np.maximum(np.column_stack([mid + half, mid - half]), 0.0))
+    angle = (0.5 * np.arctan2(2 * b, a - d) + np.pi / 2) % np.pi - np.pi / 2  # an axis: modulo 180 deg
+    ca, sa = np.cos(angle), np.sin(angle)
+    axes = np.column_stack([semi[:, 0] * ca, -semi[:, 1] * sa, semi[:, 0] * sa, semi[:, 1] * ca]).reshape(-1, 2, 2)
+    return semi, angle, (axes @ _unit_circle(n)).transpose(0, 2, 1)
+
+
+def track_state_name(state: int) -> str:
+    """The name of a ``StepRecord.track_state`` value (the number itself if out of range)."""
+    return TRACK_STATES[state] if 0 <= state < len(TRACK_STATES) else str(state)
+
+
+def track_label(tid: int, state: int) -> str:
+    return f"track_{tid} {track_state_name(state)}"
+
+
+def _short_field(number: int, data: bytes) -> bytes:
+    """:func:`recorders.wire.field_record` without its general varints, for a field number below 16."""
+    return bytes((number << 3 | 2, len(data))) + data if len(data) < 128 else field_record(number, data)
+
+
+def track_entities(rec: StepRecord, t_ns: int) -> bytes:
+    """The live tracks of a step as ``SceneUpdate.entities`` records: entity ``track_<id>`` with metadata
+    ``state`` and ``intruder``, a sphere, the ellipse as a line loop and a text label. The primitives are
+    packed with numpy for all tracks at once (recorders.wire); per track only the strings are Python."""
+    ids, states = np.asarray(rec.track_id).tolist(), np.asarray(rec.track_state).tolist()
+    xy = np.asarray(rec.track_xy, dtype=np.float64).reshape(-1, 2)
+    loops = track_ellipses(rec.track_cov)[2] + xy[:, None, :]
+    rgba = np.array([TRACK_RGBA.get(track_state_name(st), (1.0, 1.0, 1.0, 1.0)) for st in states]).reshape(-1, 4)
+    color = {c: rgba[:, k] for k, c in enumerate("rgba")}
+    spheres = _TRACK_SPHERE.encode(x=xy[:, 0], y=xy[:, 1], **color)
+    lines = np.frombuffer(bytearray(_TRACK_LOOP.encode(**color)), dtype=np.uint8).reshape(len(ids), -1)
+    lines[:, _LOOP_BYTES] = np.ascontiguousarray(loops, dtype="<f8").reshape(len(ids), -1).view(np.uint8)
+    lines = lines.tobytes()
+    texts = _TRACK_TEXT.encode(x=xy[:, 0], y=xy[:, 1], **color)
+    ns, nl, nt = (len(b) // max(len(ids), 1) for b in (spheres, lines, texts))
+    common = SceneEntity(frame_id=FRAME)
+    common.timestamp.FromNanoseconds(t_ns)
+    head = common.SerializeToString()
+    out = []
+    for k, (tid, st, match) in enumerate(zip(ids, states, np.asarray(rec.track_intruder).tolist(), strict=True)):
+        name = track_state_name(st)
+        meta = _STATE_META.get(name) or _short_field(6, KeyValuePair(key="state", value=name).SerializeToString())
+        intruder = _INTRUDER_META.get(match) or _short_field(6, KeyValuePair(key="intruder",
+                                                                             value=str(match)).SerializeToString())
+        text = texts[k * nt + _TEXT_PREFIX:(k + 1) * nt] + _short_field(6, f"track_{tid} {name}".encode())
+        entity = (head + _short_field(3, f"track_{tid}".encode()) + meta + intruder
+                  + spheres[k * ns:(k + 1) * ns] + lines[k * nl:(k + 1) * nl] + _short_field(13, text))
+        out.append(field_record(2, entity))
+    return b"".join(out)
+
+
 def image_topic(drone: int) -> str:
     return f"/drones/drone_{drone}/image"
 
 
-TOPIC_CLASSES = {SCENE_TOPIC: SceneUpdate, EVENTS_TOPIC: Log, METRICS_TOPIC: Metrics, STATE_TOPIC: StepState}
+TOPIC_CLASSES = {SCENE_TOPIC: SceneUpdate, TRACKS_TOPIC: SceneUpdate, EVENTS_TOPIC: Log, METRICS_TOPIC: Metrics,
+                 STATE_TOPIC: StepState}
 IMAGE_TOPIC_RE = re.compile(r"/drones/drone_(\d+)/image")
 
 
@@ -128,6 +245,7 @@ class EpisodeEncoder:
 
     def start(self, header: EpisodeHeader) -> list[tuple]:
         self._detections = self._false_alarms = 0
+        self._tracks: list[int] = []  # ids of the live tracks drawn in the last step
         return [(SCENE_TOPIC, SceneUpdate, self._static_scene(header).SerializeToString(), EPOCH_NS)]
 
     def step(self, rec: StepRecord) -> list[tuple]:
@@ -135,6 +253,9 @@ class EpisodeEncoder:
         out = [(STATE_TOPIC, StepState, encode_step(rec), t_ns),
                (SCENE_TOPIC, SceneUpdate, self._scene(rec, t_ns), t_ns),
                (METRICS_TOPIC, Metrics, self._metrics(rec).SerializeToString(), t_ns)]
+        tracks = self._track_scene(rec, t_ns)
+        if tracks is not None:
+            out.append((TRACKS_TOPIC, SceneUpdate, tracks, t_ns))
         for ev in rec.events:
             log = Log(level=LEVELS.get(ev.kind, Log.INFO), message=event_text(ev), name=ev.kind, file="twin")
             log.timestamp.FromNanoseconds(sim_ns(ev.t_s))
@@ -187,6 +308,21 @@ class EpisodeEncoder:
             s.size.x = s.size.y = s.size.z = 40.0
             _rgba(s.color, *((1.0, 1.0, 0.0, 0.6) if j >= 0 else (1.0, 0.0, 1.0, 0.6)))
         return field_record(2, entity) + up.SerializeToString()
+
+    def _track_scene(self, rec: StepRecord, t_ns: int) -> bytes | None:
+        """The step's tracks SceneUpdate, serialized (None when no track is live or ends): deletions of the
+        tracks gone since the last step, then one entity per live track."""
+        ids = np.asarray(rec.track_id).tolist()
+        live = set(ids)
+        gone = [k for k in self._tracks if k not in live]
+        self._tracks = ids
+        if not ids and not gone:
+            return None
+        up = SceneUpdate()
+        for k in gone:
+            d = up.deletions.add(type=SceneEntityDeletion.MATCHING_ID, id=f"track_{k}")
+            d.timestamp.FromNanoseconds(t_ns)
+        return up.SerializeToString() + (track_entities(rec, t_ns) if ids else b"")
 
     def _static_scene(self, h: EpisodeHeader) -> SceneUpdate:
         up = SceneUpdate()

@@ -14,6 +14,11 @@ Entity tree (z up, metres, map frame of ``twin``):
   the camera image when the step record carries ``camera_frames``;
 * ``world/intruders`` (red, orange once detected), ``world/alerts`` (yellow true,
   magenta false);
+* ``world/tracks/track_<id>``: each live track (``StepRecord.track_*``): a marker at its
+  estimated position coloured by state (cyan tentative, lime confirmed) and labelled
+  ``track_<id> <state>``, with children ``ellipse`` (the 2-sigma covariance ellipse) and
+  ``history`` (its path so far, the last ``TRACK_HISTORY`` positions); a recursive
+  ``Clear`` in the step a track is no longer listed removes all three;
 * ``coverage/staleness``: the truth coverage staleness (time since seen / revisit
   window, 0 fresh .. 1 stale, north up) every ``heatmap_every`` steps;
 * ``plots/coverage_pct``, ``plots/mean_battery_wh``, ``plots/detections``,
@@ -32,9 +37,13 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
 import rerun as rr
 import rerun.blueprint as rrb
+from rerun.components import LineStrip3DBatch
+from rerun.encodings import Vec3DBatch
 
+from recorders.mcap_recorder import TRACK_RGBA, track_ellipses, track_label, track_state_name
 from recorders.schema import encode_jpeg, event_text
 from twin.records import ACTIVE, EpisodeHeader, StepRecord
 
@@ -44,6 +53,23 @@ EVENT_LEVELS = {"failure": "ERROR", "crash": "ERROR", "battery_empty": "ERROR", 
 CAMERA_GRID = 4  # cameras shown in the blueprint's camera tab
 PLOTS = ("coverage_pct", "mean_battery_wh", "detections", "reward", "drones_alive")
 HEATMAP_EVERY = 10  # steps between coverage heatmaps
+TRACK_COLORS = {name: tuple(round(255 * c) for c in rgba[:3]) for name, rgba in TRACK_RGBA.items()}
+TRACK_HISTORY = 300  # positions of a track's path drawn (the latest): bounds the data per step
+_STRIPS_TYPE = LineStrip3DBatch([np.zeros((2, 3))]).as_arrow_array().type  # a track's paths go in as one array
+
+
+def _history_strips(before: np.ndarray | None, xyz: np.ndarray) -> tuple[pa.Array, np.ndarray]:
+    """A track's path at each of its new positions ``xyz`` (m, 3): the strips (the latest
+    ``TRACK_HISTORY`` points up to and including each), as one Arrow list array, and the points to
+    keep for the next flush."""
+    path = xyz if before is None else np.concatenate([before, xyz])
+    stop = np.arange(len(path) - len(xyz), len(path)) + 1
+    start = np.maximum(stop - TRACK_HISTORY, 0)
+    lengths = stop - start
+    offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int32)
+    flat = np.arange(offsets[-1]) - np.repeat(offsets[:-1], lengths) + np.repeat(start, lengths)
+    points = Vec3DBatch(path[flat].astype(np.float32)).as_arrow_array()
+    return pa.ListArray.from_arrays(pa.array(offsets), points, type=_STRIPS_TYPE), path[-TRACK_HISTORY:]
 
 
 def blueprint(n_drones: int) -> rrb.Blueprint:
@@ -107,6 +133,8 @@ class RerunRecorder:
         self._buf: list[StepRecord] = []
         self._lost_logged = np.zeros(h.n_drones, dtype=bool)
         self._detections = 0
+        self._tracks: set[int] = set()  # ids of the tracks live at the last step flushed
+        self._history: dict[int, np.ndarray] = {}  # id -> its positions so far (3D, the latest TRACK_HISTORY)
 
     def _log_static(self, h: EpisodeHeader) -> None:
         s = self.stream
@@ -213,6 +241,7 @@ class RerunRecorder:
                      lambda r: r.alert_xy,
                      lambda r: np.where(r.alert_intruder[:, None] >= 0, (255, 255, 0), (255, 0, 255)),
                      None, 25.0)
+        self._flush_tracks(buf, idx)
         alive_mask = status == ACTIVE
         batt = np.stack([r.battery_wh for r in buf])
         n_alive = alive_mask.sum(1)
@@ -224,6 +253,50 @@ class RerunRecorder:
                   "drones_alive": n_alive.astype(float)}
         for name in PLOTS:
             s.send_columns(f"plots/{name}", indexes=idx(), columns=rr.Scalars.columns(scalars=series[name]))
+
+    def _flush_tracks(self, buf: list[StepRecord], idx) -> None:
+        """Per track seen in ``buf``: marker, ellipse and path so far, one ``send_columns`` each (all its
+        steps in the buffer at once), and a recursive Clear at the step it is no longer listed."""
+        s, n = self.stream, len(buf)
+        row, ends = [], {}  # per listed (step, track): its row in buf; id -> row where it is no longer listed
+        for k, r in enumerate(buf):
+            ids = np.asarray(r.track_id).tolist()
+            for tid in self._tracks.difference(ids):
+                ends[tid] = k
+            self._tracks = set(ids)
+            row += [k] * len(ids)
+        if row:
+            row = np.array(row)
+            tids = np.concatenate([np.asarray(r.track_id, dtype=np.int64) for r in buf])
+            states = np.concatenate([np.asarray(r.track_state, dtype=np.int64) for r in buf])
+            xy = np.concatenate([np.asarray(r.track_xy, dtype=np.float64).reshape(-1, 2) for r in buf])
+            loops = track_ellipses(np.concatenate([np.asarray(r.track_cov).reshape(-1, 2, 2) for r in buf]))[2]
+            loops = np.concatenate([loops, loops[:, :1]], axis=1) + xy[:, None, :]  # closed
+            loops = np.concatenate([loops, np.ones(loops.shape[:2] + (1,))], axis=2)
+            xyz = np.column_stack([xy, np.full(len(xy), 5.0)])
+            colors = np.array([TRACK_COLORS.get(track_state_name(st), (255, 255, 255)) for st in states.tolist()],
+                              dtype=np.uint8)
+            order = np.argsort(tids, kind="stable")
+            for group in np.split(order, np.flatnonzero(np.diff(tids[order])) + 1):
+                group = group[np.unique(row[group], return_index=True)[1]]  # an id listed twice in a step: once
+                tid, m = int(tids[group[0]]), len(group)
+                mask = np.zeros(n, dtype=bool)
+                mask[row[group]] = True
+                path, col = f"world/tracks/track_{tid}", colors[group]
+                s.send_columns(path, indexes=idx(mask), columns=rr.Points3D.columns(
+                    positions=xyz[group], colors=col, radii=np.full(m, 10.0),
+                    labels=[track_label(tid, st) for st in states[group].tolist()]))
+                s.send_columns(f"{path}/ellipse", indexes=idx(mask), columns=rr.LineStrips3D.columns(
+                    strips=loops[group], colors=col, radii=np.full(m, -1.0)))
+                strips, self._history[tid] = _history_strips(self._history.get(tid), xyz[group])
+                s.send_columns(f"{path}/history", indexes=idx(mask), columns=rr.LineStrips3D.columns(
+                    strips=strips, colors=col, radii=np.full(m, -0.75)))
+        for tid, k in ends.items():
+            mask = np.zeros(n, dtype=bool)
+            mask[k] = True
+            s.send_columns(f"world/tracks/track_{tid}", indexes=idx(mask),
+                           columns=rr.Clear.columns(is_recursive=[True]))
+            self._history.pop(tid, None)
 
     def _points(self, entity, buf, indexes, xy_of, color_of, label_of, radius) -> None:
         xys = [np.asarray(xy_of(r)).reshape(-1, 2) for r in buf]

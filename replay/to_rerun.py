@@ -3,7 +3,8 @@
     stats = replay.replay_to_rerun(replay.read_recording("ep.mcap"), rrd_path="ep.rrd")
 
 The recorded step states and header feed the same :class:`recorders.RerunRecorder`
-the live run uses, so the entity tree and blueprint are identical; camera frames
+the live run uses, so the entity tree and blueprint are identical (the tracks under
+``world/tracks`` included: they are drawn from the recorded step states); camera frames
 come from the ``/drones/drone_<i>/image`` topics (logged as encoded JPEG, not
 re-decoded), coverage heatmaps from the grid rebuilt from the recorded seen cells.
 """

@@ -41,6 +41,14 @@ RESILIENCE = (
     ("resilience_coverage_pct", "Coverage after/before (%)", True),
     ("resilience_idleness_pct", "Idleness before/after (%)", True),
 )
+TRACKING = (
+    ("alert_precision_pct", "Alert precision (%)", True),
+    ("time_to_confirm_s", "Time to confirm (s)", False),
+    ("tracking_mota", "MOTA", True),
+    ("tracking_idf1", "IDF1", True),
+    ("tracking_motp_m", "MOTP (m)", False),
+    ("id_switches", "ID switches", False),
+)
 ALPHA = 0.05
 
 
@@ -141,6 +149,9 @@ def write_report(path: str | Path, records: list[dict], command: str, total_plan
         out += _table(cond, policies, PATROL, notes, label)
         out += ["", "Safety and flight (drones lost include scheduled failures):", ""]
         out += _table(cond, policies, SAFETY, notes, label)
+        if any(values(v, "tracks_started").sum() > 0 for v in cond.values()):
+            out += ["", "Alerts and tracking (an alert is a confirmed track; twin.tracking):", ""]
+            out += _table(cond, policies, TRACKING, notes, label)
         if any(values(v, "resilience_coverage_pct").size for v in cond.values()):
             out += ["", "Resilience (window before vs after the largest loss of drones):", ""]
             out += _table(cond, policies, RESILIENCE, notes, label)
