@@ -114,7 +114,7 @@ def test_interrupt_keeps_finished_episodes(tmp_path, monkeypatch):
         return real(g, d)
 
     monkeypatch.setattr(harness, "run_group_safe", flaky)
-    assert cli("--policies", "rule", "--seeds", "4", "--jobs", "1", "--out", str(out), *TINY) == 130
+    assert cli("--policies", "rule", "--seeds", "4", "--jobs", "1", "--worlds", "1", "--out", str(out), *TINY) == 130
     assert len(read_csv(out / "results.csv")) == 2
     assert "2 of 4 planned episodes finished" in (out / "report.md").read_text()
 

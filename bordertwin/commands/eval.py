@@ -59,9 +59,9 @@ def register(sub) -> None:
     p.add_argument("--sweep", action="append", default=[], metavar="KEY=V1,V2",
                    help="sensitivity sweep over a scenario key or policy.<param>; repeatable")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="parallel workers (default: all CPUs)")
-    p.add_argument("--worlds", type=int, default=1,
-                   help="episodes of one scenario and setting flown together on one batch of worlds, per "
-                        "worker (same results; default: 1)")
+    p.add_argument("--worlds", type=int, default=4,
+                   help="up to this many episodes of one scenario and setting fly together on one batch of worlds "
+                        "in a worker: the same results, 10-25 %% less CPU (docs/benchmarks.md); default: 4")
     p.add_argument("--backend", choices=("process", "ray"), default="process",
                    help="process pool (default) or Ray tasks")
     p.add_argument("--ray-address", default=None, help="Ray cluster address (default: a local Ray instance)")

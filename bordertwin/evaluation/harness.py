@@ -23,6 +23,7 @@ from __future__ import annotations
 import csv
 import io
 import json
+import math
 import multiprocessing
 import os
 import sys
@@ -182,7 +183,9 @@ def run_grid(spec: EvalSpec, out_dir: str | Path, *, jobs: int = 1, backend: str
     if not resume:
         (out / EPISODES_FILE).unlink(missing_ok=True)
     keys = spec.episodes()
-    todo = groups_of([k for k in keys if k.id not in done], worlds)
+    todo_keys = [k for k in keys if k.id not in done]
+    # never fewer groups than workers while there are episodes for them
+    todo = groups_of(todo_keys, max(1, min(worlds, math.ceil(len(todo_keys) / max(jobs, 1)))))
     bar = tqdm(total=len(keys), initial=len(keys) - sum(map(len, todo)), desc="eval", unit="ep",
                disable=not progress, file=sys.stderr)
     path, err_path = out / EPISODES_FILE, out / ERRORS_FILE
