@@ -175,13 +175,13 @@ def test_a_killed_recorder_loses_at_most_the_last_chunk(tmp_path):
     path = out / "normal-random-seed4.mcap"
     try:
         for _ in range(1200):
-            if path.exists() and path.stat().st_size > 200_000:
+            if path.exists() and path.stat().st_size > 400_000:
                 break
             time.sleep(0.05)
     finally:
         os.kill(proc.pid, signal.SIGKILL)
         proc.wait()
-    assert path.stat().st_size > 200_000
+    assert path.stat().st_size > 400_000
     got = scan(path)
     assert got.truncated and got.n_chunks >= 2
     r = read_recording(path)

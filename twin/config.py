@@ -345,6 +345,59 @@ class SensorConfig:
 
 
 @dataclass(frozen=True)
+class TrackingConfig:
+    """The multi-target tracker (twin/tracking.py): an alert is a confirmed track.
+
+    Gates are chi-square quantiles: 13.82 is P = 0.999 at 2 degrees of freedom, 18.42 is
+    P = 0.9999 at 2 and 18.47 is P = 0.999 at 4. The camera's detection noise models a real
+    drone: ``gnss_std_m`` is the DJI Mavic 3 Enterprise's hovering accuracy without RTK
+    (+-1.5 m horizontal, enterprise.dji.com/mavic-3-enterprise/specs), ``attitude_std_deg``
+    a MEMS AHRS's roll and pitch error in flight (0.5-1 deg RMS); the twin's camera
+    projects through the true pose, so 0 for both is its exact error. ``pixel_std_px`` is
+    the shipped CNN's error per axis on people in clear air, measured on 200 frames per
+    height (0.29 m at 80 m; a point quantised to the pixel grid would be 1 / sqrt(12) =
+    0.29 px). New objects (clutter, decoys, intruders) appear at about 1 per km^2 per
+    frame: the analytic model's clutter at the 80 m start height, 0.0692 x (1 - a(80 m))
+    per 1.25 ha footprint."""
+
+    gate_chi2: float = _f(13.82, lo=1.0, hi=100.0, doc="a detection joins a track only within this squared "
+                          "Mahalanobis distance of its prediction (2 dof; 13.82: P = 0.999)")
+    new_track_density_per_km2: float = _f(1.0, lo=1e-6, hi=1e6, doc="density of new objects a detection may be "
+                                          "instead of a known track; a track whose likelihood falls below it (a "
+                                          "prediction too diffuse) loses the detection to a new track")
+    accel_psd_m2ps3: float = _f(0.1, lo=0.0, hi=1000.0, doc="q, the white-noise acceleration spectral density of "
+                                "the constant-velocity model (velocity random walk of sqrt(q) m/s per sqrt(s))")
+    init_speed_std_mps: float = _f(5.0, lo=0.01, hi=100.0, doc="prior std of each velocity component of a new "
+                                   "track (walkers 1-2 m/s, vehicles 5-15 m/s)")
+    confirm_m: int = _f(3, lo=1, hi=62, doc="hits among the last confirm_n looks that confirm a track")
+    confirm_n: int = _f(5, lo=1, hi=62, doc="looks the confirmation counts over")
+    confirm_gap_s: float = _f(10.0, lo=0.0, hi=1e6, doc="looks further apart than this start the count again: a "
+                              "track seen after a gap earns its confirm_m hits anew (one stray detection in its "
+                              "grown gate cannot confirm it)")
+    reject_static: bool = _f(True, doc="confirm only tracks that move beyond noise; reject static ones as decoys")
+    motion_gate_chi2: float = _f(18.42, lo=1.0, hi=100.0, doc="a track moves when its hits' constant-velocity fit "
+                                 "beats the static fit by this likelihood-ratio statistic, with any one hit left "
+                                 "out (2 dof; 18.42: P = 1e-4, as the test is repeated at every hit)")
+    min_speed_mps: float = _f(1.0, lo=0.01, hi=100.0, doc="slowest target to tell from a static object: a track "
+                              "whose speed is below this at motion_gate_chi2 confidence is static (walkers: 1-2 m/s)")
+    static_window_s: float = _f(20.0, lo=0.0, hi=1e5, doc="a static track is rejected only once its hits span this "
+                                "long (longer than one pass over it at patrol speed)")
+    lost_misses: int = _f(10, lo=1, hi=10_000, doc="consecutive looks without a hit that lose a track")
+    lost_after_s: float = _f(120.0, lo=0.1, hi=1e6, doc="no hit for this long loses a track")
+    tentative_coast_s: float = _f(10.0, lo=0.0, hi=1e6, doc="a tentative track of fewer than confirm_m hits is "
+                                  "dropped after this long without one (clutter: its growing gate would gather "
+                                  "unrelated detections); one with more lasts lost_after_s")
+    retain_s: float = _f(600.0, lo=0.0, hi=1e7, doc="lost and rejected tracks are kept (and still take "
+                         "detections) this long after their last hit or their loss, then dropped")
+    fuse_gate_chi2: float = _f(18.47, lo=1.0, hi=100.0, doc="two tracks a drone knows fuse within this squared "
+                               "Mahalanobis distance of their states (4 dof; 18.47: P = 0.999)")
+    pixel_std_px: float = _f(0.33, lo=0.0, hi=100.0, doc="camera localisation error in pixels (the shipped CNN: "
+                             "0.33 px at 80 m, 0.5 at 45 m, 0.26 at 145 m)")
+    attitude_std_deg: float = _f(0.5, lo=0.0, hi=30.0, doc="camera pointing error (roll, pitch) in flight")
+    gnss_std_m: float = _f(1.5, lo=0.0, hi=1000.0, doc="horizontal error of the drone's own position")
+
+
+@dataclass(frozen=True)
 class CoverageConfig:
     """tau = 300 s: a foot intruder at 1.5 m/s crosses 450 m of a 1 km corridor in that time,
     so a cell revisited within tau gives at least two looks at a crossing."""
@@ -400,6 +453,7 @@ class Scenario:
     failsafe: FailsafeConfig = _f(FailsafeConfig())
     comms: CommsConfig = _f(CommsConfig())
     sensor: SensorConfig = _f(SensorConfig())
+    tracking: TrackingConfig = _f(TrackingConfig())
     coverage: CoverageConfig = _f(CoverageConfig())
     reward: RewardConfig = _f(RewardConfig())
     observation: ObservationConfig = _f(ObservationConfig())
@@ -682,6 +736,11 @@ def _check_sensor(c: SensorConfig, fail, label: str) -> None:
                             "empty: the shipped weights)")
 
 
+def _check_tracking(c: TrackingConfig, fail, label: str) -> None:
+    if c.confirm_m > c.confirm_n:
+        fail("confirm_m", f"expected <= confirm_n ({c.confirm_n}): hits are counted among the last confirm_n looks")
+
+
 def _check_no_fly(z: NoFlyZone, fail, label: str) -> None:
     problem = polygon_problem(z.polygon)
     if problem:
@@ -826,6 +885,7 @@ _RULES = {
     ObservationConfig: _check_observation,
     CoverageConfig: _check_coverage,
     SensorConfig: _check_sensor,
+    TrackingConfig: _check_tracking,
     MapConfig: _check_map,
     Scenario: _check_scenario,
 }
