@@ -26,6 +26,7 @@ import numpy as np
 
 from twin.footprint import half_width_m
 from twin.observation import ObservationCodec
+from twin.records import TRACK_STATES
 
 PATROL, RETURN, CHARGE = 0, 1, 2
 
@@ -92,6 +93,10 @@ class FlightParams:
     charge_until_frac: float = 0.95  # take off again at this battery fraction
     no_fly_margin_m: float = 60.0  # clearance kept around no-fly zones
     waypoint_radius_m: float = 15.0  # a waypoint closer than this counts as reached
+    confirm: bool = True  # active confirmation: re-look at tentative tracks (Pilot.confirming)
+    confirm_radius_m: float = 300.0  # a tentative track this close (that the drone knows) may be re-looked at
+    confirm_agl_m: float = 50.0  # re-look height: near the detector's best AGL (sensor.best_agl_m 46.8 m)
+    confirm_dwell_s: float = 30.0  # give a track up after this long over it (a decoy, or gone)
 
 
 def lane_spacing_m(params: FlightParams, fov_deg: float) -> float:
@@ -212,6 +217,7 @@ class Pilot:
         self.inner_boxes = [no_fly_boxes(o.map, m) for m in (0.5 * params.no_fly_margin_m, 0.0)]
         self.agl_m = params.patrol_agl_m + (np.arange(self.n) % 5) * params.agl_stagger_m
         self.mode = np.full(self.n, PATROL, dtype=np.int8)
+        self.confirm_since: dict[tuple[int, int], float] = {}  # (drone, track id): when it went to re-look
         self.prev_wh = o.battery_wh.copy()
         # Wh per second while airborne, first guess: the minimum-power draw with camera and radio on
         sensors_w = sc.drone.camera_power_w + sc.drone.radio_power_w
@@ -242,16 +248,39 @@ class Pilot:
             frac = frac / norm
         return np.array([frac[0], frac[1], np.clip(climb, -1, 1), 1.0 if scan else -1.0, 1.0], dtype=np.float32)
 
-    def goto(self, i: int, o, target: np.ndarray, arrive: bool = False) -> np.ndarray:
-        """Fly toward ``target`` at patrol speed and AGL, around no-fly boxes, camera on."""
+    def goto(self, i: int, o, target: np.ndarray, arrive: bool = False, agl_m: float | None = None) -> np.ndarray:
+        """Fly toward ``target`` at patrol speed and AGL (or ``agl_m``), around no-fly boxes, camera on."""
         pos = o.pos_m[i]
         aim = detour(pos, np.asarray(target, dtype=float), self.boxes, *self.inner_boxes)
         d = aim - pos
         dist = float(np.linalg.norm(d))
         speed = self.speed_mps if not arrive else min(self.speed_mps, 0.5 * dist)
         v = d / dist * speed if dist > 1e-6 else np.zeros(2)
-        climb = (self.agl_m[i] - o.agl_m[i]) / (2.0 * self.max_climb_mps)
+        climb = ((self.agl_m[i] if agl_m is None else agl_m) - o.agl_m[i]) / (2.0 * self.max_climb_mps)
         return self._action(v, climb, scan=True)
+
+    def confirming(self, i: int, o) -> np.ndarray | None:
+        """Active confirmation: the action that takes drone i over a tentative track to look again
+        (down to ``confirm_agl_m``, loitering over it), or None. Drone i takes a tentative track it
+        knows within ``confirm_radius_m`` when it is nearer to it than every peer it hears now, and
+        gives the track up after ``confirm_dwell_s`` (it then stays a tentative track the others may
+        take, or is rejected, or dropped)."""
+        p = self.p
+        if not p.confirm or not len(o.track_id):
+            return None
+        mine = o.track_known[i] & (o.track_state == TRACK_STATES.index("tentative"))
+        d = np.linalg.norm(o.track_xy - o.pos_m[i], axis=1)
+        peers = o.neighbors[i][o.neighbors[i] >= 0]
+        if len(peers):
+            d_peer = np.linalg.norm(o.track_xy[:, None, :] - o.pos_m[peers][None], axis=2).min(1)
+            mine &= d < d_peer
+        cand = np.nonzero(mine & (d <= p.confirm_radius_m))[0]
+        for k in cand[np.argsort(d[cand], kind="stable")]:
+            key = (i, int(o.track_id[k]))
+            since = self.confirm_since.setdefault(key, o.t_s)
+            if o.t_s - since <= p.confirm_dwell_s:
+                return self.goto(i, o, o.track_xy[k], arrive=True, agl_m=p.confirm_agl_m)
+        return None
 
     def fly_home(self, i: int, o) -> np.ndarray | None:
         """Return / land / charge / take off; None once the drone is back on patrol."""
@@ -337,6 +366,10 @@ class RulePatrol:
             home = self.pilot.maybe_home(i, o)
             if home is not None:
                 out[a] = home
+                continue
+            look = self.pilot.confirming(i, o)
+            if look is not None:
+                out[a] = look
                 continue
             tgt = self.routes[i].target(o.pos_m[i], self.params.flight.waypoint_radius_m)
             out[a] = self.pilot.goto(i, o, tgt)

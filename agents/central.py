@@ -89,6 +89,10 @@ class CentralControl:
                 out[a] = home
                 continue
             self.home_ordered[i] = False
+            look = pilot.confirming(i, o)
+            if look is not None:
+                out[a] = look
+                continue
             route = self.routes[i]
             if route is None:
                 out[a] = pilot.goto(i, o, o.pos_m[i])

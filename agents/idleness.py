@@ -114,6 +114,10 @@ class IdlenessPatroller:
                 self.target[i] = -1
                 out[a] = home
                 continue
+            look = self.pilot.confirming(i, o)
+            if look is not None:
+                out[a] = look
+                continue
             k = self.target[i]
             region, d_me = self._region(i, o)
             if k >= 0:

@@ -280,6 +280,8 @@ def event_text(ev: Event) -> str:
         parts.append(f"drone_{ev.drone}")
     if ev.intruder >= 0:
         parts.append(f"intruder_{ev.intruder}")
+    if ev.track >= 0:
+        parts.append(f"track_{ev.track}")
     if np.isfinite(ev.x_m):
         parts.append(f"at ({ev.x_m:.0f}, {ev.y_m:.0f}) m")
     if ev.text:

@@ -178,3 +178,35 @@ def test_flight_params_default_to_min_power_speed():
     from agents.baselines import Pilot
     assert Pilot(env, FlightParams()).speed_mps == pytest.approx(env.cruise_speed_mps)
     assert Pilot(env, FlightParams(speed_mps=12.0)).speed_mps == 12.0
+
+
+def _with_track(o, xy, state="tentative", known_by=(0, 1)):
+    from twin.records import TRACK_STATES
+
+    known = np.zeros((len(o.alive), 1), dtype=bool)
+    known[list(known_by), 0] = True
+    return dataclasses.replace(o, track_id=np.array([7]), track_xy=np.array([xy], dtype=float),
+                               track_state=np.array([TRACK_STATES.index(state)], dtype=np.int8), track_known=known)
+
+
+def test_active_confirmation_sends_the_nearest_drone_down_over_a_tentative_track():
+    from agents.baselines import Pilot
+
+    env = twin.make_env("normal", n_drones=3)
+    env.reset(seed=0)
+    o = env.oracle()
+    o = dataclasses.replace(o, pos_m=np.array([[1000.0, 500.0], [1400.0, 500.0], [1200.0, 500.0]]),
+                            agl_m=np.full(3, 80.0), neighbors=np.array([[1, 2, -1], [0, 2, -1], [0, 1, -1]]))
+    pilot = Pilot(env, FlightParams(confirm_radius_m=300.0, confirm_agl_m=50.0, confirm_dwell_s=30.0))
+    track = _with_track(o, (1050.0, 560.0), known_by=(0, 1))
+    look = pilot.confirming(0, track)
+    assert look is not None and look[0] > 0 and look[1] > 0 and look[2] < 0  # toward it, descending, camera on
+    assert look[3] > 0
+    assert pilot.confirming(1, track) is None  # a peer it hears (drone 0) is nearer
+    assert pilot.confirming(2, track) is None  # does not know the track
+    assert pilot.confirming(0, _with_track(o, (1050.0, 560.0), state="confirmed")) is None
+    assert pilot.confirming(0, _with_track(o, (1500.0, 900.0))) is None  # beyond confirm_radius_m
+    later = dataclasses.replace(track, t_s=track.t_s + 31.0)
+    assert pilot.confirming(0, later) is None  # gave it up after confirm_dwell_s
+    off = Pilot(env, FlightParams(confirm=False))
+    assert off.confirming(0, track) is None

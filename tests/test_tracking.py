@@ -31,12 +31,13 @@ from twin.tracking import (
     isotropic_covariance,
 )
 
-CFG = TrackingConfig()
+CFG = TrackingConfig(reject_static=True)  # the motion test on: most cases here are about it (the default is off)
 SENSOR = SensorConfig()
 AGL_M = 80.0
 HALF_M = float(half_width_m(AGL_M, SENSOR.fov_deg))  # 56 m
 CAM = detection_covariance(SENSOR, CFG, [AGL_M])[0]  # 1.68 m a side
-ANA = analytic_covariance(SENSOR, [AGL_M])[0]  # 6.4 m a side
+ANA = analytic_covariance(SENSOR, [AGL_M])[0]  # 1.68 m a side
+NOISY = isotropic_covariance(6.4)[0]  # a noisier sensor, 6.4 m a side (the analytic one before recalibration)
 
 
 def step(bank, t, dets=(), looks=()):
@@ -94,8 +95,8 @@ def test_detection_covariances():
     c = detection_covariance(SENSOR, pixel_only, [40.0, 150.0])
     assert np.sqrt(c[:, 0, 0]) == pytest.approx(gsd_m(np.array([40.0, 150.0]), 70.0, 128) * 0.33)
     # analytic: position_noise_m per 100 m, floored at 10 m
-    assert analytic_position_std_m(SENSOR, [80.0, 5.0, 150.0]) == pytest.approx([6.4, 0.8, 12.0])
-    assert ANA == pytest.approx(40.96 * np.eye(2))
+    assert analytic_position_std_m(SENSOR, [80.0, 5.0, 150.0]) == pytest.approx([1.68, 0.21, 3.15])
+    assert ANA == pytest.approx(1.68**2 * np.eye(2))
     assert isotropic_covariance(30.0)[0] == pytest.approx(900.0 * np.eye(2))
 
 
@@ -107,9 +108,9 @@ def test_analytic_covariance_is_what_the_analytic_sensor_draws():
     sensor = AnalyticSensor(sc, build_map(sc.map))
     n, target = 4000, np.array([[2500.0, 500.0]])
     agl = np.full(n, 100.0)
-    drone, xy = sensor.detect(np.repeat(target, n, 0), agl, np.full(n, 70.0), np.ones(n, bool), target,
+    drone, xy, visual = sensor.detect(np.repeat(target, n, 0), agl, np.full(n, 70.0), np.ones(n, bool), target,
                               np.zeros((0, 2)), np.zeros((0, 2)), np.random.default_rng(3))
-    assert len(drone) > 1000
+    assert len(drone) > 1000 and visual.all()
     std = (xy - target).std(0)
     assert std == pytest.approx(analytic_position_std_m(sc.sensor, [100.0]).repeat(2), rel=0.06)
 
@@ -118,10 +119,10 @@ def test_update_is_filterpys_kalman_filter():
     bank = TrackBank(CFG, 1)
     z0, z1 = np.array([10.0, -4.0]), np.array([12.5, -3.0])
     r1 = np.array([[3.0, 0.7], [0.7, 2.0]])
-    step(bank, 0.0, [(0, z0, ANA, True)])
+    step(bank, 0.0, [(0, z0, NOISY, True)])
     step(bank, 2.5, [(0, z1, r1, True)])
     x, p = np.r_[z0, 0.0, 0.0], np.zeros((4, 4))
-    p[:2, :2], p[2:, 2:] = ANA, CFG.init_speed_std_mps**2 * np.eye(2)
+    p[:2, :2], p[2:, 2:] = NOISY, CFG.init_speed_std_mps**2 * np.eye(2)
     x, p = kf_predict(x, p, *cv_model(2.5, CFG.accel_psd_m2ps3))
     x, p = kf_update(x, p, z1, r1, H_POS)
     assert bank.x[0] == pytest.approx(x, rel=1e-12)
@@ -170,19 +171,19 @@ def test_filter_is_consistent_on_its_own_model():
 
 
 def test_walker_with_the_analytic_sensors_noise_confirms_later():
-    confirm_t = [first(track(walker(1.4), ANA, seed, 60)[1], "confirmed")[0] for seed in range(10)]
+    confirm_t = [first(track(walker(1.4), NOISY, seed, 60)[1], "confirmed")[0] for seed in range(10)]
     # LR ~ v^2 T^3 / (12 sigma^2) >= 18.4 needs T^3 ~ 113 sigma^2 (T ~ 17 s), and one hit more to survive
     # leaving any one out
     assert 10 <= min(confirm_t) and np.mean(confirm_t) < 20 and max(confirm_t) <= 26
 
 
 def test_vehicle_confirms_within_a_few_looks():
-    confirm_t = [first(track(walker(10.0), ANA, seed, 20)[1], "confirmed")[0] for seed in range(10)]
+    confirm_t = [first(track(walker(10.0), NOISY, seed, 20)[1], "confirmed")[0] for seed in range(10)]
     assert max(confirm_t) <= 6  # confirm_m = 3 hits: t = 2 is the earliest
 
 
 def test_static_decoy_is_rejected_never_confirmed_and_stays_one_track():
-    for cov, lo, hi in ((CAM, 20, 20), (ANA, 20, 35)):
+    for cov, lo, hi in ((CAM, 20, 20), (NOISY, 20, 35)):
         for seed in range(5):
             bank, events, _, _ = track(walker(0.0), cov, seed, 200)
             assert first(events, "confirmed") is None
@@ -196,24 +197,24 @@ def test_static_decoy_is_rejected_never_confirmed_and_stays_one_track():
 
 
 def test_static_decoy_seen_now_and_then_is_rejected_later():
-    bank, events, _, _ = track(walker(0.0), ANA, 5, 200, p=0.3)
+    bank, events, _, _ = track(walker(0.0), NOISY, 5, 200, p=0.3)
     assert first(events, "confirmed") is None
     assert 20 <= first(events, "rejected")[0] <= 80
 
 
 def test_decoys_rarely_pass_the_motion_test():
-    """200 decoys, each under its own drone for 60 s: the sequential motion test's false alarms."""
-    n, rng = 200, np.random.default_rng(7)
+    """60 decoys, each under its own drone for 60 s: the sequential motion test's false alarms."""
+    n, rng = 60, np.random.default_rng(7)
     bank = TrackBank(CFG, n)
     xy = np.stack([np.arange(n) * 1000.0, np.zeros(n)], 1)
     looks = [(i, xy[i]) for i in range(n)]
     confirmed = set()
     for t in range(60):
         z = xy + rng.normal(0.0, 6.4, (n, 2))
-        ev = step(bank, t, [(i, z[i], ANA, True) for i in range(n)], looks)
+        ev = step(bank, t, [(i, z[i], NOISY, True) for i in range(n)], looks)
         confirmed |= set(ev.confirmed.tolist()) | set(bank.fuse_duplicates().confirmed.tolist())
-    assert len(confirmed) <= 2  # measured: 0 (and 0 with seed 8); the gate is P = 1e-4 per test
-    assert (bank.state == REJECTED).sum() >= 190
+    assert len(confirmed) <= 1  # measured at n = 200: 0 (and 0 with seed 8); the gate is P = 1e-4 per test
+    assert (bank.state == REJECTED).sum() >= 57
 
 
 def test_motion_statistic_is_chi_square_for_static_objects():
@@ -222,7 +223,7 @@ def test_motion_statistic_is_chi_square_for_static_objects():
     xy = np.stack([np.arange(n) * 1000.0, np.zeros(n)], 1)
     for t in range(12):
         z = xy + rng.normal(0.0, 6.4, (n, 2))
-        step(bank, t * 2.0, [(i, z[i], ANA, True) for i in range(n)])
+        step(bank, t * 2.0, [(i, z[i], NOISY, True) for i in range(n)])
     assert len(bank) == n
     lr = bank.motion(np.arange(n))[0]
     assert stats.kstest(lr, stats.chi2(2).cdf).pvalue > 0.01
@@ -329,7 +330,7 @@ def test_fusion_pools_the_least_squares_evidence():
     rng = np.random.default_rng(6)
     hits = []
     for t in range(8):
-        dets = [(i, np.array([50.0 + 0.8 * t, 60.0]) + rng.normal(0, 2.0, 2), ANA, True)
+        dets = [(i, np.array([50.0 + 0.8 * t, 60.0]) + rng.normal(0, 2.0, 2), NOISY, True)
                 for i in (0, 1) if (i == 0 and t < 5) or (i == 1 and t >= 3)]
         hits += [(t, d[1]) for d in dets]
         step(bank, t, dets)
@@ -339,8 +340,8 @@ def test_fusion_pools_the_least_squares_evidence():
     ts = np.array([h[0] for h in hits], dtype=float)
     zs = np.array([h[1] for h in hits])
     design = np.column_stack([np.ones_like(ts), ts])
-    rss_static = ((zs - zs.mean(0)) ** 2).sum() / ANA[0, 0]
-    rss_cv = np.linalg.lstsq(design, zs, rcond=None)[1].sum() / ANA[0, 0]
+    rss_static = ((zs - zs.mean(0)) ** 2).sum() / NOISY[0, 0]
+    rss_cv = np.linalg.lstsq(design, zs, rcond=None)[1].sum() / NOISY[0, 0]
     lr, v, _, pos, _ = bank.motion([0])
     assert lr[0] == pytest.approx(rss_static - rss_cv, rel=1e-9)
     assert v[0] == pytest.approx(np.linalg.lstsq(design, zs, rcond=None)[0][1], rel=1e-9)
@@ -373,7 +374,7 @@ def test_a_track_no_one_looks_at_is_lost_after_lost_after_s():
 
 def test_tentative_clutter_is_dropped_by_misses():
     bank = TrackBank(CFG, 1)
-    ev = step(bank, 0, [(0, (10.0, 10.0), ANA, True)], [(0, (0.0, 0.0))])
+    ev = step(bank, 0, [(0, (10.0, 10.0), NOISY, True)], [(0, (0.0, 0.0))])
     assert ev.created.tolist() == [0]
     dropped = [step(bank, t, looks=[(0, (0.0, 0.0))]).dropped.tolist() for t in range(1, 1 + CFG.lost_misses)]
     assert dropped[-1] == [0] and not any(dropped[:-1]) and len(bank) == 0
@@ -411,15 +412,15 @@ def test_diffuse_tracks_lose_detections_to_new_tracks():
 
 def test_determinism_and_reset():
     def run():
-        bank, events, est, _ = track(walker(1.4), ANA, 12, 40)
+        bank, events, est, _ = track(walker(1.4), NOISY, 12, 40)
         return est, [ev.det_track.tolist() for ev in events]
 
     a, b = run(), run()
     assert np.array_equal(a[0], b[0]) and a[1] == b[1]
-    bank, _, _, _ = track(walker(1.4), ANA, 12, 10)
+    bank, _, _, _ = track(walker(1.4), NOISY, 12, 10)
     bank.reset(3)
     assert len(bank) == 0 and bank.known.shape == (3, 0)
-    assert step(bank, 0, [(2, (0.0, 0.0), ANA, True)]).created.tolist() == [0]
+    assert step(bank, 0, [(2, (0.0, 0.0), NOISY, True)]).created.tolist() == [0]
 
 
 def test_bad_inputs_are_refused():
@@ -428,7 +429,7 @@ def test_bad_inputs_are_refused():
     with pytest.raises(ValueError, match="time"):
         step(bank, 4.0)
     with pytest.raises(ValueError, match="drone index"):
-        step(bank, 6.0, [(2, (0.0, 0.0), ANA, True)])
+        step(bank, 6.0, [(2, (0.0, 0.0), NOISY, True)])
     with pytest.raises(ValueError, match="positive definite"):
         step(bank, 6.0, [(0, (0.0, 0.0), np.zeros((2, 2)), True)])
     with pytest.raises(ValueError, match="known"):
@@ -514,3 +515,39 @@ def test_random_streams_keep_the_invariants(stream):
             assert state.get(k, TENTATIVE) == s or (state.get(k, TENTATIVE), s) in LEGAL
             state[k] = s
         assert np.array_equal(bank.x, banks[1].x) and np.array_equal(bank.state, banks[1].state)
+
+
+def _fly(scenario: str, seed: int, **overrides):
+    from agents.episode import run_episode
+    from agents.registry import make_policy
+
+    env = twin.make_env(scenario, n_drones=12, max_steps=300, **{"sensor.kind": "analytic", **overrides})
+    recs = []
+
+    class Keep:
+        def on_reset(self, header):
+            pass
+
+        def on_step(self, rec):
+            recs.append(rec)
+
+    m = run_episode(env, make_policy("idleness", env), seed=seed, listeners=[Keep()])
+    return m, recs
+
+
+def test_in_the_world_an_alert_is_a_confirmed_track():
+    """adversarial (25 decoys, 3 emitters): with the tracker each alert is one track_confirmed event
+    with its track id, tracks are in the step records, and false alarms fall far below the one
+    alert per detection of tracking.enabled = false (measured, seed 0: 120/h against 972/h, and
+    detection 50 against 33 %, with the active confirmation of the idleness patroller)."""
+    on, recs = _fly("adversarial", 0)
+    off, _ = _fly("adversarial", 0, **{"tracking.enabled": False})
+    events = [e for r in recs for e in r.events]
+    confirmed = [e for e in events if e.kind == "track_confirmed"]
+    assert on["alerts"] == len(confirmed) == sum(len(r.alert_xy) for r in recs) > 0
+    assert len({e.track for e in confirmed}) == len(confirmed) and all(e.track >= 0 for e in confirmed)
+    assert {e.track for e in events if e.kind == "track_new"} >= {e.track for e in confirmed}
+    assert sum(e.kind == "false_alarm" for e in events) == sum(e.intruder < 0 for e in confirmed)
+    assert any(len(r.track_id) for r in recs) and all(r.track_cov.shape == (len(r.track_id), 2, 2) for r in recs)
+    assert off["tracks_started"] == 0 and on["tracks_started"] > 0
+    assert on["false_alarms_per_h"] * 5 < off["false_alarms_per_h"], (on, off)

@@ -338,7 +338,10 @@ class SensorConfig:
     decoy_confusion: float = _f(0.451, lo=0.0, hi=1.0, doc="decoy alert prob. / intruder det. prob. at low AGL")
     clutter_per_frame: float = _f(0.0692, lo=0.0, hi=1.0, doc="spurious alerts per scanned frame, x (1 - a(agl))")
     fog_extinction: float = _f(3.96, lo=0.0, hi=20.0, doc="k in exp(-k agl / visibility)")
-    position_noise_m: float = _f(8.0, lo=0.0, hi=10_000.0, doc="std of alert ground position error")
+    position_noise_m: float = _f(2.1, lo=0.0, hi=10_000.0, doc="std of alert ground position error per 100 m of "
+                                 "AGL: 1.7 m at 80 m, the camera detection error the tracker models for a real drone "
+                                 "(twin.tracking.detection_covariance; it was 8, 20x the CNN's 0.29 m, and hid "
+                                 "walkers' motion from the tracker)")
     match_radius_m: float = _f(50.0, lo=1.0, hi=10_000.0, doc="an alert this close to an intruder is a TP")
     alert_merge_s: float = _f(60.0, lo=0.0, hi=1e5, doc="a detection within match_radius_m of an alert this recent "
                               "updates it (no new alert, no new false alarm); 0: every detection alerts")
@@ -360,6 +363,8 @@ class TrackingConfig:
     frame: the analytic model's clutter at the 80 m start height, 0.0692 x (1 - a(80 m))
     per 1.25 ha footprint."""
 
+    enabled: bool = _f(True, doc="alerts are confirmed tracks; false: every detection is an alert, merged with "
+                       "recent ones within sensor.match_radius_m and sensor.alert_merge_s (the old behaviour)")
     gate_chi2: float = _f(13.82, lo=1.0, hi=100.0, doc="a detection joins a track only within this squared "
                           "Mahalanobis distance of its prediction (2 dof; 13.82: P = 0.999)")
     new_track_density_per_km2: float = _f(1.0, lo=1e-6, hi=1e6, doc="density of new objects a detection may be "
@@ -374,7 +379,9 @@ class TrackingConfig:
     confirm_gap_s: float = _f(10.0, lo=0.0, hi=1e6, doc="looks further apart than this start the count again: a "
                               "track seen after a gap earns its confirm_m hits anew (one stray detection in its "
                               "grown gate cannot confirm it)")
-    reject_static: bool = _f(True, doc="confirm only tracks that move beyond noise; reject static ones as decoys")
+    reject_static: bool = _f(False, doc="confirm only tracks that move beyond noise and reject static ones as "
+                             "decoys; off by default: evasive intruders freeze while a drone watches and then look "
+                             "static too (idleness, analytic, adversarial: detection 37.5 vs 75 %, docs/detector.md)")
     motion_gate_chi2: float = _f(18.42, lo=1.0, hi=100.0, doc="a track moves when its hits' constant-velocity fit "
                                  "beats the static fit by this likelihood-ratio statistic, with any one hit left "
                                  "out (2 dof; 18.42: P = 1e-4, as the test is repeated at every hit)")

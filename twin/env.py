@@ -94,7 +94,7 @@ from pettingzoo import ParallelEnv
 from twin.config import Scenario, ScenarioError, apply_overrides, load_scenario
 from twin.observation import ObservationCodec, flag, frac_to_unit
 from twin.records import ACTIVE, BATTERY_EMPTY, CRASHED, LANDED_OUT, EpisodeHeader, StepRecord
-from twin.sensing import detectability
+from twin.sensing import detectability, match_alerts
 from twin.terrain import BorderMap, Grid
 from twin.world import WorldBatch, WorldStep
 
@@ -169,6 +169,10 @@ class OracleView:
     cruise_speed_mps: float  # minimum-power airspeed of the rotor model
     max_speed_mps: float
     footprint_half_width_m: np.ndarray  # at the current AGL
+    track_id: np.ndarray  # (T,) the live tracks (twin.tracking): tentative and confirmed
+    track_xy: np.ndarray  # (T, 2) their estimated positions
+    track_state: np.ndarray  # (T,) int8 index into twin.records.TRACK_STATES
+    track_known: np.ndarray  # (N, T) bool: which drones know each (a decentralized baseline reads row i)
 
 
 def make_env(scenario: str | Scenario = "normal", *, seed: int | None = None, **overrides) -> BorderEnv:
@@ -513,6 +517,7 @@ class BorderEnv(ParallelEnv):
         self._require_reset("oracle")
         w, sc = self.world, self.scenario
         cov = w.coverage
+        snap = w.tracks.snapshot()
         return OracleView(
             t_s=w.t_s,
             alive=w.alive.copy(),
@@ -534,6 +539,10 @@ class BorderEnv(ParallelEnv):
             cruise_speed_mps=self.cruise_speed_mps,
             max_speed_mps=sc.drone.max_speed_mps,
             footprint_half_width_m=cov.half_width_m(w.agl),
+            track_id=snap.ids,
+            track_xy=snap.xy,
+            track_state=snap.state,
+            track_known=snap.known,
         )
 
     def episode_header(self) -> EpisodeHeader:
@@ -603,7 +612,17 @@ class BorderEnv(ParallelEnv):
             events=events,
             coverage_last_seen=w.coverage.last_seen.astype(np.float32) if want_grid else None,
             camera_frames=self._camera_frames(),
+            **self._track_fields(act),
         )
+
+    def _track_fields(self, act: np.ndarray) -> dict[str, np.ndarray]:
+        """The step record's track arrays: the live tracks, each matched to the nearest intruder in
+        the corridor (``act``) within ``sensor.match_radius_m`` (ground truth, for analysis)."""
+        w = self.world
+        snap = w.tracks.snapshot()
+        match = match_alerts(snap.xy, w.intruders.xy[act], act, self.scenario.sensor.match_radius_m)
+        return {"track_id": snap.ids, "track_xy": snap.xy, "track_cov": snap.cov, "track_state": snap.state,
+                "track_intruder": match}
 
     def _camera_frames(self) -> dict[int, np.ndarray] | None:
         """This step's frames by drone, when the camera sensor runs and a listener sets ``wants_camera_frames``."""

@@ -44,6 +44,9 @@ from twin.config import Scenario, SensorConfig, WeatherConfig
 from twin.footprint import half_width_m
 from twin.records import NEVER_S
 from twin.terrain import FOREST, SETTLEMENT, BorderMap, Grid
+from twin.tracking import analytic_position_std_m
+
+EMITTER_SPREAD_M = 30.0  # std of a false emitter's alert positions about the emitter, each axis
 
 
 class Coverage:
@@ -202,21 +205,21 @@ class AnalyticSensor:
         returns them. Returns None: no frames."""
         self._pending = self.detect(*args, **kwargs)
 
-    def alerts(self, detections=None) -> tuple[np.ndarray, np.ndarray]:
-        """The alerts drawn by the last :meth:`look`."""
+    def alerts(self, detections=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The alerts drawn by the last :meth:`look`: (drone, xy, visual)."""
         return self._pending
 
     def detect(self, xy, agl_m, half_m, scanning, intruder_xy, decoy_xy, emitter_xy, rng, **camera_context):
-        """Alerts raised by scanning drones this frame: (drone index, ground position).
+        """Alerts raised by scanning drones this frame: (drone index, ground position, visual).
         ``camera_context`` (velocities, jamming, intruder ids and kinds, time) is for
         :class:`CameraSensor` and unused here."""
         c = self.cfg
         idx = np.nonzero(scanning)[0]
         drones, points = [], []
         if len(idx) == 0:
-            return np.zeros(0, dtype=np.int64), np.zeros((0, 2))
+            return _no_alerts()
         sxy, sagl, shalf = xy[idx], agl_m[idx], half_m[idx]
-        noise_std = c.position_noise_m * np.maximum(sagl, 10.0) / 100.0
+        noise_std = analytic_position_std_m(c, sagl)
         for objs, conf in ((intruder_xy, None), (decoy_xy, c.decoy_confusion)):
             if len(objs) == 0:
                 continue
@@ -237,18 +240,7 @@ class AnalyticSensor:
             off = rng.uniform(-1.0, 1.0, (len(di), 2)) * shalf[di, None]
             drones.append(idx[di])
             points.append(sxy[di] + off)
-        if len(emitter_xy):
-            d2 = ((sxy[:, None, :] - emitter_xy[None]) ** 2).sum(-1)
-            near = d2 <= self.decoys.emitter_range_m**2
-            lam = self.decoys.emitter_rate_per_h * self.dt_s / 3600.0
-            k = rng.poisson(lam, near.shape) * near
-            di, ei = np.nonzero(k)
-            if len(di):
-                drones.append(idx[di])
-                points.append(emitter_xy[ei] + rng.normal(0.0, 30.0, (len(di), 2)))
-        if not drones:
-            return np.zeros(0, dtype=np.int64), np.zeros((0, 2))
-        return np.concatenate(drones), np.concatenate(points)
+        return _with_emitters(drones, points, idx, sxy, emitter_xy, self.decoys, self.dt_s, rng)
 
 
 def match_alerts(alert_xy: np.ndarray, intruder_xy: np.ndarray, intruder_ids: np.ndarray,
@@ -304,7 +296,7 @@ class CameraSensor:
         self._last_t = -np.inf
 
     def detect(self, xy, agl_m, half_m, scanning, intruder_xy, decoy_xy, emitter_xy, rng, **context):
-        """Alerts raised by scanning drones this frame: (drone index, ground position)."""
+        """Alerts raised by scanning drones this frame: (drone index, ground position, visual)."""
         frames = self.look(xy, agl_m, half_m, scanning, intruder_xy, decoy_xy, emitter_xy, rng, **context)
         return self.alerts(None if frames is None else self.detector.detect(frames, self.cfg.threshold))
 
@@ -331,24 +323,37 @@ class CameraSensor:
                                          np.full(n, self.weather.rain_mm_per_h), jam[idx], objs, rng)
         return self.frames
 
-    def alerts(self, det) -> tuple[np.ndarray, np.ndarray]:
+    def alerts(self, det) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Alerts from the detections ``det`` on the last :meth:`look`'s frames (None: no frames):
-        (drone index, ground position), confirmed, plus the false emitters' alerts."""
+        (drone index, ground position, visual), confirmed, plus the false emitters' alerts."""
         t_s, sxy, emitter_xy, rng = self._look
         idx = self.frame_drones
         if det is None:
-            return np.zeros(0, dtype=np.int64), np.zeros((0, 2))
+            return _no_alerts()
         ok = self.confirmer.confirm(t_s, det.xy_m)
-        drones, points = [idx[det.frame[ok]]], [det.xy_m[ok]]
-        if len(emitter_xy):
-            d2 = ((sxy[:, None, :] - emitter_xy[None]) ** 2).sum(-1)
-            near = d2 <= self.decoys.emitter_range_m**2
-            lam = self.decoys.emitter_rate_per_h * self.dt_s / 3600.0
-            k = rng.poisson(lam, near.shape) * near
-            di, ei = np.nonzero(k)
-            drones.append(idx[di])
-            points.append(emitter_xy[ei] + rng.normal(0.0, 30.0, (len(di), 2)))
-        return np.concatenate(drones).astype(np.int64), np.concatenate(points).reshape(-1, 2)
+        return _with_emitters([idx[det.frame[ok]]], [det.xy_m[ok]], idx, sxy, emitter_xy, self.decoys, self.dt_s, rng)
+
+
+def _no_alerts() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    return np.zeros(0, dtype=np.int64), np.zeros((0, 2)), np.zeros(0, dtype=bool)
+
+
+def _with_emitters(drones: list, points: list, idx, sxy, emitter_xy, decoys, dt_s: float, rng):
+    """The sensor's alerts (lists of drone-index and position arrays) plus the false emitters' alerts
+    to the scanning drones ``idx`` at ``sxy`` within their range: (drone (A,), xy (A, 2), visual
+    (A,) bool: False for an emitter's alert, which no frame showed)."""
+    n_visual = sum(len(d) for d in drones)
+    if len(emitter_xy):
+        d2 = ((sxy[:, None, :] - emitter_xy[None]) ** 2).sum(-1)
+        near = d2 <= decoys.emitter_range_m**2
+        k = rng.poisson(decoys.emitter_rate_per_h * dt_s / 3600.0, near.shape) * near
+        di, ei = np.nonzero(k)
+        drones.append(idx[di])
+        points.append(emitter_xy[ei] + rng.normal(0.0, EMITTER_SPREAD_M, (len(di), 2)))
+    if not drones:
+        return _no_alerts()
+    drone = np.concatenate(drones).astype(np.int64)
+    return drone, np.concatenate(points).reshape(-1, 2), np.arange(len(drone)) < n_visual
 
 
 def make_sensor(scenario: Scenario, border_map: BorderMap, like=None):

@@ -40,8 +40,9 @@ from twin.config import Scenario, ScenarioError
 from twin.energy import RotorPowerModel
 from twin.intruders import Decoys, Intruders
 from twin.records import ACTIVE, BATTERY_EMPTY, CRASHED, FAILED, LANDED_OUT, Event
-from twin.sensing import Coverage, make_sensor, match_alerts, repeat_alerts
+from twin.sensing import EMITTER_SPREAD_M, Coverage, make_sensor, match_alerts, repeat_alerts
 from twin.terrain import BorderMap, build_map
+from twin.tracking import TrackBank, analytic_covariance, detection_covariance, isotropic_covariance
 from twin.wind import WindField
 
 DRONE_CT, OBSTACLE_CT = 1, 2
@@ -262,6 +263,7 @@ class World:
         self.intruders = Intruders(scenario.intruders, self.map)
         self.decoys = Decoys(scenario.decoys, self.map)
         self.n = scenario.swarm.n_drones
+        self.tracks = TrackBank(scenario.tracking, self.n)
         self.rows = slice(index * self.n, (index + 1) * self.n)
         self.dt_s = scenario.episode.control_dt_s
         self.t_s = 0.0
@@ -313,6 +315,8 @@ class World:
         self.alerts_xy = np.zeros((0, 2))
         self.alerts_t = np.zeros(0)
         self.alerts_known = np.zeros((n, 0), dtype=bool)
+        self.tracks.reset(n)
+        self._alerted: set[int] = set()  # tracks that raised their alert
         self._failures_done = np.zeros(len(sc.failures.scheduled), dtype=bool)
         self._build_space()
         return [Event(0.0, "spawn", intruder=i, x_m=float(self.intruders.xy[i, 0]),
@@ -542,41 +546,91 @@ class World:
         alerts (xy, drone, intruder, first)."""
         sc, it = self.sc, self.intruders
         act = np.nonzero(it.active)[0]
-        a_drone, a_xy = self.sensor.alerts(det)
-        a_match = match_alerts(a_xy, it.xy[act], act, sc.sensor.match_radius_m)
+        a_drone, a_xy, a_visual = self.sensor.alerts(det)
+        a_track = None
         merged = np.zeros(len(a_xy), dtype=bool)
-        if sc.sensor.alert_merge_s > 0:
+        if sc.tracking.enabled:
+            a_track, a_xy, a_drone = self._track(t, a_drone, a_xy, a_visual, events)
+            merged = np.zeros(len(a_xy), dtype=bool)
+        elif sc.sensor.alert_merge_s > 0:
             recent = self.alerts_xy[self.alerts_t > t - sc.sensor.alert_merge_s]
             merged = repeat_alerts(a_xy, recent, sc.sensor.match_radius_m)
-        detections, false_alarms, a_first = self._score_alerts(t, a_xy, a_drone, a_match, merged, events)
+        a_match = match_alerts(a_xy, it.xy[act], act, sc.sensor.match_radius_m)
+        detections, false_alarms, a_first = self._score_alerts(t, a_xy, a_drone, a_match, merged, events, a_track)
         keep = ~merged | a_first
         a_xy, a_drone, a_match, a_first = a_xy[keep], a_drone[keep], a_match[keep], a_first[keep]
         self._add_alerts(t, a_xy, a_drone)
         return detections, false_alarms, (a_xy, a_drone, a_match, a_first)
 
     def _score_alerts(self, t: float, a_xy: np.ndarray, a_drone: np.ndarray, a_match: np.ndarray,
-                      merged: np.ndarray, events: list[Event]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                      merged: np.ndarray, events: list[Event], a_track: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Credit each alert: a first true alert is a detection, an unmatched one that repeats no
-        recent alert a false alarm. Returns (detections (N,), false alarms (N,), first (A,) bool)."""
+        recent alert a false alarm (``a_track``: the track each alert is, for the events; with the
+        tracker also a ``track_confirmed`` event per alert). Returns (detections (N,), false alarms
+        (N,), first (A,) bool)."""
         it = self.intruders
         a_first = np.zeros(len(a_xy), dtype=bool)
         detections = np.zeros(self.n)
         false_alarms = np.zeros(self.n)
         for k in range(len(a_xy)):
             j, i = int(a_match[k]), int(a_drone[k])
+            where = {"drone": i, "x_m": float(a_xy[k, 0]), "y_m": float(a_xy[k, 1])}
+            if a_track is not None:
+                where["track"] = int(a_track[k])
+                events.append(Event(t, "track_confirmed", intruder=j, **where))
             if j < 0:
                 if merged[k]:
                     continue
                 false_alarms[i] += 1
-                events.append(Event(t, "false_alarm", drone=i, x_m=float(a_xy[k, 0]), y_m=float(a_xy[k, 1])))
+                events.append(Event(t, "false_alarm", **where))
             elif not it.detected[j]:
                 it.detected[j] = True
                 it.detect_t[j] = t
                 a_first[k] = True
                 detections[i] += 1
-                events.append(Event(t, "detection", drone=i, intruder=j, x_m=float(a_xy[k, 0]), y_m=float(a_xy[k, 1]),
-                                    text=f"time to detect {t - it.spawn_t[j]:.0f} s"))
+                events.append(Event(t, "detection", intruder=j, text=f"time to detect {t - it.spawn_t[j]:.0f} s",
+                                    **where))
         return detections, false_alarms, a_first
+
+    def _track(self, t: float, a_drone: np.ndarray, a_xy: np.ndarray, a_visual: np.ndarray,
+               events: list[Event]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """This step's detections into the tracker; returns the alerts: (track id, xy, drone whose
+        detection confirmed it) of each track confirmed now that has not alerted yet (a track fused
+        into one that had alerted carries that alert over). Duplicates the last step's sharing
+        revealed are fused first."""
+        bank = self.tracks
+        fused = bank.fuse_duplicates()
+        for removed, kept in fused.merged.tolist():
+            if removed in self._alerted:
+                self._alerted.add(kept)
+        look = np.nonzero(self.scanning)[0]
+        half = self.coverage.half_width_m(self.agl[look])
+        ev = bank.step(t, a_xy, self._alert_cov(a_drone, a_visual), a_drone, a_visual, look, self.pos[look], half)
+        snap = bank.snapshot()
+        row = {int(i): k for k, i in enumerate(snap.ids.tolist())}
+        for kind, ids in (("track_new", ev.created), ("track_rejected", ev.rejected), ("track_lost", ev.lost)):
+            for i in ids.tolist():
+                at = snap.xy[row[i]] if i in row else bank.x[bank.ids == i, :2].reshape(-1)
+                xy = at[:2] if len(at) else (np.nan, np.nan)
+                events.append(Event(t, kind, track=int(i), x_m=float(xy[0]), y_m=float(xy[1])))
+        new = [i for i in (*fused.confirmed.tolist(), *ev.confirmed.tolist()) if i not in self._alerted and i in row]
+        self._alerted.update(new)
+        by_det = {int(i): int(d) for d, i in zip(a_drone.tolist(), ev.det_track.tolist(), strict=True)}
+        known = snap.known
+        drone = [by_det.get(i, int(np.argmax(known[:, row[i]]))) for i in new]
+        return (np.array(new, dtype=np.int64), snap.xy[[row[i] for i in new]].reshape(-1, 2),
+                np.array(drone, dtype=np.int64))
+
+    def _alert_cov(self, a_drone: np.ndarray, a_visual: np.ndarray) -> np.ndarray:
+        """(A, 2, 2) covariance of each alert's ground position: the sensor's, or an emitter's spread."""
+        sc, agl = self.sc, self.agl[a_drone]
+        if sc.sensor.kind == "camera":
+            cov = detection_covariance(sc.sensor, sc.tracking, agl)
+        else:
+            cov = analytic_covariance(sc.sensor, agl)
+        cov[~a_visual] = isotropic_covariance(EMITTER_SPREAD_M)[0]
+        return cov.reshape(-1, 2, 2)
 
     def _links(self, t: float, alive: np.ndarray, events: list[Event]) -> None:
         """This step's radio links (``nbr``), with comms-loss events."""
@@ -590,6 +644,8 @@ class World:
         """Coverage knowledge and alerts shared over this step's links, and whether the bases'
         orders reach each drone."""
         self.coverage.knowledge = self.comms.merge(self.coverage.knowledge, self.nbr)
+        if len(self.tracks):
+            self.tracks.known = self.comms.merge(self.tracks.known, self.nbr, op=np.logical_or)
         if self.alerts_known.shape[1]:
             self.alerts_known = self.comms.merge(self.alerts_known, self.nbr, op=np.logical_or)
         self.command_ok = self.comms.command_link(self.pos, self.alt_msl, alive, self.rng_comms)
