@@ -111,6 +111,7 @@ def main() -> None:
     print(f"\n{'sensor':<22}{'N':>5}{'agent-steps/s':>16}{'per cpu-s':>12}{'cpu-us/agent-step':>19}")
     for n in (int(s) for s in args.sizes.split(",")):
         for label, over in (("camera + cnn", {"sensor.kind": "camera"}),
+                            ("cnn, no tracking", {"sensor.kind": "camera", "tracking.enabled": False}),
                             ("camera + classical", {"sensor.kind": "camera", "sensor.detector": "classical"}),
                             ("analytic", {"sensor.kind": "analytic"})):
             env = twin.make_env(sc, n_drones=n, max_steps=10**6, **over)
