@@ -31,34 +31,20 @@ from __future__ import annotations
 
 import numpy as np
 
-from twin.config import Scenario, ScenarioError, load_scenario
-from twin.env import REWARD_TERMS, BorderEnv
+from twin.config import Scenario, ScenarioError
+from twin.env import REWARD_TERMS, BorderEnv, make_envs
 from twin.metrics import EpisodeMetrics
 from twin.records import ACTIVE
-from twin.world import WorldBatch
 from twin.wrappers import action_table
-
-
-def _scenarios(scenario, n: int) -> list[Scenario]:
-    """One loaded scenario per copy (each distinct name or path loaded once)."""
-    if isinstance(scenario, str | Scenario):
-        scenario = [scenario] * n
-    scenario = list(scenario)
-    if len(scenario) != n:
-        raise ValueError(f"BatchEnv: {len(scenario)} scenarios for {n} seeds")
-    loaded: dict[str, Scenario] = {}
-    for s in scenario:
-        if isinstance(s, str) and s not in loaded:
-            loaded[s] = load_scenario(s)
-    return [loaded[s] if isinstance(s, str) else s for s in scenario]
 
 
 class BatchEnv:
     def __init__(self, scenario: str | Scenario | list[str | Scenario], seeds: list[int], discrete: bool = False):
-        scenarios = _scenarios(scenario, len(seeds))
-        self.scenario = sc = scenarios[0]
-        self.batch = WorldBatch(scenarios)
-        self.envs = [BorderEnv(s, self.batch, k) for k, s in enumerate(scenarios)]
+        if not isinstance(scenario, str | Scenario) and len(scenario) != len(seeds):
+            raise ValueError(f"BatchEnv: {len(scenario)} scenarios for {len(seeds)} seeds")
+        self.envs = make_envs(scenario, len(seeds))
+        self.scenario = sc = self.envs[0].scenario
+        self.batch = self.envs[0].world.batch
         if self.envs[0].pixels:
             raise ValueError(f"BatchEnv: {sc.name}: sensor.obs_mode 'pixels' gives dict observations; the "
                              "batched twin returns vector observations only (obs_mode 'vector')")

@@ -548,11 +548,10 @@ class World:
         act = np.nonzero(it.active)[0]
         a_drone, a_xy, a_visual = self.sensor.alerts(det)
         a_track = None
-        merged = np.zeros(len(a_xy), dtype=bool)
         if sc.tracking.enabled:
             a_track, a_xy, a_drone = self._track(t, a_drone, a_xy, a_visual, events)
-            merged = np.zeros(len(a_xy), dtype=bool)
-        elif sc.sensor.alert_merge_s > 0:
+        merged = np.zeros(len(a_xy), dtype=bool)
+        if a_track is None and sc.sensor.alert_merge_s > 0:
             recent = self.alerts_xy[self.alerts_t > t - sc.sensor.alert_merge_s]
             merged = repeat_alerts(a_xy, recent, sc.sensor.match_radius_m)
         a_match = match_alerts(a_xy, it.xy[act], act, sc.sensor.match_radius_m)
