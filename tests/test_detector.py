@@ -72,12 +72,14 @@ class FalseAlarms:
 
 
 def test_env_counts_a_spot_seen_in_consecutive_frames_as_one_false_alarm():
-    """Clutter on every frame of a drone hovering high: with merging, every false alarm
-    kept is more than match_radius_m from every alert of the previous alert_merge_s."""
+    """Clutter on every frame of a drone hovering high, one alert per detection (no tracker): with
+    merging, every false alarm kept is more than match_radius_m from every alert of the previous
+    alert_merge_s. With the tracker (the default) the same clutter confirms no track at all."""
     counts = {}
-    for merge_s in (0.0, 60.0):
+    for merge_s, tracking in ((0.0, False), (60.0, False), ("tracked", True)):
         env = twin.make_env("normal", n_drones=1, max_steps=40, **{
-            "sensor.kind": "analytic", "sensor.clutter_per_frame": 1.0, "sensor.alert_merge_s": merge_s,
+            "sensor.kind": "analytic", "sensor.clutter_per_frame": 1.0,
+            "sensor.alert_merge_s": 0.0 if tracking else merge_s, "tracking.enabled": tracking,
             "drone.start_agl_m": 150.0, "intruders.rate_per_h": 0.0, "intruders.initial_count": 0,
             "decoys.count": 0, "decoys.emitters": 0})
         listener = FalseAlarms()
@@ -87,11 +89,12 @@ def test_env_counts_a_spot_seen_in_consecutive_frames_as_one_false_alarm():
             env.step({a: np.array([0, 0, 0, 1, 0], np.float32) for a in env.agents})
         kept = listener.kept
         counts[merge_s] = len(kept)
-        if merge_s:
+        if merge_s == 60.0:
             for k, (t, xy) in enumerate(kept):
                 for t2, xy2 in kept[:k]:
                     assert t - t2 >= merge_s or np.hypot(*(xy - xy2)) > env.scenario.sensor.match_radius_m
     assert counts[0.0] >= 30 and counts[60.0] <= 0.5 * counts[0.0], counts  # measured 41 and 8
+    assert counts["tracked"] == 0, counts
 
 
 def _hand_frames(n_frames: int) -> LabelledFrames:

@@ -40,6 +40,8 @@ from twin.wrappers import action_table
 
 class BatchEnv:
     def __init__(self, scenario: str | Scenario | list[str | Scenario], seeds: list[int], discrete: bool = False):
+        if len(seeds) < 1:
+            raise ValueError("BatchEnv: seeds must hold at least one seed (one per copy)")
         if not isinstance(scenario, str | Scenario) and len(scenario) != len(seeds):
             raise ValueError(f"BatchEnv: {len(scenario)} scenarios for {len(seeds)} seeds")
         self.envs = make_envs(scenario, len(seeds))
