@@ -681,7 +681,6 @@ class WorldBatch:
         self.scenarios, self.k = scenarios, len(scenarios)
         self.sc = scenario = scenarios[0]
         maps = _maps_of(scenarios, border_map)
-        self.map = maps[0]
         self.power = RotorPowerModel.from_config(scenario.drone)
         self.n = n = scenario.swarm.n_drones
         self.max_force_n = tilt_thrust_n(scenario)
