@@ -141,7 +141,7 @@ def _smooth_noise(rng: np.random.Generator, shape, sigma_cells: float) -> np.nda
     return f / max(f.max(), 1e-12)
 
 
-def _border_polyline(cfg: MapConfig, rng: np.random.Generator) -> np.ndarray:
+def border_polyline(cfg: MapConfig, rng: np.random.Generator) -> np.ndarray:
     xs = np.linspace(0.0, cfg.length_m, max(32, int(cfg.length_m / 25.0)) + 1)
     a = cfg.border_amplitude_m
     if cfg.border_shape == "straight":
@@ -299,7 +299,7 @@ def build_map(cfg: MapConfig, label: str = "scenario") -> BorderMap:
     forest, settlements, roads, random entry points. Reordering them changes every scenario's ground.
     """
     rng = np.random.default_rng(cfg.terrain_seed)
-    border = _border_polyline(cfg, rng)
+    border = border_polyline(cfg, rng)
     bounds = _bounding_box(cfg, border)
     grid = _grid_over(cfg, bounds)
     cx, cy = grid.centers()

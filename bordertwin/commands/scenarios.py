@@ -1,14 +1,29 @@
-"""``bordertwin scenarios`` and ``bordertwin scenario check FILE``."""
+"""``bordertwin scenarios``, ``bordertwin scenario check FILE``, ``scenario keys`` and ``scenario generate``."""
 
 from __future__ import annotations
 
 import dataclasses
 import typing
+from pathlib import Path
 
 import numpy as np
 
-from twin.config import IsCurriculumError, Scenario, ScenarioError, builtin_scenarios, load_curriculum, load_scenario
+from bordertwin.cli import CliError, seed_arg
+from bordertwin.outputs import inside, output_dir, output_file
+from twin import generator
+from twin.config import (
+    IsCurriculumError,
+    Scenario,
+    ScenarioError,
+    SwarmConfig,
+    builtin_scenarios,
+    load_curriculum,
+    load_scenario,
+)
 from twin.env import ACTION_DIM, make_env
+
+MAX_GENERATE = 100_000
+MAX_DRONES = int(next(f for f in dataclasses.fields(SwarmConfig) if f.name == "n_drones").metadata["hi"])
 
 
 def register(sub) -> None:
@@ -26,6 +41,25 @@ def register(sub) -> None:
                         description="List every scenario key: dotted path, type, default, allowed range and meaning.")
     k.add_argument("table", nargs="?", default="", help="only keys under this table, e.g. 'wind' or 'drone'")
     k.set_defaults(func=_keys)
+    _register_generate(ssub)
+
+
+def _register_generate(ssub) -> None:
+    g = ssub.add_parser("generate", help="write random valid scenario files (gen-SEED-I.toml)",
+                        description="Write N random scenario files gen-SEED-0.toml .. gen-SEED-(N-1).toml to DIR, "
+                                    "drawn from the distribution documented in twin/generator.py (border shape, "
+                                    "size, hot-spots, bases, no-fly zones, obstacles, land cover, wind, weather, "
+                                    "intruders, decoys, jamming, failures, swarm size). Scenario I of a seed is "
+                                    "the same whatever N; every file passes 'bordertwin scenario check'. Existing "
+                                    "files are not overwritten without --force.")
+    g.add_argument("--seed", type=seed_arg, required=True, metavar="S", help="generator seed")
+    g.add_argument("--n", type=int, default=1, metavar="N", help=f"how many scenarios, 1 .. {MAX_GENERATE} "
+                                                                  "(default 1)")
+    g.add_argument("--drones", type=int, default=None, metavar="K",
+                   help=f"fixed swarm size, 1 .. {MAX_DRONES} (default: drawn, 10 .. 50)")
+    g.add_argument("--out", metavar="DIR", required=True, help="folder for the files (created)")
+    g.add_argument("--force", action="store_true", help="overwrite existing files")
+    g.set_defaults(func=_generate)
 
 
 def _list(args) -> int:
@@ -53,6 +87,24 @@ def _check(args) -> int:
     print(f"{args.file}: OK ({sc.name}: {sc.swarm.n_drones} drones, "
           f"{sc.map.length_m:.0f} x {sc.map.depth_m:.0f} m corridor, "
           f"{sc.episode.max_steps} steps of {sc.episode.control_dt_s:g} s)")
+    return 0
+
+
+def _generate(args) -> int:
+    """Check the arguments and every output path, then write the files (nothing is written on any refusal)."""
+    if not 1 <= args.n <= MAX_GENERATE:
+        raise CliError(f"--n must be within [1, {MAX_GENERATE}], not {args.n}")
+    if args.drones is not None and not 1 <= args.drones <= MAX_DRONES:
+        raise CliError(f"--drones must be within [1, {MAX_DRONES}], not {args.drones}")
+    if Path(args.out).is_dir():
+        for i in range(args.n):
+            output_file(inside(args.out, generator.scenario_file_name(args.seed, i)), force=args.force, label="--out")
+    for i in range(args.n):  # a draw that fails validation (a low BORDERTWIN_MEMORY_LIMIT_GIB) creates no folder
+        generator.generate_scenario(args.seed, i, args.drones)
+    out = output_dir(args.out)
+    for path in generator.write_scenarios(args.seed, args.n, out, n_drones=args.drones, force=args.force):
+        sc = load_scenario(path)
+        print(f"{path}: {sc.description.split(': ', 1)[-1]}")
     return 0
 
 
