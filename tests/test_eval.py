@@ -11,7 +11,7 @@ import bordertwin.evaluation.harness as harness
 from bordertwin.cli import main
 from bordertwin.commands.eval import parse_seeds, parse_sweeps
 from bordertwin.evaluation import EvalSpec, groups_of, run_grid
-from bordertwin.evaluation.report import mean_ci, paired_p
+from bordertwin.evaluation.report import mean_ci, paired_p, scenario_labels
 
 TINY = ["--scenarios", "normal", "--drones", "3", "--steps", "30", "--no-progress"]
 
@@ -51,20 +51,62 @@ def test_grid_outputs_and_pairing(tmp_path):
     rows = read_csv(out / "results.csv")
     assert [(r["policy"], r["seed"]) for r in rows] == [("random", "0"), ("rule", "0"), ("random", "1"), ("rule", "1")]
     for col in ("coverage_pct", "detection_accuracy_pct", "false_alarms_per_h", "energy_wh_per_drone",
-                "crossing_detect_weakest_pct", "resilience_coverage_pct", "n_drones", "steps_flown"):
+                "crossing_detect_weakest_pct", "resilience_coverage_pct", "n_drones", "steps_flown",
+                "coverage_bound_pct", "detection_censored_pct", "detection_ceiling_pct", "censored_intrusions"):
         assert col in rows[0]
     assert all(r["n_drones"] == "3" and r["steps_flown"] == "30.0" for r in rows)
+    assert all(r["coverage_bound_pct"] == "100.0" and r["scenario_name"] == "normal" for r in rows)  # 3 x 2.1 km^2
     recs = json.loads((out / "results.json").read_text())
     assert len(recs) == 4 and len(recs[0]["coverage_curve_pct"]) == 3  # one point per 10 s
     report = (out / "report.md").read_text()
     assert "bordertwin eval --policies random,rule" in report.splitlines()[3]
     assert "Student t" in report and "paired t-test" in report
-    assert "| Policy | Coverage (%) | Energy (Wh/drone) | Detection accuracy (%) | False alarms (/h) |" in report
+    assert ("| Policy | Coverage (%) | Coverage bound (%) | Energy (Wh/drone) | Detection accuracy (%) "
+            "| False alarms (/h) |") in report
+    assert "| Detection, late unseen apart (%) | Strict detection ceiling (%) |" in report
     cov = [float(r["coverage_pct"]) for r in rows if r["policy"] == "rule"]
     mean, half = mean_ci(np.array(cov))
     assert f"{mean:.1f} ± {half:.1f}" in report
     for png in ("coverage_over_time", "scalability", "resilience", "detection_vs_altitude"):
         assert (out / "plots" / f"{png}.png").stat().st_size > 1000
+
+
+def test_coverage_bound_beside_coverage_per_swarm_size(tmp_path):
+    """One drone: the bound is below 100 % (42.1 % on normal, docs/metrics.md), shown without a CI in the
+    column beside coverage; the episode's coverage stays under it."""
+    out = tmp_path / "ev"
+    assert cli("--policies", "idleness", "--seeds", "2", "--jobs", "1", "--out", str(out), "--scenarios", "normal",
+               "--drones", "1", "--steps", "30", "--no-progress") == 0
+    rows = read_csv(out / "results.csv")
+    assert all(float(r["coverage_bound_pct"]) == pytest.approx(42.054, abs=1e-3) for r in rows)
+    assert all(float(r["coverage_pct"]) < float(r["coverage_bound_pct"]) for r in rows)
+    row = next(line for line in (out / "report.md").read_text().splitlines() if line.startswith("| idleness |"))
+    assert row.split(" | ")[2] == "42.1"
+
+
+def test_scenario_file_is_labelled_by_its_name(tmp_path):
+    path = tmp_path / "sectors" / "east.toml"
+    path.parent.mkdir()
+    path.write_text('extends = "normal"\nname = "east_sector"\n')
+    out = tmp_path / "ev"
+    assert cli("--policies", "rule", "--seeds", "1", "--jobs", "1", "--out", str(out), "--scenarios", str(path),
+               "--drones", "3", "--steps", "10", "--no-progress") == 0
+    rec = json.loads((out / "results.json").read_text())[0]
+    assert rec["scenario"] == str(path) and rec["scenario_name"] == "east_sector"  # the key stays the path
+    report = (out / "report.md").read_text()
+    assert "## east_sector, 3 drones" in report
+    assert not any(line.startswith("#") and "east.toml" in line for line in report.splitlines())
+
+
+def test_scenario_labels_keep_two_files_of_one_name_apart():
+    recs = [{"scenario": "normal", "scenario_name": "normal"},
+            {"scenario": "a/east.toml", "scenario_name": "sector"},
+            {"scenario": "b/west.toml", "scenario_name": "sector"},
+            {"scenario": "c/x.toml", "scenario_name": "twin"}, {"scenario": "d/x.toml", "scenario_name": "twin"},
+            {"scenario": "old/file.toml"}, {"scenario": "a/east.toml", "scenario_name": "sector"}]
+    assert scenario_labels(recs) == {"normal": "normal", "a/east.toml": "sector (east)", "b/west.toml": "sector (west)",
+                                     "c/x.toml": "twin (c/x.toml)", "d/x.toml": "twin (d/x.toml)",
+                                     "old/file.toml": "old/file.toml"}  # a record from before scenario_name
 
 
 def test_process_pool_matches_inline(tmp_path):

@@ -22,8 +22,9 @@ def header(n=2, tau=2.0, max_steps=10, bounds=(0.0, 0.0, 100.0, 40.0), cell=10.0
 
 
 def step(t, n=2, cov=0.0, energy=None, events=(), alerts=(), agl=None, status=None, docked=None, grid=None,
-         idle=(0.0, 0.0)):
+         idle=(0.0, 0.0), inside=()):
     alerts = np.asarray(alerts, dtype=np.int64)
+    inside = np.asarray(inside, dtype=np.int64)
     return StepRecord(
         step=int(t), t_s=float(t), pos_m=np.zeros((n, 2)), vel_mps=np.zeros((n, 2)), alt_msl_m=np.zeros(n),
         agl_m=np.full(n, 50.0) if agl is None else np.asarray(agl, float),
@@ -32,8 +33,8 @@ def step(t, n=2, cov=0.0, energy=None, events=(), alerts=(), agl=None, status=No
         scanning=np.ones(n, bool), broadcasting=np.ones(n, bool),
         docked=np.zeros(n, bool) if docked is None else np.asarray(docked, bool), jammed=np.zeros(n),
         actions=np.zeros((n, 5), np.float32), rewards=np.zeros(n), reward_terms={},
-        intruder_id=np.zeros(0, np.int64), intruder_xy=np.zeros((0, 2)), intruder_kind=np.zeros(0, np.int8),
-        intruder_detected=np.zeros(0, bool), alert_xy=np.zeros((len(alerts), 2)),
+        intruder_id=inside, intruder_xy=np.zeros((len(inside), 2)), intruder_kind=np.zeros(len(inside), np.int8),
+        intruder_detected=np.zeros(len(inside), bool), alert_xy=np.zeros((len(alerts), 2)),
         alert_drone=np.zeros(len(alerts), np.int64), alert_intruder=alerts, alert_first=np.zeros(len(alerts), bool),
         coverage_frac=cov, new_cells=0, idleness_mean_s=idle[0], idleness_max_s=idle[1], events=tuple(events),
         coverage_last_seen=grid)
@@ -76,9 +77,94 @@ def test_detection_ttd_false_alarms():
     assert s["intrusions"] == 4.0
 
 
+def test_detection_censored_by_the_episode_end():
+    """tau = 300 s, the episode ends at T = 1000 s. Intruder 0 entered 10 s before the end and is still
+    inside unseen: a miss for the strict metric, reported apart by the censoring-aware one. Intruder 1
+    entered 2 tau before the end and is inside unseen: a miss in both. Intruder 2 entered early and was
+    detected; intruder 3 entered late and was detected (late, but not censored); intruder 4 entered late,
+    left unseen before the end: its crossing is over, a miss in both."""
+    h = header(tau=300.0, max_steps=1000)
+    steps = [step(100, events=[Event(100.0, "spawn", intruder=2)], inside=[2]),
+             step(150, events=[Event(150.0, "detection", intruder=2)], inside=[2]),
+             step(400, events=[Event(400.0, "spawn", intruder=1)], inside=[1, 2]),
+             step(900, events=[Event(900.0, "spawn", intruder=3), Event(900.0, "exit", intruder=2)], inside=[1, 3]),
+             step(950, events=[Event(950.0, "spawn", intruder=4), Event(950.0, "detection", intruder=3)],
+                  inside=[1, 3, 4]),
+             step(980, events=[Event(980.0, "exit", intruder=4)], inside=[1, 3]),
+             step(990, events=[Event(990.0, "spawn", intruder=0)], inside=[0, 1, 3]),
+             step(1000, inside=[0, 1, 3])]
+    s = run(h, steps)
+    assert s["intrusions"] == 5.0
+    assert s["detection_accuracy_pct"] == pytest.approx(40.0)  # strict: 2 and 3 of all 5
+    assert s["late_intrusions"] == 2.0  # entered < tau before T and inside at T: 0 and 3
+    assert s["censored_intrusions"] == 1.0  # of those, unseen: intruder 0 only
+    assert s["detection_censored_pct"] == pytest.approx(50.0)  # 2 of the 4 not censored
+    assert s["detection_ceiling_pct"] == pytest.approx(80.0)  # strict with all but intruder 0 detected
+    assert s["detection_accuracy_pct"] == pytest.approx(s["detection_censored_pct"] * s["detection_ceiling_pct"] / 100)
+
+
+def test_detection_two_tau_before_the_end_is_a_miss_in_both():
+    h = header(tau=300.0, max_steps=1000)
+    s = run(h, [step(400, events=[Event(400.0, "spawn", intruder=0)], inside=[0]), step(1000, inside=[0])])
+    assert s["detection_accuracy_pct"] == 0.0 and s["detection_censored_pct"] == 0.0
+    assert s["censored_intrusions"] == 0.0 and s["late_intrusions"] == 0.0 and s["detection_ceiling_pct"] == 100.0
+    s = run(h, [step(995, events=[Event(995.0, "spawn", intruder=0)], inside=[0]), step(1000, inside=[0])])
+    assert s["detection_accuracy_pct"] == 0.0 and s["detection_ceiling_pct"] == 0.0
+    assert s["censored_intrusions"] == 1.0 and math.isnan(s["detection_censored_pct"])  # nothing left to score
+    s = run(h, [step(995, events=[Event(995.0, "spawn", intruder=0)], inside=[0]),
+                step(1000, events=[Event(1000.0, "detection", intruder=0)], inside=[0])])
+    assert s["detection_accuracy_pct"] == 100.0 and s["late_intrusions"] == 1.0  # late but seen: not censored
+    assert s["censored_intrusions"] == 0.0 and s["detection_ceiling_pct"] == 100.0
+
+
+def test_coverage_bound_by_hand():
+    """normal's drone and camera on a 5000 m x 1000 m corridor of 20 m cells (12 500 cells, 5 km^2):
+    footprint side 2 x 150 m x tan(35 deg) = 210.06 m, plus one cell: S = 230.06 m; one drone sweeps at
+    most S^2 + sqrt(2) S x 21 m/s x 300 s = 52 929 + 2 049 751 m^2 = 2.1027 km^2 in tau."""
+    import twin
+    from twin.metrics import coverage_bound_pct
+
+    sc = twin.load_scenario("normal")
+    side = 2 * 150.0 * math.tan(math.radians(35.0)) + 20.0
+    one = 100.0 * (side**2 + math.sqrt(2.0) * side * 21.0 * 300.0) / 5e6
+    assert one == pytest.approx(42.054, abs=1e-3)
+
+    def bound(n):
+        return coverage_bound_pct(sc, header(n=n, tau=300.0, bounds=(0.0, 0.0, 5000.0, 1000.0), cell=20.0))
+    assert bound(1) == pytest.approx(one)
+    assert bound(2) == pytest.approx(2 * one)
+    assert bound(3) == 100.0 and bound(20) == 100.0  # capped
+    assert coverage_bound_pct(sc, header(n=1, tau=30.0, bounds=(0.0, 0.0, 5000.0, 1000.0), cell=20.0)) < one
+
+
+def test_coverage_bound_holds_for_the_fastest_widest_diagonal_sweep():
+    """One drone at the ceiling flying a straight diagonal at top speed for tau = 40 s (the widest track of
+    a square footprint) on normal's corridor covers less than the bound, and most of it."""
+    import dataclasses
+
+    import twin
+    from twin.metrics import coverage_bound_pct
+    from twin.sensing import Coverage
+    from twin.terrain import build_map
+
+    sc = twin.load_scenario("normal", n_drones=1)
+    cov = Coverage(sc, build_map(sc.map))
+    cov.reset(1)
+    tau, v = 40.0, sc.drone.max_speed_mps
+    start, heading = np.array([1500.0, 200.0]), np.array([1.0, 1.0]) / math.sqrt(2.0)
+    for t in range(int(tau) + 1):
+        cov.scan(float(t), (start + heading * v * t)[None], np.array([sc.drone.max_agl_m]), np.array([True]))
+    covered_pct = 100.0 * np.count_nonzero(cov.corridor & (cov.last_seen >= 0.0)) / cov.n_cells
+    h = dataclasses.replace(header(n=1, bounds=(0.0, 0.0, 5000.0, 1000.0), cell=20.0), revisit_window_s=tau)
+    assert h.corridor_cells == cov.n_cells
+    bound = coverage_bound_pct(sc, h)
+    assert 0.8 * bound < covered_pct <= bound
+
+
 def test_no_intrusions_and_no_losses_are_nan_not_zero():
     s = run(header(), [step(t) for t in range(1, 6)])
-    for k in ("detection_accuracy_pct", "ttd_median_s", "alert_precision_pct", "resilience_coverage_pct",
+    for k in ("detection_accuracy_pct", "detection_censored_pct", "detection_ceiling_pct", "ttd_median_s",
+              "alert_precision_pct", "resilience_coverage_pct",
               "coverage_before_loss_pct", "loss_time_s"):
         assert math.isnan(s[k]), k
     assert s["drones_lost"] == 0.0

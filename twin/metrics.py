@@ -11,6 +11,12 @@ Definitions (names are the keys of :meth:`EpisodeMetrics.summary`, units in the 
 * ``detection_accuracy_pct``: intruders with a true alert before leaving the corridor
   / intruders that entered (the paper's TP / total intrusions); intruders still
   inside at the end and undetected count as missed.
+* censoring by the episode's end (tau = ``coverage.revisit_window_s``): ``late_intrusions`` entered less
+  than tau before the end and are still in the corridor at the end; ``censored_intrusions`` are the late
+  ones not detected (their outcome is unknown, not a miss); ``detection_censored_pct``: detected /
+  (intrusions - censored); ``detection_ceiling_pct``: 100 x (intrusions - censored) / intrusions, the
+  most the strict metric could read had every other intrusion been detected (strict = censored-aware x
+  ceiling / 100).
 * ``ttd_median_s`` / ``ttd_p90_s``: time from entering the corridor to first true alert.
 * ``alerts``, ``false_alarms_per_h``, ``alert_precision_pct``: alerts, false alerts per hour
   of episode, true alerts / all alerts. An alert is a confirmed track (``track_confirmed``
@@ -48,6 +54,9 @@ Definitions (names are the keys of :meth:`EpisodeMetrics.summary`, units in the 
 * ``drones_landed_out``: of those, drones the autopilot landed away from a base (critical battery).
 * ``failsafes``: times the autopilot took over a drone (``failsafe_*`` events: return, land, hold).
 * ``no_fly_entries``: times a flying drone entered a no-fly zone (``no_fly_enter`` events).
+
+:func:`coverage_bound_pct` is the physical upper bound on ``coverage_pct`` for a scenario and swarm
+size (``bordertwin eval`` puts it beside each episode's coverage).
 """
 
 from __future__ import annotations
@@ -56,7 +65,8 @@ import math
 
 import numpy as np
 
-from twin.config import SensorConfig
+from twin.config import Scenario, SensorConfig
+from twin.footprint import half_width_m
 from twin.records import ACTIVE, LOSS_KINDS, EpisodeHeader, StepRecord
 from twin.track_metrics import TrackMetrics
 
@@ -89,6 +99,7 @@ class EpisodeMetrics:
         self.idle_max = 0.0
         self.spawn_t: dict[int, float] = {}
         self.detect_t: dict[int, float] = {}
+        self.inside_ids = np.zeros(0, dtype=np.int64)
         self.alerts_true = 0
         self.alerts_false = 0
         self.lost = 0
@@ -156,6 +167,7 @@ class EpisodeMetrics:
             elif ev.kind.startswith("failsafe_"):
                 self.failsafes += 1
         self.lost_per_step.append(lost_now)
+        self.inside_ids = rec.intruder_id
         matched = rec.alert_intruder >= 0
         self.alerts_true += int(matched.sum())
         self.alerts_false += int((~matched).sum())
@@ -214,6 +226,22 @@ class EpisodeMetrics:
         })
         return out
 
+    def _detection(self) -> dict[str, float]:
+        """Strict detection accuracy and its censoring-aware companions (module docstring)."""
+        n = len(self.spawn_t)
+        detected = sum(i in self.detect_t for i in self.spawn_t)
+        inside = set(self.inside_ids.tolist())
+        tau = self.header.revisit_window_s
+        late = [i for i, t in self.spawn_t.items() if self.t_s - t < tau and i in inside]
+        censored = sum(i not in self.detect_t for i in late)
+        return {
+            "detection_accuracy_pct": 100.0 * detected / n if n else math.nan,
+            "detection_censored_pct": 100.0 * detected / (n - censored) if n > censored else math.nan,
+            "detection_ceiling_pct": 100.0 * (n - censored) / n if n else math.nan,
+            "censored_intrusions": float(censored),
+            "late_intrusions": float(len(late)),
+        }
+
     def _alerts(self) -> tuple[int, int]:
         """(true, false) alerts: confirmed tracks when the episode has track events, else the alert arrays."""
         tr = self.tracks
@@ -236,7 +264,7 @@ class EpisodeMetrics:
             "coverage_pct": cov_pct,
             "energy_wh_per_drone": total_e / h.n_drones,
             "energy_wh_per_km2": total_e / max(h.corridor_area_km2 * cov_pct / 100.0, 1e-9),
-            "detection_accuracy_pct": 100.0 * len(ttd) / n_int if n_int else math.nan,
+            **self._detection(),
             "ttd_median_s": float(np.median(ttd)) if len(ttd) else math.nan,
             "ttd_p90_s": float(np.percentile(ttd, 90)) if len(ttd) else math.nan,
             "alerts": float(n_alerts),
@@ -255,3 +283,18 @@ class EpisodeMetrics:
             "no_fly_entries": float(self.no_fly_entries),
             "duration_s": self.t_s,
         }
+
+
+def coverage_bound_pct(scenario: Scenario, header: EpisodeHeader) -> float:
+    """Physical upper bound on ``coverage_pct`` (%) for ``scenario``'s drone and camera on the episode's
+    corridor and swarm (``header``): every drone airborne and scanning all the time at the camera's
+    widest footprint (``drone.max_agl_m``) and the top commanded ground speed (``drone.max_speed_mps``),
+    never overlapping. A cell counts when its centre is in a footprint, so the cells one drone can have
+    seen within tau lie in the path swept by a square of side S = footprint side + one cell; over a path
+    of length v tau that is at most S^2 + sqrt(2) S v tau (sqrt(2) S: the square's diagonal, its widest
+    extent across a diagonal track). Bound = 100 N (S^2 + sqrt(2) S v tau) / corridor area, capped at 100."""
+    d = scenario.drone
+    side_m = 2.0 * float(half_width_m(d.max_agl_m, scenario.sensor.fov_deg)) + header.cell_m
+    per_drone_m2 = side_m**2 + math.sqrt(2.0) * side_m * d.max_speed_mps * header.revisit_window_s
+    corridor_m2 = header.corridor_cells * header.cell_m**2
+    return min(100.0, 100.0 * header.n_drones * per_drone_m2 / corridor_m2)

@@ -19,6 +19,7 @@ from agents.episode import run_episodes
 from agents.registry import make_policy
 from bordertwin.keyvalues import parse_key_values
 from twin.env import make_env, make_envs
+from twin.metrics import coverage_bound_pct
 
 CURVE_EVERY_S = 10.0  # coverage-over-time samples kept per episode
 
@@ -169,8 +170,10 @@ def _envs(keys: list[EpisodeKey]) -> list:
 
 def run_group(keys: list[EpisodeKey], record_dir: str = "") -> list[dict]:
     """Fly the keys' episodes (one env key) on one batch of worlds and return their records: each
-    key's fields, every metric, the coverage curve; ``wall_s`` is the group's wall time over its
-    episodes. Results are those of flying each alone (:func:`agents.episode.run_episodes`).
+    key's fields, the scenario's ``name`` (``scenario_name``: what reports label it by), every metric,
+    the physical coverage bound (``coverage_bound_pct``, :func:`twin.metrics.coverage_bound_pct`), the
+    coverage curve; ``wall_s`` is the group's wall time over its episodes. Results are those of
+    flying each alone (:func:`agents.episode.run_episodes`).
     Torch (camera CNN, learned policies) gets one thread: the grid runs one group per CPU, and
     several multi-threaded workers on the same cores run 5x slower."""
     import torch
@@ -193,10 +196,11 @@ def run_group(keys: list[EpisodeKey], record_dir: str = "") -> list[dict]:
             close_recorders(env, r)
     wall = (time.perf_counter() - t0) / len(keys)
     out = []
-    for key, metrics, curve in zip(keys, results, curves, strict=True):
+    for key, env, metrics, curve in zip(keys, envs, results, curves, strict=True):
         values = {k: (None if isinstance(v, float) and np.isnan(v) else float(v)) for k, v in metrics.items()}
         values["steps_flown"] = values.pop("steps")
-        rec = asdict(key) | values
+        values["coverage_bound_pct"] = coverage_bound_pct(env.scenario, env.episode_header())
+        rec = asdict(key) | {"scenario_name": env.scenario.name} | values
         rec["wall_s"] = round(wall, 3)
         rec["coverage_curve_pct"] = curve.points
         out.append(rec)

@@ -6,6 +6,10 @@ freedom (n = episodes with a defined value). Seeds are paired across policies, s
 the best policy in a column is compared with every other one by a two-sided paired
 t-test over the seeds both have; a difference with p >= 0.05 is marked as not
 significant. Nothing is dropped: every finished episode is in the numbers.
+
+Scenarios are labelled by their ``name`` (the record's ``scenario_name``), not by the path a
+``--scenarios`` file was given as; two scenarios of one name are told apart by the file's stem,
+or by the whole path where the stems agree too (:func:`scenario_labels`).
 """
 
 from __future__ import annotations
@@ -20,11 +24,14 @@ from scipy import stats
 # (metric, column title, higher is better; None: neither, no best is marked)
 TABLE2 = (
     ("coverage_pct", "Coverage (%)", True),
+    ("coverage_bound_pct", "Coverage bound (%)", None),
     ("energy_wh_per_drone", "Energy (Wh/drone)", False),
     ("detection_accuracy_pct", "Detection accuracy (%)", True),
     ("false_alarms_per_h", "False alarms (/h)", False),
 )
 PATROL = (
+    ("detection_censored_pct", "Detection, late unseen apart (%)", True),
+    ("detection_ceiling_pct", "Strict detection ceiling (%)", None),
     ("ttd_median_s", "TTD median (s)", False),
     ("idleness_mean_s", "Idleness mean (s)", False),
     ("crossing_detect_weakest_pct", "Weakest-segment look (%)", True),
@@ -49,6 +56,7 @@ TRACKING = (
     ("tracking_motp_m", "MOTP (m)", False),
     ("id_switches", "ID switches", False),
 )
+CONDITION_FACTS = ("coverage_bound_pct",)  # the same for every policy and seed of a condition: shown without a CI
 ALPHA = 0.05
 
 
@@ -85,6 +93,22 @@ def condition_label(scenario: str, n: int, sweep: str) -> str:
     return f"{scenario}, {n} drones" + (f", {sweep}" if sweep else "")
 
 
+def scenario_labels(records: list[dict]) -> dict[str, str]:
+    """Each record's ``scenario`` (a built-in name or the path it was given as) -> its label: the
+    scenario's ``name`` (``scenario_name``; records without one: the ``scenario`` field itself); where
+    two scenarios share a name, ``name (file stem)``, or ``name (path)`` where the stems agree too."""
+    names: dict[str, str] = {}
+    for r in records:
+        names.setdefault(r["scenario"], r.get("scenario_name") or r["scenario"])
+    labels = dict(names)
+    for candidate in (lambda key: f"{names[key]} ({Path(key).stem})", lambda key: f"{names[key]} ({key})"):
+        taken = list(labels.values())
+        for key, label in labels.items():
+            if taken.count(label) > 1:
+                labels[key] = candidate(key)
+    return labels
+
+
 def _group(records):
     by: dict[tuple, dict[str, list]] = defaultdict(lambda: defaultdict(list))
     for r in records:
@@ -99,6 +123,8 @@ def _fmt(m: float, h: float) -> str:
 
 
 def _table(cond: dict[str, list], policies: list[str], columns, notes: list[str], label: str) -> list[str]:
+    """One markdown table: a row per policy, a cell per column (mean ± CI; the best bold, † where not
+    significantly worse than it; a condition fact, CONDITION_FACTS, as its mean alone)."""
     lines = ["| Policy | " + " | ".join(c[1] for c in columns) + " |",
              "|---|" + "---|" * len(columns)]
     cells = {p: [] for p in policies}
@@ -110,7 +136,7 @@ def _table(cond: dict[str, list], policies: list[str], columns, notes: list[str]
             if p not in means:
                 cells[p].append("—")
                 continue
-            text = _fmt(*means[p])
+            text = _fmt(means[p][0], math.nan) if metric in CONDITION_FACTS else _fmt(*means[p])
             if p == best and len(defined) > 1:
                 text = f"**{text}**"
             elif best is not None and p in defined and p != best:
@@ -136,11 +162,17 @@ def write_report(path: str | Path, records: list[dict], command: str, total_plan
            "Cells are mean ± 95 % confidence half-width over seeds (Student t, n − 1 dof). "
            "**Bold**: best in the column. †: not significantly different from the best "
            f"(two-sided paired t-test over seeds, p ≥ {ALPHA}). n/a: undefined in every episode "
-           "(e.g. no intrusion, no drone lost).", ""]
+           "(e.g. no intrusion, no drone lost). Coverage bound: the most any policy could cover with this "
+           "scenario's drones and swarm size (all airborne at the widest footprint and top speed, never "
+           "overlapping); late unseen apart: detection with the intrusions the episode's end cut short (entered "
+           "less than the revisit window before it, still inside and unseen) left out; strict detection ceiling: "
+           "the most the strict accuracy could read, had every intrusion but those been detected "
+           "(docs/metrics.md).", ""]
     notes: list[str] = []
     by = _group(records)
+    names = scenario_labels(records)
     for (sc, n, sw), cond in by.items():
-        label = condition_label(sc, n, sw)
+        label = condition_label(names[sc], n, sw)
         counts = {p: len(v) for p, v in cond.items()}
         out += [f"## {label}", "", "Episodes per policy: " + ", ".join(f"{p} {c}" for p, c in counts.items()), "",
                 "Table 2 layout:", ""]
@@ -160,8 +192,9 @@ def write_report(path: str | Path, records: list[dict], command: str, total_plan
     out += [f"- {n}" for n in notes] or ["- every best-vs-other difference above is significant at p < 0.05"]
     if failed:
         out += ["", "## Failed episodes (not in the numbers above; `--resume` retries them)", ""]
-        out += [f"- {r['policy']} on {condition_label(r['scenario'], r['n_drones'], r['sweep'])}, seed {r['seed']}: "
-                f"{r['error']}" for r in failed]
+        out += [f"- {r['policy']} on "
+                f"{condition_label(names.get(r['scenario'], r['scenario']), r['n_drones'], r['sweep'])}, "
+                f"seed {r['seed']}: {r['error']}" for r in failed]
     out += ["", "## Plots", ""]
     out += [f"![{p.stem}](plots/{p.name})" for p in PLOTS]
     text = "\n".join(out) + "\n"
@@ -188,6 +221,7 @@ def write_plots(out_dir: str | Path, records: list[dict]) -> list[Path]:
     plots.mkdir(parents=True, exist_ok=True)
     policies = list(dict.fromkeys(r["policy"] for r in records))
     scenarios = list(dict.fromkeys(r["scenario"] for r in records))
+    names = scenario_labels(records)
     sizes = sorted({r["n_drones"] for r in records})
     base = [r for r in records if not r["sweep"]] or records
     n_ref = 20 if 20 in sizes else sizes[0]
@@ -212,7 +246,7 @@ def write_plots(out_dir: str | Path, records: list[dict]) -> list[Path]:
             k = min(len(c) for c in curves)
             y = np.mean([c[:k] for c in curves], axis=0)
             ax.plot((np.arange(k) + 1) * CURVE_EVERY_S, y, label=p)
-        ax.set_title(f"{sc} ({n_ref} drones)")
+        ax.set_title(f"{names[sc]} ({n_ref} drones)")
         ax.set_xlabel("time (s)")
     axes[0][0].set_ylabel("corridor covered within tau (%)")
     axes[0][-1].legend(fontsize=8)
@@ -228,6 +262,11 @@ def write_plots(out_dir: str | Path, records: list[dict]) -> list[Path]:
                 ms.append(m)
                 hs.append(0.0 if math.isnan(h) else h)
             ax.errorbar(sizes, ms, yerr=hs, marker="o", capsize=3, label=p)
+        if metric == "coverage_pct":
+            bound = [mean_ci(values([r for r in base if r["n_drones"] == n], "coverage_bound_pct"))[0] for n in sizes]
+            if not all(math.isnan(b) for b in bound):
+                ax.plot(sizes, bound, "k--", lw=1, label="physical bound")
+                ax.legend(fontsize=8)
         ax.set_xlabel("drones")
         ax.set_ylabel(title)
         ax.set_title(f"{title} vs swarm size (all scenarios)")
@@ -245,7 +284,7 @@ def write_plots(out_dir: str | Path, records: list[dict]) -> list[Path]:
             ms.append(m)
             hs.append(0.0 if math.isnan(h) else h)
         ax.bar(np.arange(len(loss_sc)) + j * width, ms, width, yerr=hs, capsize=3, label=p)
-    ax.set_xticks(np.arange(len(loss_sc)) + width * (len(policies) - 1) / 2, loss_sc)
+    ax.set_xticks(np.arange(len(loss_sc)) + width * (len(policies) - 1) / 2, [names[sc] for sc in loss_sc])
     ax.set_ylabel("coverage after / before loss (%)")
     ax.set_ylim(0, 150)
     ax.set_title("resilience (episodes that lost drones; axis cut at 150 %)")
