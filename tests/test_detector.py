@@ -234,3 +234,72 @@ def test_calibrate_cli_rejects_too_few_frames(capsys):
 
     assert main(["detector", "calibrate", "--frames-per-bin", "5"]) == 2
     assert "--frames-per-bin" in capsys.readouterr().err
+
+
+def test_precision_recall_curve_and_average_precision_on_a_hand_built_case():
+    """Two intruders, three detections: best a hit, then a false alarm, then the second hit."""
+    from twin.detector_training import precision_recall_curve
+
+    frames = Frames(np.zeros((1, 4, 4), np.uint8), np.zeros((1, 4, 4), np.float32), np.zeros((1, 4)),
+                    np.ones(1), np.ones(1, bool))
+    data = LabelledFrames(frames, np.ones(1), np.zeros(1), np.zeros(1), np.zeros(1, np.int64),
+                          np.zeros(2, np.int64), np.array([[0.0, 0.0], [50.0, 0.0]]), np.zeros(2, np.int64),
+                          np.zeros(2, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)))
+    det = Detections(np.zeros(3, np.int64), np.array([0.9, 0.8, 0.7]), np.zeros((3, 2)),
+                     np.array([[1.0, 0.0], [20.0, 0.0], [49.0, 0.0]]))
+    recall, precision, score = precision_recall_curve(data, det)
+    np.testing.assert_allclose(recall, [0.5, 0.5, 1.0])
+    np.testing.assert_allclose(precision, [1.0, 0.5, 2 / 3])
+    np.testing.assert_allclose(score, [0.9, 0.8, 0.7])
+    assert average_precision(data, det) == pytest.approx((1.0 + 2 / 3) / 2)
+
+
+def test_frames_from_several_maps_concatenate_with_their_labels(camera, border_map):
+    from twin.detector_training import concat_frames
+
+    a = sample_frames(camera, border_map, 5, np.random.default_rng(3))
+    b = sample_frames(camera, border_map, 4, np.random.default_rng(4))
+    both = concat_frames([a, b])
+    assert len(both.frames.images) == 9 and len(both.intruder_xy) == len(a.intruder_xy) + len(b.intruder_xy)
+    np.testing.assert_array_equal(both.intruder_frame, np.concatenate([a.intruder_frame, b.intruder_frame + 5]))
+    np.testing.assert_array_equal(both.decoy_frame, np.concatenate([a.decoy_frame, b.decoy_frame + 5]))
+    np.testing.assert_array_equal(both.frames.images[5:], b.frames.images)
+
+
+def test_hard_negative_buffer_keeps_frames_scored_high_away_from_intruders():
+    import torch
+
+    from twin.detector_training import HardNegatives
+
+    buf = HardNegatives(capacity=3)
+    x = torch.arange(4.0).reshape(4, 1, 1, 1)
+    y = torch.zeros(4, 2, 2)
+    y[1, 0, 0] = 1.0  # frame 1's high cell is an intruder: not a hard negative
+    prob = torch.full((4, 2, 2), 0.1)
+    prob[0, 1, 1] = prob[1, 0, 0] = prob[3, 0, 1] = 0.6
+    buf.add(x, y, prob, 0.3)
+    assert [float(v) for v in buf.x] == [0.0, 3.0]
+    for _ in range(2):
+        buf.add(x, y, prob, 0.3)
+    assert len(buf.x) == 3 and [float(v) for v in buf.x] == [3.0, 0.0, 3.0]
+    hx, hy = buf.draw(5, np.random.default_rng(0))
+    assert hx.shape == (5, 1, 1, 1) and hy.shape == (5, 2, 2)
+
+
+def test_detector_train_and_eval_on_generated_maps(tmp_path, capsys):
+    from bordertwin.cli import main
+
+    out = tmp_path / "w.pt"
+    assert main(["detector", "train", "--steps", "2", "--batch", "4", "--heldout", "0", "--maps", "1",
+                 "--hard-fraction", "0.5", "--flip", "--out", str(out)]) == 0
+    assert "on 2 maps" in capsys.readouterr().out
+    plot = tmp_path / "pr.png"
+    assert main(["detector", "eval", "--frames", "6", "--maps", "2", "--weights", str(out),
+                 "--pr-plot", str(plot)]) == 0
+    text = capsys.readouterr().out
+    assert "2 generated maps (seed 2000)" in text and plot.stat().st_size > 1000
+    for bad, msg in ((["--maps", "-1"], "--maps"), (["--hard-fraction", "1"], "--hard-fraction"),
+                     (["--maps", "1", "--map-seed", "2000"], "held-out maps' seed"), (["--width", "0"], "--width")):
+        assert main(["detector", "train", "--steps", "1", "--out", str(tmp_path / "x.pt"), *bad]) == 2
+        assert msg in capsys.readouterr().err
+        assert not (tmp_path / "x.pt").exists()

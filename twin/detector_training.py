@@ -33,6 +33,11 @@ from twin.detector import CELL_PX, Detections, build_net, net_input
 from twin.sensing import altitude_curve
 from twin.terrain import FOREST, LAND_COVER_NAMES, OPEN, ROAD, SETTLEMENT, BorderMap
 
+TRAIN_MAP_SEED = 1_000
+"""Generator seed of the detector's training maps (``gen-1000-<i>``)."""
+HELDOUT_MAP_SEED = 2_000
+"""Generator seed of the maps ``bordertwin detector eval --maps N`` scores on (``gen-2000-<i>``), never trained on."""
+
 
 @dataclass(frozen=True)
 class LabelledFrames:
@@ -166,20 +171,27 @@ def match_frames(data: LabelledFrames, det: Detections) -> Matched:
     return Matched(hit, tp, fa, decoy)
 
 
-def average_precision(data: LabelledFrames, det: Detections) -> float:
-    """Area under the precision-recall curve over the detections' scores (run the detector
-    at a low threshold). Detections are taken best first; duplicates count for neither."""
+def precision_recall_curve(data: LabelledFrames, det: Detections) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(recall, precision, score) after each detection taken best first (run the detector at a low
+    threshold); duplicates count for neither, so they are left out."""
     m = match_frames(data, det)
     order = np.argsort(-det.score, kind="stable")
     tp, fa = m.true_positive[order], m.false_alarm[order]
     keep = tp | fa
-    tp, fa = tp[keep], fa[keep]
-    if not len(data.intruder_xy) or not tp.any():
-        return 0.0
+    tp, score = tp[keep], det.score[order][keep]
     ctp = np.cumsum(tp)
-    precision = ctp / np.arange(1, len(tp) + 1)
-    envelope = np.maximum.accumulate(precision[::-1])[::-1]  # interpolated precision (VOC style)
-    return float(envelope[tp].sum() / len(data.intruder_xy))
+    recall = ctp / max(len(data.intruder_xy), 1)
+    return recall, ctp / np.arange(1, len(tp) + 1), score
+
+
+def average_precision(data: LabelledFrames, det: Detections) -> float:
+    """Area under the precision-recall curve (interpolated precision, VOC style) over the detections' scores."""
+    recall, precision, _ = precision_recall_curve(data, det)
+    if not len(data.intruder_xy) or not len(recall) or recall[-1] == 0:
+        return 0.0
+    hit = np.diff(np.concatenate([[0.0], recall])) > 0
+    envelope = np.maximum.accumulate(precision[::-1])[::-1]
+    return float(envelope[hit].sum() / len(data.intruder_xy))
 
 
 def _prf(hit, fa_count, n_frames) -> dict:
@@ -227,15 +239,114 @@ def evaluate(data: LabelledFrames, det: Detections) -> dict:
 class TrainConfig:
     seed: int = 0  # generator seed for frames and the net's initial weights
     steps: int = 2500  # optimiser steps (the shipped weights)
-    batch: int = 32  # frames per step, freshly rendered each step
+    batch: int = 32  # frames per step
     lr: float = 3e-3  # Adam learning rate (cosine-decayed to 5 %)
     width: int = 8  # channels of the first conv layer
     pos_weight: float = 5.0  # BCE weight of the positive cells; undone at inference (logit - log w)
-    scenario: str = "normal"  # whose map and camera the frames come from
+    scenario: str = "normal"  # whose camera, and whose map joins the generated ones
+    maps: int = 0  # generated maps (twin.generator, seed map_seed, indices 0 .. maps-1) beside the scenario's
+    map_seed: int = TRAIN_MAP_SEED  # generator seed of those maps; held-out maps use another
+    hard_fraction: float = 0.0  # share of each batch replayed from the hard-negative buffer
+    hard_buffer: int = 512  # frames the buffer keeps (first in, first out)
+    hard_score: float = 0.3  # a frame joins the buffer when a cell without an intruder scores this high
+    flip: bool = False  # mirror half the frames left-right (image, prior and targets together)
 
 
-def train_cnn(camera: Camera, border_map: BorderMap, cfg: TrainConfig, progress=None):
-    """Train the detector net on freshly rendered frames; returns (net, list of per-step losses)."""
+FrameSource = tuple[Camera, BorderMap]
+
+
+def generated_sources(sensor, seed: int, n: int) -> list[FrameSource]:
+    """Cameras and maps of the generated scenarios ``gen-<seed>-0 .. n-1`` (twin.generator), each seen
+    through ``sensor`` (so every map is rendered by the same camera model as the scenario being trained)."""
+    if n == 0:
+        return []
+    from twin.generator import generate_scenario
+    from twin.terrain import build_map
+
+    out = []
+    for i in range(n):
+        sc = generate_scenario(seed, i)
+        out.append((Camera(sensor, sc.map), build_map(sc.map, sc.name)))
+    return out
+
+
+def sample_sources(sources: list[FrameSource], n: int, rng: np.random.Generator,
+                   spec: FrameSampler | None = None) -> LabelledFrames:
+    """``n`` labelled frames spread evenly over ``sources`` (frame ``f`` from source ``f % len``)."""
+    counts = [len(range(k, n, len(sources))) for k in range(len(sources))]
+    parts = [sample_frames(cam, m, c, rng, spec) for (cam, m), c in zip(sources, counts, strict=True) if c]
+    return concat_frames(parts)
+
+
+def concat_frames(parts: list[LabelledFrames]) -> LabelledFrames:
+    """One set of labelled frames from several (frame indices of the later parts shifted)."""
+    offs = np.cumsum([0] + [len(p.frames.images) for p in parts[:-1]])
+
+    def cat(name):
+        return np.concatenate([getattr(p, name) for p in parts])
+
+    frames = Frames(*(np.concatenate([getattr(p.frames, f) for p in parts])
+                      for f in ("images", "prior", "poses", "gsd_m", "valid")))
+    return LabelledFrames(
+        frames, cat("visibility_m"), cat("rain_mm_per_h"), cat("jam"), cat("frame_cover"),
+        np.concatenate([p.intruder_frame + o for p, o in zip(parts, offs, strict=True)]), cat("intruder_xy"),
+        cat("intruder_kind"), cat("intruder_cover"),
+        np.concatenate([p.decoy_frame + o for p, o in zip(parts, offs, strict=True)]), cat("decoy_xy"))
+
+
+class HardNegatives:
+    """Frames on which the net, while training, scored a cell without an intruder at ``hard_score`` or more:
+    decoys, clutter, forest edges. They are replayed in later batches until the buffer pushes them out."""
+
+    def __init__(self, capacity: int):
+        self.capacity = capacity
+        self.x: list = []
+        self.y: list = []
+
+    def add(self, x, y, prob, min_score: float) -> None:
+        neg = prob.detach() * (1.0 - y)
+        for k in np.nonzero((neg.flatten(1).max(1).values >= min_score).numpy())[0]:
+            self.x.append(x[k].clone())
+            self.y.append(y[k].clone())
+        del self.x[:-self.capacity], self.y[:-self.capacity]
+
+    def draw(self, n: int, rng: np.random.Generator):
+        import torch
+
+        pick = rng.integers(0, len(self.x), n)
+        return torch.stack([self.x[i] for i in pick]), torch.stack([self.y[i] for i in pick])
+
+
+def _flip_half(x, y, rng: np.random.Generator):
+    """Mirror a random half of the batch left-right. Heading stays along the image's vertical axis, so the
+    motion blur keeps its direction; the scene is a plausible mirrored ground."""
+    m = rng.random(len(x)) < 0.5
+    if m.any():
+        x, y = x.clone(), y.clone()
+        x[m] = x[m].flip(-1)
+        y[m] = y[m].flip(-1)
+    return x, y
+
+
+def _batch(sources: list[FrameSource], cfg: TrainConfig, rng: np.random.Generator, hard: HardNegatives):
+    import torch
+
+    n_hard = min(len(hard.x), int(round(cfg.hard_fraction * cfg.batch)))
+    cam, m = sources[int(rng.integers(0, len(sources)))]
+    data = sample_frames(cam, m, cfg.batch - n_hard, rng)
+    x, _ = net_input(data.frames)
+    y = torch.from_numpy(heatmap_targets(cam, data))
+    if cfg.flip:
+        x, y = _flip_half(x, y, rng)
+    if n_hard:
+        hx, hy = hard.draw(n_hard, rng)
+        x, y = torch.cat([x.contiguous(), hx]), torch.cat([y, hy])
+    return x.contiguous(), y
+
+
+def train_cnn(sources: list[FrameSource], cfg: TrainConfig, progress=None):
+    """Train the detector net on freshly rendered frames from ``sources`` (one source per step, drawn
+    uniformly), with ``cfg.hard_fraction`` of each batch replayed hard negatives; returns (net, losses)."""
     import torch
 
     torch.manual_seed(cfg.seed)
@@ -244,17 +355,19 @@ def train_cnn(camera: Camera, border_map: BorderMap, cfg: TrainConfig, progress=
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, cfg.steps, eta_min=cfg.lr * 0.05)
     pos_w = torch.tensor(cfg.pos_weight)
+    hard = HardNegatives(cfg.hard_buffer)
+    offset = -float(np.log(cfg.pos_weight))
     losses = []
     for _ in range(cfg.steps):
-        data = sample_frames(camera, border_map, cfg.batch, rng)
-        x, _ = net_input(data.frames)
-        y = torch.from_numpy(heatmap_targets(camera, data))
+        x, y = _batch(sources, cfg, rng, hard)
         logit = net(x)[:, 0]
         loss = torch.nn.functional.binary_cross_entropy_with_logits(logit, y, pos_weight=pos_w)
         opt.zero_grad()
         loss.backward()
         opt.step()
         sched.step()
+        if cfg.hard_fraction > 0:
+            hard.add(x, y, torch.sigmoid(logit + offset), cfg.hard_score)
         losses.append(loss.item())
         if progress is not None:
             progress(losses[-1])
@@ -264,7 +377,7 @@ def train_cnn(camera: Camera, border_map: BorderMap, cfg: TrainConfig, progress=
 def save_weights(net, path: str | Path, cfg: TrainConfig) -> None:
     import torch
 
-    torch.save({"width": cfg.width, "seed": cfg.seed, "steps": cfg.steps,
+    torch.save({"width": cfg.width, "seed": cfg.seed, "steps": cfg.steps, "maps": cfg.maps, "map_seed": cfg.map_seed,
                 "logit_offset": -float(np.log(cfg.pos_weight)),
                 "state_dict": {k: v.detach().clone() for k, v in net.state_dict().items()}}, path)
 

@@ -18,6 +18,8 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import numpy as np
+
 from bordertwin.cli import seed_arg
 from bordertwin.outputs import output_file, to_json
 
@@ -34,6 +36,14 @@ def register(sub) -> None:
     t.add_argument("--steps", type=int, default=2500, help="optimiser steps (default: 2500, as shipped)")
     t.add_argument("--batch", type=int, default=32, help="frames per step (default: 32)")
     t.add_argument("--seed", type=seed_arg, default=0)
+    t.add_argument("--maps", type=int, default=0,
+                   help="generated training maps (twin.generator seed --map-seed) beside the scenario's (default: 0)")
+    t.add_argument("--map-seed", type=seed_arg, default=None,
+                   help="generator seed of the training maps (default: twin.detector_training.TRAIN_MAP_SEED)")
+    t.add_argument("--hard-fraction", type=float, default=0.0,
+                   help="share of each batch replayed from frames it scored false alarms on (default: 0)")
+    t.add_argument("--width", type=int, default=8, help="channels of the first conv layer (default: 8, as shipped)")
+    t.add_argument("--flip", action="store_true", help="mirror half the frames left-right (augmentation)")
     t.add_argument("--heldout", type=int, default=1000, help="held-out frames scored after training")
     t.add_argument("--out", default="twin/weights/detector_cnn.pt", help="weights file to write")
     t.add_argument("--force", action="store_true", help="overwrite --out if it exists")
@@ -44,7 +54,13 @@ def register(sub) -> None:
     e.add_argument("--seed", type=seed_arg, default=2026, help="seed of the held-out set")
     e.add_argument("--weights", default="", help="CNN weights (default: the shipped ones)")
     e.add_argument("--threshold", type=float, default=None, help="score threshold (default: sensor.threshold)")
+    e.add_argument("--maps", type=int, default=0,
+                   help="render the frames over this many generated maps (seed --map-seed) instead of the scenario's")
+    e.add_argument("--map-seed", type=seed_arg, default=None,
+                   help="generator seed of those maps (default: twin.detector_training.HELDOUT_MAP_SEED, "
+                        "never trained on)")
     e.add_argument("--plot", default="", help="write a PNG of recall vs altitude here")
+    e.add_argument("--pr-plot", default="", help="write a PNG of both detectors' precision-recall curves here")
     e.add_argument("--json", action="store_true", help="print the results as JSON")
     e.set_defaults(func=run_eval)
     c = dsub.add_parser("calibrate", help="fit the analytic sensor's parameters to the CNN's measured curves")
@@ -70,37 +86,60 @@ def _setup(scenario: str):
 def run_train(args) -> int:
     from tqdm import tqdm
 
-    from bordertwin.cli import CliError
-    from twin.detector import CNNDetector
-    from twin.detector_training import TrainConfig, evaluate, sample_frames, train_cnn
+    from twin.detector_training import TRAIN_MAP_SEED, TrainConfig, generated_sources, train_cnn
 
-    if args.steps < 1 or args.batch < 1 or args.heldout < 0:
-        raise CliError("--steps and --batch must be >= 1, --heldout >= 0")
+    _check_train_args(args)
     out = output_file(args.out, force=args.force, label="--out")
     sc, camera, border_map = _setup(args.scenario)
-    cfg = TrainConfig(seed=args.seed, steps=args.steps, batch=args.batch, scenario=args.scenario)
+    map_seed = TRAIN_MAP_SEED if args.map_seed is None else args.map_seed
+    cfg = TrainConfig(seed=args.seed, steps=args.steps, batch=args.batch, scenario=args.scenario, maps=args.maps,
+                      map_seed=map_seed, hard_fraction=args.hard_fraction, flip=args.flip, width=args.width)
     t0 = time.perf_counter()
+    sources = [(camera, border_map)] + generated_sources(sc.sensor, map_seed, args.maps)
     with tqdm(total=cfg.steps, desc="detector train", unit="step") as bar:
         def progress(loss):
             bar.update(1)
             bar.set_postfix(loss=f"{loss:.4f}")
 
-        net, losses = train_cnn(camera, border_map, cfg, progress)
+        net, losses = train_cnn(sources, cfg, progress)
     write_weights(net, out, cfg)
     n_params = sum(p.numel() for p in net.parameters())
     print(f"wrote {out} ({out.stat().st_size / 1024:.1f} KiB, {n_params} parameters) after "
-          f"{time.perf_counter() - t0:.0f} s; loss first 50 steps {sum(losses[:50]) / len(losses[:50]):.4f}, "
-          f"last 50 {sum(losses[-50:]) / len(losses[-50:]):.4f}")
+          f"{time.perf_counter() - t0:.0f} s on {len(sources)} maps; loss first 50 steps "
+          f"{sum(losses[:50]) / len(losses[:50]):.4f}, last 50 {sum(losses[-50:]) / len(losses[-50:]):.4f}")
     if args.heldout:
-        import numpy as np
-
-        data = sample_frames(camera, border_map, args.heldout, np.random.default_rng(args.seed + HELDOUT_SEED_OFFSET))
-        det = CNNDetector(camera, net=net, logit_offset=-float(np.log(cfg.pos_weight))).detect(
-            data.frames, sc.sensor.threshold)
-        o = evaluate(data, det)["overall"]
-        print(f"held-out ({args.heldout} frames, seed {args.seed + HELDOUT_SEED_OFFSET}): recall {o['recall']:.3f}, "
-              f"precision {o['precision']:.3f}, false alarms/100 frames {o['false_alarms_per_100_frames']:.1f}")
+        _score_heldout(net, cfg, sc, camera, border_map, args.heldout)
     return 0
+
+
+def _check_train_args(args) -> None:
+    from bordertwin.cli import CliError
+    from twin.detector import MAX_WIDTH
+    from twin.detector_training import HELDOUT_MAP_SEED
+
+    if args.steps < 1 or args.batch < 1 or args.heldout < 0:
+        raise CliError("--steps and --batch must be >= 1, --heldout >= 0")
+    if not 0 <= args.maps <= 200:
+        raise CliError(f"--maps must be within [0, 200], not {args.maps}")
+    if not 1 <= args.width <= MAX_WIDTH:
+        raise CliError(f"--width must be within [1, {MAX_WIDTH}], not {args.width}")
+    if not 0.0 <= args.hard_fraction < 1.0:
+        raise CliError(f"--hard-fraction must be within [0, 1), not {args.hard_fraction}")
+    if args.maps and args.map_seed == HELDOUT_MAP_SEED:
+        raise CliError(f"--map-seed {HELDOUT_MAP_SEED} is the held-out maps' seed (detector eval --maps); pick another")
+
+
+def _score_heldout(net, cfg, sc, camera, border_map, n: int) -> None:
+    from twin.detector import CNNDetector
+    from twin.detector_training import evaluate, sample_frames
+
+    seed = cfg.seed + HELDOUT_SEED_OFFSET
+    data = sample_frames(camera, border_map, n, np.random.default_rng(seed))
+    det = CNNDetector(camera, net=net, logit_offset=-float(np.log(cfg.pos_weight))).detect(
+        data.frames, sc.sensor.threshold)
+    o = evaluate(data, det)["overall"]
+    print(f"held-out ({n} frames, seed {seed}): recall {o['recall']:.3f}, "
+          f"precision {o['precision']:.3f}, false alarms/100 frames {o['false_alarms_per_100_frames']:.1f}")
 
 
 def write_weights(net, out: Path, cfg) -> None:
@@ -168,43 +207,84 @@ def plot_recall(results: dict, path: str) -> None:
 
 
 def run_eval(args) -> int:
-    import numpy as np
-
-    from bordertwin.cli import CliError
     from twin.detector import ClassicalDetector, CNNDetector
-    from twin.detector_training import average_precision, evaluate, sample_frames
+    from twin.detector_training import average_precision, evaluate, precision_recall_curve
+
+    sc, thr, data = _eval_frames(args)
+    camera = _setup(args.scenario)[1]
+    results, curves = {}, {}
+    for det in (ClassicalDetector(camera), CNNDetector(camera, args.weights or sc.sensor.weights)):
+        every = det.detect(data.frames, AP_FLOOR)
+        results[det.name] = evaluate(data, every.above(thr))
+        results[det.name]["average_precision"] = average_precision(data, every)
+        curves[det.name] = precision_recall_curve(data, every)
+    where = f"{args.maps} generated maps (seed {args.map_seed})" if args.maps else f"the {sc.name} map"
+    if args.json:
+        print(to_json({"frames": args.frames, "seed": args.seed, "threshold": thr, "maps": where,
+                       "results": results}))
+    else:
+        print(f"frames rendered over {where}")
+        print_tables(results, args.frames, args.seed, thr)
+    if args.plot:
+        plot_recall(results, args.plot)
+    if args.pr_plot:
+        plot_pr(curves, thr, args.pr_plot)
+    if not args.json:
+        print("".join(f"wrote {p}\n" for p in (args.plot, args.pr_plot) if p), end="")
+    return 0
+
+
+def _eval_frames(args):
+    """The scenario, the threshold and the held-out frames (over the scenario's map or generated ones)."""
+    from bordertwin.cli import CliError
+    from twin.detector_training import HELDOUT_MAP_SEED, generated_sources, sample_frames, sample_sources
 
     if args.frames < 1:
         raise CliError("--frames must be >= 1")
+    if not 0 <= args.maps <= 200:
+        raise CliError(f"--maps must be within [0, 200], not {args.maps}")
     if args.weights and not Path(args.weights).is_file():
         raise CliError(f"{args.weights}: no such weights file")
-    if args.plot:
-        output_file(args.plot, force=True, inputs=[args.weights] if args.weights else [], label="--plot")
+    inputs = [args.weights] if args.weights else []
+    for plot in (args.plot, args.pr_plot):
+        if plot:
+            output_file(plot, force=True, inputs=inputs, label="--plot")
     sc, camera, border_map = _setup(args.scenario)
     thr = sc.sensor.threshold if args.threshold is None else args.threshold
     if not 0.0 <= thr <= 1.0:
         raise CliError("--threshold must be within [0, 1]")
-    cnn = CNNDetector(camera, args.weights or sc.sensor.weights)
-    data = sample_frames(camera, border_map, args.frames, np.random.default_rng(args.seed))
-    results = {}
-    for det in (ClassicalDetector(camera), cnn):
-        every = det.detect(data.frames, AP_FLOOR)
-        results[det.name] = evaluate(data, every.above(thr))
-        results[det.name]["average_precision"] = average_precision(data, every)
-    if args.json:
-        print(to_json({"frames": args.frames, "seed": args.seed, "threshold": thr, "results": results}))
-    else:
-        print_tables(results, args.frames, args.seed, thr)
-    if args.plot:
-        plot_recall(results, args.plot)
-        if not args.json:
-            print(f"wrote {args.plot}")
-    return 0
+    rng = np.random.default_rng(args.seed)
+    if not args.maps:
+        return sc, thr, sample_frames(camera, border_map, args.frames, rng)
+    args.map_seed = HELDOUT_MAP_SEED if args.map_seed is None else args.map_seed
+    return sc, thr, sample_sources(generated_sources(sc.sensor, args.map_seed, args.maps), args.frames, rng)
+
+
+def plot_pr(curves: dict, threshold: float, path: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5, 4))
+    for n, (rec, prec, thr) in curves.items():
+        ax.plot(rec, prec, label=n)
+        if len(thr) and thr.min() <= threshold:
+            k = int(np.searchsorted(-thr, -threshold, side="right")) - 1
+            ax.plot(rec[k], prec[k], "o", color=ax.lines[-1].get_color())
+    ax.set_xlabel("recall (intruders in view)")
+    ax.set_ylabel("precision")
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(title=f"dot: threshold {threshold:g}", fontsize=8)
+    ax.set_title("Per-frame precision-recall (held-out frames)")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def run_calibrate(args) -> int:
-    import numpy as np
-
     from bordertwin.cli import CliError
     from twin.detector import CNNDetector
     from twin.detector_training import CALIBRATED_KEYS, calibrate_analytic
