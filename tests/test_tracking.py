@@ -551,3 +551,13 @@ def test_in_the_world_an_alert_is_a_confirmed_track():
     assert any(len(r.track_id) for r in recs) and all(r.track_cov.shape == (len(r.track_id), 2, 2) for r in recs)
     assert off["tracks_started"] == 0 and on["tracks_started"] > 0
     assert on["false_alarms_per_h"] * 5 < off["false_alarms_per_h"], (on, off)
+
+
+def test_a_close_look_is_needed_to_confirm_when_asked():
+    """tracking.confirm_max_agl_m: idleness's re-look descends to 50 m, so with 40 m no track ever confirms
+    (tracks still start from the 80-m looks), and with 60 m they do."""
+    none, _ = _fly("adversarial", 0, **{"tracking.confirm_max_agl_m": 40.0})
+    close, recs = _fly("adversarial", 0, **{"tracking.confirm_max_agl_m": 60.0})
+    assert none["alerts"] == 0 and none["tracks_started"] > 0
+    assert close["alerts"] > 0
+    assert sum(e.kind == "track_confirmed" for r in recs for e in r.events) == close["alerts"]

@@ -376,6 +376,9 @@ class TrackingConfig:
                                    "track (walkers 1-2 m/s, vehicles 5-15 m/s)")
     confirm_m: int = _f(3, lo=1, hi=62, doc="hits among the last confirm_n looks that confirm a track")
     confirm_n: int = _f(5, lo=1, hi=62, doc="looks the confirmation counts over")
+    confirm_max_agl_m: float = _f(10_000.0, lo=0.0, hi=10_000.0, doc="a track confirms only once a camera "
+                                  "detection from at most this height above ground has hit it (a close look: "
+                                  "decoys are told from people by their size at low height); 10000: any height")
     confirm_gap_s: float = _f(10.0, lo=0.0, hi=1e6, doc="looks further apart than this start the count again: a "
                               "track seen after a gap earns its confirm_m hits anew (one stray detection in its "
                               "grown gate cannot confirm it)")

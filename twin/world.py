@@ -605,7 +605,8 @@ class World:
                 self._alerted.add(kept)
         look = np.nonzero(self.scanning)[0]
         half = self.coverage.half_width_m(self.agl[look])
-        ev = bank.step(t, a_xy, self._alert_cov(a_drone, a_visual), a_drone, a_visual, look, self.pos[look], half)
+        close = a_visual & (self.agl[a_drone] <= self.sc.tracking.confirm_max_agl_m)
+        ev = bank.step(t, a_xy, self._alert_cov(a_drone, a_visual), a_drone, close, look, self.pos[look], half)
         snap = bank.snapshot()
         row = {int(i): k for k, i in enumerate(snap.ids.tolist())}
         for kind, ids in (("track_new", ev.created), ("track_rejected", ev.rejected), ("track_lost", ev.lost)):
