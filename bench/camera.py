@@ -76,6 +76,8 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=50)
     ap.add_argument("--reps", type=int, default=10)
     ap.add_argument("--worlds", type=int, default=8, help="K of the batched rows (0: leave them out)")
+    ap.add_argument("--compare-weights", default="", help="also time the CNN and camera + cnn with these weights "
+                                                          "(e.g. an earlier detector_cnn.pt), in the same run")
     args = ap.parse_args()
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
@@ -101,8 +103,11 @@ def main() -> None:
         return frames / (time.perf_counter() - t0), frames / (time.process_time() - c0)
 
     rows = [("render (twin.camera)", *timed(lambda: cam.render(fr.poses, speed, vis, zero, zero, objs, rng)))]
-    for det in (ClassicalDetector(cam), CNNDetector(cam)):
-        rows.append((f"detect {det.name}", *timed(lambda det=det: det.detect(fr, sc.sensor.threshold))))
+    dets = [("classical", ClassicalDetector(cam)), ("cnn", CNNDetector(cam))]
+    if args.compare_weights:
+        dets.append(("cnn (compared)", CNNDetector(cam, args.compare_weights)))
+    for name, det in dets:
+        rows.append((f"detect {name}", *timed(lambda det=det: det.detect(fr, sc.sensor.threshold))))
     print(f"frames of {cam.res} x {cam.res} px, batches of {args.batch}, 1 thread; "
           "per wall second and per CPU second of this process")
     print(f"{'stage':<24}{'frames/s':>12}{'frames/cpu-s':>14}{'cpu-ms/batch':>14}")
@@ -110,10 +115,13 @@ def main() -> None:
         print(f"{name:<24}{fps:>12.0f}{cps:>14.0f}{1000 * args.batch / cps:>14.1f}")
     print(f"\n{'sensor':<22}{'N':>5}{'agent-steps/s':>16}{'per cpu-s':>12}{'cpu-us/agent-step':>19}")
     for n in (int(s) for s in args.sizes.split(",")):
-        for label, over in (("camera + cnn", {"sensor.kind": "camera"}),
-                            ("cnn, no tracking", {"sensor.kind": "camera", "tracking.enabled": False}),
-                            ("camera + classical", {"sensor.kind": "camera", "sensor.detector": "classical"}),
-                            ("analytic", {"sensor.kind": "analytic"})):
+        variants = [("camera + cnn", {"sensor.kind": "camera"}),
+                    ("cnn, no tracking", {"sensor.kind": "camera", "tracking.enabled": False}),
+                    ("camera + classical", {"sensor.kind": "camera", "sensor.detector": "classical"}),
+                    ("analytic", {"sensor.kind": "analytic"})]
+        if args.compare_weights:
+            variants.insert(1, ("cnn (compared)", {"sensor.kind": "camera", "sensor.weights": args.compare_weights}))
+        for label, over in variants:
             env = twin.make_env(sc, n_drones=n, max_steps=10**6, **over)
             asps, cpu = time_env(env, args.steps)
             print(f"{label:<22}{n:>5}{asps:>16.0f}{cpu:>12.0f}{1e6 / cpu:>19.1f}")

@@ -39,7 +39,7 @@ from google.protobuf.json_format import MessageToDict
 from recorders.mcap_recorder import EPOCH_NS, EpisodeEncoder, sim_ns, topic_class
 from recorders.schema import SCALAR_FIELDS, STATE_TOPIC, STEP_ARRAYS, header_to_json
 from replay.reader import RawMessage, Recording, RecordingError, decoder_for_scan, first_line, read_recording
-from twin.config import Scenario, ScenarioError, apply_overrides, load_scenario, scenario_to_dict
+from twin.config import BEFORE_KEY, Scenario, ScenarioError, apply_overrides, load_scenario, scenario_to_dict
 from twin.env import BorderEnv, EnvUsageError
 from twin.records import StepRecord
 
@@ -106,6 +106,10 @@ def scenario_from_metadata(meta: dict[str, str], label: str, header=None) -> Sce
         raise RecordingError(f"{label}: metadata scenario_resolved is not valid JSON ({first_line(e)})") from None
     if not isinstance(resolved, dict):
         raise RecordingError(f"{label}: metadata scenario_resolved is not a scenario (a JSON object of sections)")
+    for dotted, value in BEFORE_KEY.items():
+        table, key = dotted.split(".")
+        if isinstance(resolved.get(table), dict):
+            resolved[table].setdefault(key, value)
     try:
         sc = apply_overrides(Scenario(), **resolved)
     except (ScenarioError, TypeError) as e:
@@ -119,7 +123,8 @@ def scenario_from_metadata(meta: dict[str, str], label: str, header=None) -> Sce
 
 def _changed_key(recorded, rebuilt, prefix: str = "") -> str | None:
     """First recorded key whose value the rebuilt scenario does not reproduce (keys added to
-    twin.config since the recording are fine: they take their defaults)."""
+    twin.config since the recording are fine: they take their defaults, or the value of
+    ``twin.config.BEFORE_KEY`` where the default changed the behaviour)."""
     if isinstance(recorded, dict) and isinstance(rebuilt, dict):
         for k, v in recorded.items():
             bad = _changed_key(v, rebuilt.get(k), f"{prefix}.{k}" if prefix else k)

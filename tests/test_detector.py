@@ -163,13 +163,13 @@ def test_shipped_weights_are_small_and_load_safely(camera):
     path = default_weights_path()
     assert path.is_file() and path.stat().st_size < 200_000
     det = CNNDetector(camera)
-    assert sum(p.numel() for p in det.net.parameters()) < 10_000
+    assert sum(p.numel() for p in det.net.parameters()) < 20_000
     assert det.logit_offset < 0  # undoes the positive weighting of training
 
 
 # Held-out frames from a seed the training never used (it draws from seed 0); numbers in
-# docs/detector.md. Measured here: average precision cnn 0.589 vs classical 0.447; at the
-# default threshold recall 0.398 vs 0.304 and precision 0.802 vs 0.707.
+# docs/detector.md. Measured here: average precision cnn 0.632 vs classical 0.447; at the
+# default threshold recall 0.453 vs 0.304 and precision 0.822 vs 0.707.
 def test_cnn_beats_classical_on_held_out_frames(camera, border_map):
     data = sample_frames(camera, border_map, 400, np.random.default_rng(424242))
     thr = SC.sensor.threshold
@@ -179,7 +179,7 @@ def test_cnn_beats_classical_on_held_out_frames(camera, border_map):
         res[d.name] = evaluate(data, every.above(thr))["overall"]
         ap[d.name] = average_precision(data, every)
     assert ap["cnn"] > ap["classical"] + 0.08
-    assert ap["cnn"] >= 0.55
+    assert ap["cnn"] >= 0.60
     assert res["cnn"]["recall"] > res["classical"]["recall"]
     assert res["cnn"]["precision"] > res["classical"]["precision"]
 
@@ -195,8 +195,8 @@ def test_cnn_recall_and_precision_at_default_altitude(camera, border_map):
 
 
 # measured on this set (300 clear frames at 75-85 m, seed 777, 419 intruders in view)
-RECALL_AT_80M = 0.611
-PRECISION_AT_80M = 0.699
+RECALL_AT_80M = 0.716
+PRECISION_AT_80M = 0.750
 
 
 def test_detector_cli_trains_evaluates_and_rejects_bad_input(tmp_path, capsys):
@@ -226,7 +226,7 @@ def test_analytic_defaults_are_the_calibration_of_the_shipped_cnn(camera, border
     d = SensorConfig()
     for key in CALIBRATED_KEYS:
         assert fit[key] == pytest.approx(getattr(d, key), rel=0.02), key
-    assert fit["measured_recall_by_altitude"]["35"] > 0.9 > 0.3 > fit["measured_recall_by_altitude"]["145"]
+    assert fit["measured_recall_by_altitude"]["35"] > 0.9 > 0.4 > fit["measured_recall_by_altitude"]["145"]
 
 
 def test_calibrate_cli_rejects_too_few_frames(capsys):

@@ -323,10 +323,10 @@ def _detector_variant(tmp_path, name, edit):
 
 
 DETECTOR_VARIANTS = {
-    "nan": (lambda d: d["state_dict"].update({"4.bias": torch.full((16,), float("nan"))}),
+    "nan": (lambda d: d["state_dict"].update({"4.bias": torch.full((32,), float("nan"))}),
             "tensor 4.bias holds NaN or infinite values"),
-    "width": (lambda d: d.update(width=16),
-              "tensor 0.weight is (8, 2, 3, 3), the width-16 detector CNN it declares expects (16, 2, 3, 3)"),
+    "width": (lambda d: d.update(width=8),
+              "tensor 0.weight is (16, 2, 3, 3), the width-8 detector CNN it declares expects (8, 2, 3, 3)"),
     "no_width": (lambda d: d.pop("width"), "not detector weights (expected a dict of width, state_dict"),
     "offset": (lambda d: d.update(logit_offset=float("nan")), "logit_offset must be a finite number"),
     "missing_tensor": (lambda d: d["state_dict"].pop("6.bias"), "not the detector CNN's tensors (missing: 6.bias;"),

@@ -233,3 +233,16 @@ def test_the_coverage_grid_of_every_step_is_rebuilt_exactly(recorded):
         assert live.coverage_last_seen is not None
         np.testing.assert_array_equal(got.coverage_last_seen, live.coverage_last_seen)
     assert (rebuilt[-1].coverage_last_seen > 0).any()
+
+
+def test_a_recording_from_before_a_key_existed_replays_with_its_old_behaviour():
+    from replay.verify import scenario_from_metadata
+    from twin.config import scenario_to_dict
+
+    resolved = scenario_to_dict(twin.load_scenario("normal"))
+    assert resolved["reward"].pop("energy_form") == "hover_relative"
+    old = scenario_from_metadata({"scenario_resolved": json.dumps(resolved)}, "old.mcap")
+    assert old.reward.energy_form == "above_hover"
+    resolved["reward"]["energy_form"] = "physical"
+    new = scenario_from_metadata({"scenario_resolved": json.dumps(resolved)}, "new.mcap")
+    assert new.reward.energy_form == "physical"

@@ -330,14 +330,14 @@ class SensorConfig:
     confirm_k: int = _f(1, lo=1, hi=100, doc="detections near one spot within the window to raise an alert")
     confirm_window_s: float = _f(10.0, lo=0.0, hi=1e5, doc="confirmation window")
     obs_mode: str = _f("vector", choices=("vector", "pixels"), doc="pixels: add each drone's latest frame")
-    p_max: float = _f(0.974, lo=0.0, hi=1.0, doc="per-frame detection probability at best_agl")
-    best_agl_m: float = _f(46.8, lo=1.0, hi=10_000.0)
-    agl_scale_m: float = _f(72.5, lo=1.0, hi=10_000.0)
-    forest_factor: float = _f(0.668, lo=0.0, hi=1.0)
-    settlement_factor: float = _f(0.994, lo=0.0, hi=1.0)
-    decoy_confusion: float = _f(0.451, lo=0.0, hi=1.0, doc="decoy alert prob. / intruder det. prob. at low AGL")
-    clutter_per_frame: float = _f(0.0692, lo=0.0, hi=1.0, doc="spurious alerts per scanned frame, x (1 - a(agl))")
-    fog_extinction: float = _f(3.96, lo=0.0, hi=20.0, doc="k in exp(-k agl / visibility)")
+    p_max: float = _f(0.9795, lo=0.0, hi=1.0, doc="per-frame detection probability at best_agl")
+    best_agl_m: float = _f(57.41, lo=1.0, hi=10_000.0)
+    agl_scale_m: float = _f(78.0, lo=1.0, hi=10_000.0)
+    forest_factor: float = _f(0.6275, lo=0.0, hi=1.0)
+    settlement_factor: float = _f(0.9882, lo=0.0, hi=1.0)
+    decoy_confusion: float = _f(0.4163, lo=0.0, hi=1.0, doc="decoy alert prob. / intruder det. prob. at low AGL")
+    clutter_per_frame: float = _f(0.1257, lo=0.0, hi=1.0, doc="spurious alerts per scanned frame, x (1 - a(agl))")
+    fog_extinction: float = _f(3.897, lo=0.0, hi=20.0, doc="k in exp(-k agl / visibility)")
     position_noise_m: float = _f(2.1, lo=0.0, hi=10_000.0, doc="std of alert ground position error per 100 m of "
                                  "AGL: 1.7 m at 80 m, the camera detection error the tracker models for a real drone "
                                  "(twin.tracking.detection_covariance; it was 8, 20x the CNN's 0.29 m, and hid "
@@ -358,10 +358,10 @@ class TrackingConfig:
     a MEMS AHRS's roll and pitch error in flight (0.5-1 deg RMS); the twin's camera
     projects through the true pose, so 0 for both is its exact error. ``pixel_std_px`` is
     the shipped CNN's error per axis on people in clear air, measured on 200 frames per
-    height (0.29 m at 80 m; a point quantised to the pixel grid would be 1 / sqrt(12) =
-    0.29 px). New objects (clutter, decoys, intruders) appear at about 1 per km^2 per
-    frame: the analytic model's clutter at the 80 m start height, 0.0692 x (1 - a(80 m))
-    per 1.25 ha footprint."""
+    height (0.27 px = 0.30 m at 80 m; a point quantised to the pixel grid would be 1 / sqrt(12)
+    = 0.29 px). New objects (clutter, decoys, intruders) appear at about 1 per km^2 per
+    frame: the analytic model's clutter at the 80 m start height, 0.1257 x (1 - a(80 m))
+    = 0.010 per 1.25 ha footprint, 0.8 per km^2."""
 
     enabled: bool = _f(True, doc="alerts are confirmed tracks; false: every detection is an alert, merged with "
                        "recent ones within sensor.match_radius_m and sensor.alert_merge_s (the old behaviour)")
@@ -401,8 +401,8 @@ class TrackingConfig:
                          "detections) this long after their last hit or their loss, then dropped")
     fuse_gate_chi2: float = _f(18.47, lo=1.0, hi=100.0, doc="two tracks a drone knows fuse within this squared "
                                "Mahalanobis distance of their states (4 dof; 18.47: P = 0.999)")
-    pixel_std_px: float = _f(0.33, lo=0.0, hi=100.0, doc="camera localisation error in pixels (the shipped CNN: "
-                             "0.33 px at 80 m, 0.5 at 45 m, 0.26 at 145 m)")
+    pixel_std_px: float = _f(0.27, lo=0.0, hi=100.0, doc="camera localisation error in pixels (the shipped CNN: "
+                             "0.27 px at 80 m, 0.31 at 45 m, 0.20 at 145 m)")
     attitude_std_deg: float = _f(0.5, lo=0.0, hi=30.0, doc="camera pointing error (roll, pitch) in flight")
     gnss_std_m: float = _f(1.5, lo=0.0, hi=1000.0, doc="horizontal error of the drone's own position")
 
@@ -418,7 +418,15 @@ class CoverageConfig:
 
 @dataclass(frozen=True)
 class RewardConfig:
-    """Paper terms (+1 new cell, +5 detection, -1 redundant cell, -2 excessive energy) plus safety."""
+    """Paper terms (+1 new cell, +5 detection, -1 redundant cell, -2 energy) plus safety.
+
+    Energy (``energy_form``), with E the battery energy a drone drew in the step (rotor model
+    plus camera, radio and avionics, ``twin.energy``) and E_hover that of hovering for one step;
+    docked and lost drones pay 0. ``physical``: -w_energy * E / E_hover (a hovering drone pays
+    w_energy per step, one at the minimum-power speed 24 % less, one at top speed 83 % more);
+    ``hover_relative``: -w_energy * (E / E_hover - 1), the same price of speed with hovering at 0;
+    ``above_hover`` (the form before issue 16): -w_energy * max(0, E / E_hover - 1), free up to
+    hover power (14.7 m/s with the default drone). docs/training.md, "Energy in the reward"."""
 
     w_coverage: float = _f(1.0, doc="per newly covered cell (coverage_credit = new) or per unit of refresh")
     coverage_credit: str = _f("new", choices=("new", "refresh", "detect"),
@@ -427,12 +435,25 @@ class RewardConfig:
                               "refresh x the look's detectability (twin.sensing)")
     w_detection: float = _f(5.0, doc="per intrusion detected (first alert on it)")
     w_redundant: float = _f(1.0, doc="per redundant cell (subtracted)")
-    w_energy: float = _f(2.0, doc="per step at double the hover power (subtracted, linear)")
+    w_energy: float = _f(2.0, doc="per hover-step of energy drawn (physical) or drawn beyond hover "
+                         "(hover_relative, above_hover); subtracted, linear")
+    energy_form: str = _f("hover_relative", choices=("physical", "hover_relative", "above_hover"),
+                          doc="hover_relative (default): -w_energy x (E / E_hover - 1), speed at the price of "
+                          "its physical power with hovering at 0 (docking and losses then save no energy cost); "
+                          "physical: -w_energy x E / E_hover, the step's energy in hover-steps (a per-step "
+                          "constant for being airborne that makes a pad pay, docs/training.md); "
+                          "above_hover: -w_energy x max(0, E / E_hover - 1), only power above hover (the form "
+                          "before issue 16, for reproducing old runs)")
     w_false_alarm: float = _f(1.0, doc="per false alert (subtracted)")
     w_crash: float = _f(50.0, doc="once, when a drone crashes or runs flat (subtracted)")
     w_no_fly: float = _f(2.0, doc="per step inside a no-fly zone (subtracted)")
     team_share: float = _f(0.5, lo=0.0, hi=1.0, doc="0: individual, 1: team mean")
     coverage_scale: float = _f(0.1, lo=0.0, hi=1e6, doc="multiplies the cell-count terms")
+
+
+BEFORE_KEY = {"reward.energy_form": "above_hover"}
+"""Keys added with a default that behaves differently from before they existed, and the value that
+reproduces a scenario resolved before then (``replay.verify`` fills it into older recordings)."""
 
 
 @dataclass(frozen=True)

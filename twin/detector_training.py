@@ -374,11 +374,35 @@ def train_cnn(sources: list[FrameSource], cfg: TrainConfig, progress=None):
     return net.eval(), losses
 
 
-def save_weights(net, path: str | Path, cfg: TrainConfig) -> None:
+def fit_logit_offset(net, sources: list[FrameSource], n: int, rng: np.random.Generator) -> float:
+    """The offset b that makes sigmoid(logit + b) a calibrated probability per cell: b minimises the unweighted
+    cross-entropy on ``n`` fresh frames spread over ``sources``. Training weights positives and replays hard
+    negatives, which shifts the net's logits by a constant that -log(pos_weight) alone would not undo."""
+    import torch
+    from scipy.optimize import minimize_scalar
+
+    logits, targets = [], []
+    for k, (cam, m) in enumerate(sources):
+        data = sample_frames(cam, m, len(range(k, n, len(sources))), rng)
+        if len(data.frames.images):
+            with torch.inference_mode():
+                logits.append(net(net_input(data.frames)[0].contiguous())[:, 0].numpy().ravel())
+            targets.append(heatmap_targets(cam, data).ravel())
+    z, y = np.concatenate(logits).astype(np.float64), np.concatenate(targets).astype(np.float64)
+
+    def loss(b: float) -> float:
+        return float(np.mean(np.logaddexp(0.0, z + b) - y * (z + b)))
+
+    return float(minimize_scalar(loss, bounds=(-10.0, 10.0), method="bounded").x)
+
+
+def save_weights(net, path: str | Path, cfg: TrainConfig, logit_offset: float | None = None) -> None:
+    """``logit_offset``: from :func:`fit_logit_offset`; None: -log(pos_weight), the offset of plain training."""
     import torch
 
+    offset = -float(np.log(cfg.pos_weight)) if logit_offset is None else float(logit_offset)
     torch.save({"width": cfg.width, "seed": cfg.seed, "steps": cfg.steps, "maps": cfg.maps, "map_seed": cfg.map_seed,
-                "logit_offset": -float(np.log(cfg.pos_weight)),
+                "hard_fraction": cfg.hard_fraction, "flip": cfg.flip, "logit_offset": offset,
                 "state_dict": {k: v.detach().clone() for k, v in net.state_dict().items()}}, path)
 
 

@@ -64,10 +64,28 @@ Reward per drone, weights from ``[reward]``: +w_coverage * scale per newly
 covered cell (or, with ``coverage_credit = "refresh"``, per unit of refresh: each
 cell seen pays min(age / tau, 1); with ``"detect"``, refresh times the look's
 detectability, :func:`twin.sensing.detectability`), +w_detection per intrusion
-detected, -w_redundant * scale per redundant cell, -w_energy * max(0, E / E_hover - 1) for energy above hover,
+detected, -w_redundant * scale per redundant cell, the energy term,
 -w_false_alarm per false alert, -w_crash once on loss by crash or empty battery,
 -w_no_fly per step in a no-fly zone. The final reward mixes the individual sum
 with the team mean: (1 - team_share) * own + team_share * mean.
+
+The energy term, with E the battery energy the drone drew in the step (``energy_used_wh``:
+rotor power of ``twin.energy`` plus camera, radio and avionics) and E_hover = hover power x
+dt (camera and radio off), by ``reward.energy_form``:
+
+* ``"hover_relative"`` (the default): -w_energy * (E / E_hover - 1): speed costs its physical
+  power (a drone at the minimum-power speed, 8.7 m/s for the default drone, earns 0.24 w_energy
+  per step against hovering, one at 21 m/s pays 0.83 w_energy more), hovering costs 0.
+* ``"physical"``: -w_energy * E / E_hover, the energy drawn counted in hover-steps: the same
+  price of speed plus w_energy per airborne step, which makes a drone on a pad (paying 0)
+  better off than one patrolling at the training weights (docs/training.md).
+* ``"above_hover"`` (the form before issue 16, kept to reproduce old runs):
+  -w_energy * max(0, E / E_hover - 1), free up to hover power (14.7 m/s for the default
+  drone), linear above.
+
+A drone docked at the end of the step pays 0 (``above_hover``: a pad draws less than hover
+anyway), a lost one nothing. Sizes and which form to train with: docs/training.md, "Energy
+in the reward".
 
 Infos are numbers only, with the same keys from ``reset`` and ``step``:
 ``infos[agent]["reward_terms"]`` {term: float} for each of ``REWARD_TERMS`` (zeros at reset),
@@ -416,15 +434,23 @@ class BorderEnv(ParallelEnv):
             return out.refresh_cells
         return out.refresh_cells * detectability(self.scenario, self.world.agl)  # the AGL it scanned at
 
+    def _energy_term(self, alive0: np.ndarray) -> np.ndarray:
+        """-w_energy x the step's energy in hover-steps (``reward.energy_form``, module docstring)."""
+        r, w = self.scenario.reward, self.world
+        hover_steps = w.energy_used_wh / (w.power.hover_power_w * w.dt_s / 3600.0)
+        if r.energy_form == "above_hover":
+            return -r.w_energy * np.maximum(0.0, hover_steps - 1.0) * alive0
+        paid = hover_steps - 1.0 if r.energy_form == "hover_relative" else hover_steps
+        return -r.w_energy * paid * (alive0 & ~w.docked)
+
     def _rewards(self, out: WorldStep):
         r, w = self.scenario.reward, self.world
         alive0 = out.alive_before
-        e_hover = w.power.hover_power_w * w.dt_s / 3600.0
         lost_bad = out.lost & np.isin(w.status, (CRASHED, BATTERY_EMPTY, LANDED_OUT))
         terms = {
             "coverage": r.w_coverage * r.coverage_scale * self._coverage_credit(out),
             "redundant": -r.w_redundant * r.coverage_scale * out.redundant_cells,
-            "energy": -r.w_energy * np.maximum(0.0, w.energy_used_wh / e_hover - 1.0) * alive0,
+            "energy": self._energy_term(alive0),
             "detection": r.w_detection * out.detections,
             "false_alarm": -r.w_false_alarm * out.false_alarms,
             "crash": -r.w_crash * lost_bad,

@@ -24,6 +24,8 @@ from bordertwin.cli import seed_arg
 from bordertwin.outputs import output_file, to_json
 
 HELDOUT_SEED_OFFSET = 1_000_003
+CALIBRATION_SEED_OFFSET = 2_000_003
+CALIBRATION_FRAMES = 400  # fresh frames the score's logit offset is fitted on after training
 AP_FLOOR = 0.02  # detections down to this score feed the average precision
 
 
@@ -86,7 +88,7 @@ def _setup(scenario: str):
 def run_train(args) -> int:
     from tqdm import tqdm
 
-    from twin.detector_training import TRAIN_MAP_SEED, TrainConfig, generated_sources, train_cnn
+    from twin.detector_training import TRAIN_MAP_SEED, TrainConfig, fit_logit_offset, generated_sources, train_cnn
 
     _check_train_args(args)
     out = output_file(args.out, force=args.force, label="--out")
@@ -102,13 +104,16 @@ def run_train(args) -> int:
             bar.set_postfix(loss=f"{loss:.4f}")
 
         net, losses = train_cnn(sources, cfg, progress)
-    write_weights(net, out, cfg)
+    rng = np.random.default_rng(cfg.seed + CALIBRATION_SEED_OFFSET)
+    offset = fit_logit_offset(net, sources, CALIBRATION_FRAMES, rng)
+    write_weights(net, out, cfg, offset)
     n_params = sum(p.numel() for p in net.parameters())
     print(f"wrote {out} ({out.stat().st_size / 1024:.1f} KiB, {n_params} parameters) after "
           f"{time.perf_counter() - t0:.0f} s on {len(sources)} maps; loss first 50 steps "
-          f"{sum(losses[:50]) / len(losses[:50]):.4f}, last 50 {sum(losses[-50:]) / len(losses[-50:]):.4f}")
+          f"{sum(losses[:50]) / len(losses[:50]):.4f}, last 50 {sum(losses[-50:]) / len(losses[-50:]):.4f}; "
+          f"calibrated logit offset {offset:.3f} (plain: {-np.log(cfg.pos_weight):.3f})")
     if args.heldout:
-        _score_heldout(net, cfg, sc, camera, border_map, args.heldout)
+        _score_heldout(net, offset, sc, camera, border_map, args.heldout, cfg.seed)
     return 0
 
 
@@ -129,20 +134,19 @@ def _check_train_args(args) -> None:
         raise CliError(f"--map-seed {HELDOUT_MAP_SEED} is the held-out maps' seed (detector eval --maps); pick another")
 
 
-def _score_heldout(net, cfg, sc, camera, border_map, n: int) -> None:
+def _score_heldout(net, offset: float, sc, camera, border_map, n: int, seed: int) -> None:
     from twin.detector import CNNDetector
     from twin.detector_training import evaluate, sample_frames
 
-    seed = cfg.seed + HELDOUT_SEED_OFFSET
+    seed += HELDOUT_SEED_OFFSET
     data = sample_frames(camera, border_map, n, np.random.default_rng(seed))
-    det = CNNDetector(camera, net=net, logit_offset=-float(np.log(cfg.pos_weight))).detect(
-        data.frames, sc.sensor.threshold)
+    det = CNNDetector(camera, net=net, logit_offset=offset).detect(data.frames, sc.sensor.threshold)
     o = evaluate(data, det)["overall"]
     print(f"held-out ({n} frames, seed {seed}): recall {o['recall']:.3f}, "
           f"precision {o['precision']:.3f}, false alarms/100 frames {o['false_alarms_per_100_frames']:.1f}")
 
 
-def write_weights(net, out: Path, cfg) -> None:
+def write_weights(net, out: Path, cfg, logit_offset: float | None = None) -> None:
     """The weights to ``out`` through a temporary file; their sha256 goes into the folder's ``SHA256SUMS``
     where it has one (the shipped ``twin/weights`` does, and loading checks it)."""
     from twin.detector import default_weights_path
@@ -150,7 +154,7 @@ def write_weights(net, out: Path, cfg) -> None:
     from twin.digests import MANIFEST, record_digest
 
     tmp = out.with_name(out.name + ".tmp")
-    save_weights(net, tmp, cfg)
+    save_weights(net, tmp, cfg, logit_offset)
     tmp.replace(out)
     if (out.parent / MANIFEST).is_file() or out.parent.resolve() == default_weights_path().parent.resolve():
         record_digest(out)
