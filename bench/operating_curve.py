@@ -1,15 +1,16 @@
 """The alerting operating curve: detection against false alarms per hour, over detector threshold and
 confirmation settings, from the episodes of a ``bordertwin eval`` sweep.
 
-    bordertwin eval --policies idleness --scenarios normal,adversarial --seeds 2 \\
-        --sweep sensor.threshold=0.3,0.5,0.7 --sweep tracking.confirm_m=2,3,4 --out runs/opcurve
-    .venv/bin/python bench/operating_curve.py runs/opcurve --plot docs/operating_curve.png
+    bordertwin eval --policies idleness --scenarios normal,adversarial --seeds 2 --steps 600 \\
+        --sweep sensor.threshold=0.3,0.5,0.7 --out runs/op-threshold
+    bordertwin eval ... --sweep tracking.confirm_m=2,4 --out runs/op-confirm
+    .venv/bin/python bench/operating_curve.py runs/op-threshold runs/op-confirm --plot docs/operating_curve.png
 
-Reads ``episodes.jsonl`` of the eval folder (it writes nothing there), averages each (scenario, setting)
+Reads ``episodes.jsonl`` of each eval folder (it writes nothing there), averages each (scenario, setting)
 over its seeds and prints one markdown table per scenario: detection (the paper's strict metric and the
-censoring-aware one, docs/metrics.md), false alarms per hour, alert precision and time to confirm. With
-``--plot`` it draws detection against false alarms per hour, one panel per scenario, one line per value of
-the sweep's last key (points along it: the other keys' values).
+censoring-aware one, docs/metrics.md), false alarms per hour, alert precision, time to confirm and
+coverage. With ``--plot`` it draws detection against false alarms per hour, one panel per scenario, one
+line per swept key (a setting 'a=1;b=2' is on the line 'a=1; b', labelled by b's value).
 """
 
 from __future__ import annotations
@@ -25,16 +26,17 @@ COLUMNS = (("detection_accuracy_pct", "detection %"), ("detection_censored_pct",
            ("time_to_confirm_s", "time to confirm s"), ("coverage_pct", "coverage %"))
 
 
-def load(folder: Path) -> dict[tuple[str, str], list[dict]]:
-    """Episode records of an eval folder by (scenario name, sweep setting)."""
-    path = folder / "episodes.jsonl"
-    if not path.is_file():
-        raise SystemExit(f"{path}: no episodes (run the bordertwin eval sweep first)")
+def load(folders: list[Path]) -> dict[tuple[str, str], list[dict]]:
+    """Episode records of eval folders by (scenario name, sweep setting)."""
     groups: dict[tuple[str, str], list[dict]] = defaultdict(list)
-    for line in path.read_text().splitlines():
-        if line.strip():
-            rec = json.loads(line)
-            groups[(rec.get("scenario_name", rec["scenario"]), rec["sweep"])].append(rec)
+    for folder in folders:
+        path = folder / "episodes.jsonl"
+        if not path.is_file():
+            raise SystemExit(f"{path}: no episodes (run the bordertwin eval sweep first)")
+        for line in path.read_text().splitlines():
+            if line.strip():
+                rec = json.loads(line)
+                groups[(rec.get("scenario_name", rec["scenario"]), rec["sweep"])].append(rec)
     return groups
 
 
@@ -56,9 +58,10 @@ def table(groups: dict[tuple[str, str], list[dict]]) -> str:
 
 
 def _split(setting: str) -> tuple[str, str]:
-    """(the other keys, the last key's value) of 'a=1;b=2'."""
-    parts = setting.split(";")
-    return ";".join(parts[:-1]), parts[-1]
+    """(line, label) of a setting: 'a=1;b=2' is on line 'a=1; b' with label '2'."""
+    *others, last = (setting or "defaults=").split(";")
+    key, _, value = last.partition("=")
+    return "; ".join([*others, key]), value or "defaults"
 
 
 def plot(groups: dict[tuple[str, str], list[dict]], path: str) -> None:
@@ -73,13 +76,13 @@ def plot(groups: dict[tuple[str, str], list[dict]], path: str) -> None:
         lines: dict[str, list[tuple[float, float, str]]] = defaultdict(list)
         for (s, setting), recs in sorted(groups.items()):
             if s == scenario:
-                others, last = _split(setting)
-                lines[last].append((mean(recs, "false_alarms_per_h"), mean(recs, "detection_accuracy_pct"), others))
-        for last, pts in sorted(lines.items()):
+                line, label = _split(setting)
+                lines[line].append((mean(recs, "false_alarms_per_h"), mean(recs, "detection_accuracy_pct"), label))
+        for line, pts in sorted(lines.items()):
             pts.sort()
-            ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=last)
-            for fa, det, others in pts:
-                ax.annotate(others.split("=")[-1], (fa, det), fontsize=7, xytext=(3, 3), textcoords="offset points")
+            ax.plot([p[0] for p in pts], [p[1] for p in pts], "o-", label=line)
+            for fa, det, label in pts:
+                ax.annotate(label, (fa, det), fontsize=7, xytext=(3, 3), textcoords="offset points")
         ax.set_xlabel("false alarms per hour")
         ax.set_ylabel("detection (strict) %")
         ax.set_title(scenario)
@@ -92,12 +95,12 @@ def plot(groups: dict[tuple[str, str], list[dict]], path: str) -> None:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("folder", type=Path, help="a bordertwin eval --out folder with a --sweep")
+    ap.add_argument("folders", type=Path, nargs="+", help="bordertwin eval --out folders, each with a --sweep")
     ap.add_argument("--plot", default="", help="write the curve as a PNG here")
     args = ap.parse_args()
-    groups = load(args.folder)
-    if args.plot and Path(args.plot).resolve().is_relative_to(args.folder.resolve()):
-        raise SystemExit(f"--plot {args.plot}: inside the eval folder, which is an input")
+    groups = load(args.folders)
+    if args.plot and any(Path(args.plot).resolve().is_relative_to(f.resolve()) for f in args.folders):
+        raise SystemExit(f"--plot {args.plot}: inside an eval folder, which is an input")
     print(table(groups))
     if args.plot:
         plot(groups, args.plot)

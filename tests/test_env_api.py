@@ -132,7 +132,7 @@ def test_coverage_credit_detect_weighs_refresh_by_detectability():
     np.testing.assert_allclose(terms["detect"], terms["refresh"] * detectability(env.scenario, agls), rtol=1e-9)
     h = np.linspace(30.0, 150.0, 1201)
     clear, storm = (h[np.argmax(h * detectability(twin.load_scenario(s), h))] for s in ("normal", "storm"))
-    assert 77.0 < clear < 81.0 and storm < clear - 5.0  # the documented optimum of agl x a(agl)
+    assert 88.0 < clear < 92.0 and storm < clear - 5.0  # the documented optimum of agl x a(agl)
 
 
 def test_parallel_api_discrete_wrapper():

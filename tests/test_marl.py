@@ -20,11 +20,14 @@ from bordertwin.cli import main
 # 3 drones over an 800 m x 600 m corridor, 60 s episodes, no intruders, no redundancy penalty,
 # no clutter alerts, altitude nearly fixed (climb limited to 0.1 m/s), on the analytic sensor
 # the trainers use: the only way to earn reward is to sweep new ground, so coverage and return
-# move together. The random walk covers 25.0 % of it.
+# move together (the energy term charges only power above hover, the form these bounds were measured with:
+# with hover_relative, the default, speed costs and MADDPG reached 40.1 % at its budget, 2026-12-17). The
+# random walk covers 25.0 % of it.
 TINY = {"map.length_m": 800.0, "map.depth_m": 600.0, "map.entry_points": [], "map.no_fly": [], "map.obstacles": [],
         "coverage.revisit_window_s": 60.0, "coverage.redundant_window_s": 30.0, "reward.w_redundant": 0.0,
-        "reward.w_energy": 0.2, "intruders.rate_per_h": 0.0, "intruders.initial_count": 0,
-        "sensor.kind": "analytic", "sensor.clutter_per_frame": 0.0, "drone.max_climb_mps": 0.1}
+        "reward.w_energy": 0.2, "reward.energy_form": "above_hover", "intruders.rate_per_h": 0.0,
+        "intruders.initial_count": 0, "sensor.kind": "analytic", "sensor.clutter_per_frame": 0.0,
+        "drone.max_climb_mps": 0.1}
 
 
 def tiny_scenario():

@@ -46,8 +46,9 @@ def _position(tid: int, step: int) -> tuple[float, float]:
 
 
 def _scripted(rec):
-    """``rec`` with the scripted tracks and their events at its step."""
-    rows, events = [], list(rec.events)
+    """``rec`` with the scripted tracks and their events at its step (the flown episode's own track events
+    are left out: the script is all the tracks there are)."""
+    rows, events = [], [e for e in rec.events if not e.kind.startswith("track_") and e.track < 0]
     for tid, (first, last, conf, match, cov) in SCRIPT.items():
         k = rec.step
         if first <= k <= last:

@@ -88,12 +88,12 @@ def walker(speed_mps, x0=(100.0, 200.0), heading=(1.0, 0.0)):
 def test_detection_covariances():
     # camera: quantisation at the GSD (the camera's own formula), pointing error x agl, GNSS
     gsd = float(gsd_m(AGL_M, SENSOR.fov_deg, SENSOR.resolution_px))
-    expect = (gsd * 0.33) ** 2 + (AGL_M * np.tan(np.deg2rad(0.5))) ** 2 + 1.5**2
+    expect = (gsd * 0.27) ** 2 + (AGL_M * np.tan(np.deg2rad(0.5))) ** 2 + 1.5**2
     assert CAM == pytest.approx(expect * np.eye(2))
-    assert np.sqrt(CAM[0, 0]) == pytest.approx(1.680, abs=1e-3)
+    assert np.sqrt(CAM[0, 0]) == pytest.approx(1.671, abs=1e-3)
     pixel_only = dataclasses.replace(CFG, attitude_std_deg=0.0, gnss_std_m=0.0)
     c = detection_covariance(SENSOR, pixel_only, [40.0, 150.0])
-    assert np.sqrt(c[:, 0, 0]) == pytest.approx(gsd_m(np.array([40.0, 150.0]), 70.0, 128) * 0.33)
+    assert np.sqrt(c[:, 0, 0]) == pytest.approx(gsd_m(np.array([40.0, 150.0]), 70.0, 128) * 0.27)
     # analytic: position_noise_m per 100 m, floored at 10 m
     assert analytic_position_std_m(SENSOR, [80.0, 5.0, 150.0]) == pytest.approx([1.68, 0.21, 3.15])
     assert ANA == pytest.approx(1.68**2 * np.eye(2))

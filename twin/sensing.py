@@ -173,7 +173,8 @@ def detectability(scenario: Scenario, agl_m: np.ndarray) -> np.ndarray:
     the best (p_max): a(agl) x the weather factor of the analytic model, the calibration
     of the shipped CNN whichever sensor flies. Swath width grows with agl, so a drone's
     rate of detection-weighted ground, agl x a(agl), peaks where agl (agl - best_agl) =
-    agl_scale^2 / 2: 79.8 m with the calibrated defaults in clear air, lower in fog."""
+    agl_scale^2 / 2: 90.9 m with the calibrated defaults in perfectly clear air (90.0 m at
+    normal's 10 km visibility), lower in fog (80.4 m in storm's)."""
     return altitude_factor(scenario.sensor, agl_m) * weather_factor(scenario.sensor, scenario.weather, agl_m)
 
 
