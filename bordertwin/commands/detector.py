@@ -214,15 +214,13 @@ def run_eval(args) -> int:
     from twin.detector import ClassicalDetector, CNNDetector
     from twin.detector_training import average_precision, evaluate, precision_recall_curve
 
-    sc, thr, data = _eval_frames(args)
-    camera = _setup(args.scenario)[1]
+    sc, camera, thr, data, where = _eval_frames(args)
     results, curves = {}, {}
     for det in (ClassicalDetector(camera), CNNDetector(camera, args.weights or sc.sensor.weights)):
         every = det.detect(data.frames, AP_FLOOR)
         results[det.name] = evaluate(data, every.above(thr))
         results[det.name]["average_precision"] = average_precision(data, every)
         curves[det.name] = precision_recall_curve(data, every)
-    where = f"{args.maps} generated maps (seed {args.map_seed})" if args.maps else f"the {sc.name} map"
     if args.json:
         print(to_json({"frames": args.frames, "seed": args.seed, "threshold": thr, "maps": where,
                        "results": results}))
@@ -239,7 +237,8 @@ def run_eval(args) -> int:
 
 
 def _eval_frames(args):
-    """The scenario, the threshold and the held-out frames (over the scenario's map or generated ones)."""
+    """The scenario, its camera, the threshold, the held-out frames (over the scenario's map or generated ones)
+    and where they were rendered, in words."""
     from bordertwin.cli import CliError
     from twin.detector_training import HELDOUT_MAP_SEED, generated_sources, sample_frames, sample_sources
 
@@ -259,9 +258,10 @@ def _eval_frames(args):
         raise CliError("--threshold must be within [0, 1]")
     rng = np.random.default_rng(args.seed)
     if not args.maps:
-        return sc, thr, sample_frames(camera, border_map, args.frames, rng)
-    args.map_seed = HELDOUT_MAP_SEED if args.map_seed is None else args.map_seed
-    return sc, thr, sample_sources(generated_sources(sc.sensor, args.map_seed, args.maps), args.frames, rng)
+        return sc, camera, thr, sample_frames(camera, border_map, args.frames, rng), f"the {sc.name} map"
+    seed = HELDOUT_MAP_SEED if args.map_seed is None else args.map_seed
+    data = sample_sources(generated_sources(sc.sensor, seed, args.maps), args.frames, rng)
+    return sc, camera, thr, data, f"{args.maps} generated maps (seed {seed})"
 
 
 def plot_pr(curves: dict, threshold: float, path: str) -> None:
