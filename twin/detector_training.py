@@ -381,14 +381,10 @@ def fit_logit_offset(net, sources: list[FrameSource], n: int, rng: np.random.Gen
     import torch
     from scipy.optimize import minimize_scalar
 
-    logits, targets = [], []
-    for k, (cam, m) in enumerate(sources):
-        data = sample_frames(cam, m, len(range(k, n, len(sources))), rng)
-        if len(data.frames.images):
-            with torch.inference_mode():
-                logits.append(net(net_input(data.frames)[0].contiguous())[:, 0].numpy().ravel())
-            targets.append(heatmap_targets(cam, data).ravel())
-    z, y = np.concatenate(logits).astype(np.float64), np.concatenate(targets).astype(np.float64)
+    data = sample_sources(sources, n, rng)
+    with torch.inference_mode():
+        z = net(net_input(data.frames)[0].contiguous())[:, 0].numpy().ravel().astype(np.float64)
+    y = heatmap_targets(sources[0][0], data).ravel().astype(np.float64)  # the cameras differ in ground only
 
     def loss(b: float) -> float:
         return float(np.mean(np.logaddexp(0.0, z + b) - y * (z + b)))
