@@ -169,7 +169,7 @@ class Learner:
 
     def __init__(self, exp: ExperimentConfig, cfg: BCConfig, schedule):
         self.exp, self.cfg, self.rng = exp, cfg, None
-        self.scenarios = [st.scenario for st in schedule.stages]
+        self.scenarios = [sc for st in schedule.stages for sc in (st.pool or (st.scenario,))]
         probe = make_env(self.scenarios[0])
         make_policy(cfg.teacher, probe)  # an unknown teacher fails here, before anything is written
         self.spec = {"obs_dim": probe.obs_dim, "action": "box5"}

@@ -56,7 +56,8 @@ EVAL_SEED_OFFSET = 10_000
 @dataclass(frozen=True)
 class ExperimentConfig:
     scenario: str = "normal"
-    """built-in scenario, TOML path, or ``curriculum`` (or a curriculum TOML)"""
+    """built-in scenario, TOML path, ``curriculum`` (or a curriculum TOML), or a folder of scenario files
+    (domain randomization: the env copies fly files drawn from it, ``agents.curriculum``)"""
     total_steps: Annotated[int, tyro.conf.arg(aliases=("--steps",))] = 1_000_000
     """agent-steps to train for (one drone acting once is one step)"""
     seed: int = 0
@@ -85,13 +86,16 @@ class ExperimentConfig:
     """curriculum: agent-steps after which a stage is promoted anyway (0: only by its metric)"""
     curriculum_stages: int = 0
     """curriculum: use only its first K stages (0: all)"""
+    domain_episodes: int = 1
+    """scenario folder: the env copies draw new files once they have finished this many training episodes
+    each on average (they restart; episodes in flight are dropped)"""
     eval_every: int = 250_000
     """agent-steps between deterministic evaluation episodes, also run once at the end (0: none)"""
     checkpoint_every: int = 250_000
     """agent-steps between checkpoints (``checkpoints/last.pt``; one is always written at the end)"""
 
     def __post_init__(self):
-        require(self, 1, "n_envs", "n_drones", "episode_steps")
+        require(self, 1, "n_envs", "n_drones", "episode_steps", "domain_episodes")
         require(self, 0, "total_steps", "stage_budget", "curriculum_stages", "eval_every", "checkpoint_every")
         require(self, 0, "seed", at_most=SEED_MAX)
         if self.backend not in get_args(BACKENDS):

@@ -162,7 +162,7 @@ class Learner:
         self.opt_a = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
         self.opt_c = torch.optim.Adam(self.critic.parameters(), lr=cfg.critic_lr)
         self.joint_steps = 0
-        self.vec = None
+        self.vec = self.n = self.buf = None
 
     def modules(self) -> dict:
         return {"actor": self.actor, "critic": self.critic, "actor_target": self.actor_t,
@@ -182,8 +182,9 @@ class Learner:
 
     def start(self, scenario) -> None:
         self.vec = make_vec(self.exp, scenario, seed=self.exp.worker_seed(self.joint_steps))
-        self.n = self.vec.n_agents
-        self.buf = Replay(self.cfg.buffer_steps, self.vec.n_envs, self.n, self.obs_dim, self.cfg.k_neighbors)
+        if self.n != self.vec.n_agents:  # a new swarm size (curriculum stage): a new buffer
+            self.n = self.vec.n_agents
+            self.buf = Replay(self.cfg.buffer_steps, self.vec.n_envs, self.n, self.obs_dim, self.cfg.k_neighbors)
         obs, alive, state = self.vec.reset()
         kin, _ = kinematics(state, self.n, self.map_cells)
         self.cur = (obs, alive, kin, nearest(kin, alive, self.cfg.k_neighbors))

@@ -215,10 +215,12 @@ class Learner:
     def start(self, scenario) -> None:
         self.vec = make_vec(self.exp, scenario, seed=self.exp.worker_seed(self.update))
         self.cur = self.vec.reset()
-        self.shield = None
-        if self.cfg.shield:
-            self.shield = MarlPolicy("mappo", self.actor, "shield")
-            self.shield.reset(make_env(scenario, seed=0))  # reads the static map
+        self.shields = None
+        if self.cfg.shield:  # one per copy: each reads its copy's static map
+            per_copy = scenario if isinstance(scenario, list) else [scenario] * self.vec.n_envs
+            self.shields = [MarlPolicy("mappo", self.actor, "shield") for _ in per_copy]
+            for sh, sc in zip(self.shields, per_copy, strict=True):
+                sh.reset(make_env(sc, seed=0))
             self.actor.train()
 
     def stop(self) -> None:
@@ -246,8 +248,8 @@ class Learner:
             b.mask[t] = torch.from_numpy(alive_np.astype(np.float32))
             n_new += int(alive_np.sum())
             env_act = act.clamp(-1, 1).reshape(E, N, 5).numpy()
-            if self.shield is not None:
-                env_act = np.stack([self.shield.shield(obs_np[e], env_act[e]) for e in range(E)])
+            if self.shields is not None:
+                env_act = np.stack([sh.shield(obs_np[e], env_act[e]) for e, sh in enumerate(self.shields)])
             st = self.vec.step(env_act)
             b.rew[t] = torch.from_numpy(st.reward)
             b.term[t] = torch.from_numpy(st.terminated.astype(np.float32))

@@ -31,7 +31,7 @@ import traceback
 import numpy as np
 
 from agents.ray_cluster import start_ray
-from agents.vec import VecEnv, VecStep, WorkerError
+from agents.vec import VecEnv, VecStep, WorkerError, per_copy
 from twin.env import EnvUsageError, check_seed
 
 START_TIMEOUT_S = 120.0
@@ -63,7 +63,8 @@ class _Rollouts:
 
 
 class RayVecEnv:
-    """``n_envs`` copies of one scenario over ``workers`` Ray actors; the same data as ``VecEnv``."""
+    """``n_envs`` copies of one scenario (or a list of one per copy) over ``workers`` Ray actors; the
+    same data as ``VecEnv``."""
 
     def __init__(self, scenario, n_envs: int, seed: int, discrete: bool = False, workers: int = 2,
                  address: str | None = None):
@@ -91,7 +92,9 @@ class RayVecEnv:
         import ray
 
         actor = ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)(_Rollouts)
-        self.actors = [actor.remote(scenario, hi - lo, seed, discrete, lo) for lo, hi in self.slices]
+        scenarios = per_copy(scenario, self.n_envs, "RayVecEnv")
+        self.actors = [actor.remote(scenarios[lo:hi] if scenarios else scenario, hi - lo, seed, discrete, lo)
+                       for lo, hi in self.slices]
         refs = [a.spec.remote() for a in self.actors]
         try:
             ready, _ = ray.wait(refs, num_returns=len(refs), timeout=START_TIMEOUT_S)

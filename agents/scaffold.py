@@ -191,21 +191,27 @@ class Scaffold:
             self.write(f"curriculum: promoted to stage {self.schedule.index} '{self.schedule.stage.name}' "
                        f"by {reason} at step {self.global_step}")
             self.log({"curriculum/stage": self.schedule.index})
-            self.learner.stop()
-            self.learner.start(self.schedule.stage.scenario)
+            self.restart()
+
+    def restart(self) -> None:
+        """Restart the learner's rollouts on what the schedule gives the env copies next."""
+        self.learner.stop()
+        self.learner.start(self.schedule.rollout_scenarios(self.exp.n_envs))
 
     def run(self, eval_recorder=None) -> Path:
         exp = self.exp
         next_eval, next_ckpt = _next(self.global_step, exp.eval_every), _next(self.global_step, exp.checkpoint_every)
         self.open_logs()
         try:
-            self.learner.start(self.schedule.stage.scenario)
+            self.learner.start(self.schedule.rollout_scenarios(exp.n_envs))
             while self.global_step < exp.total_steps:
                 n = self.learner.iterate(self)
                 self.global_step += n
                 self.schedule.add_steps(n)
                 self.advance(self.global_step)
                 self._promote()
+                if self.global_step < exp.total_steps and self.schedule.draw_due(exp.n_envs * exp.domain_episodes):
+                    self.restart()
                 if self.global_step >= next_eval:
                     next_eval = _next(self.global_step, exp.eval_every)
                     self.evaluate(eval_recorder)
@@ -263,7 +269,8 @@ def train(learner_cls, exp: ExperimentConfig, cfg, out_dir: Path | str, resume: 
     ``agents.ray_cluster.RayUnavailable``) before that, and held until the run ends."""
     torch.set_num_threads(1)
     torch.manual_seed(exp.seed)
-    schedule = Schedule.from_arg(exp.scenario, exp.stage_budget, exp.curriculum_stages, **exp.scenario_overrides())
+    schedule = Schedule.from_arg(exp.scenario, exp.stage_budget, exp.curriculum_stages, exp.seed,
+                                 **exp.scenario_overrides())
     run = Scaffold(out_dir, learner_cls(exp, cfg, schedule), exp, cfg, schedule, progress, prepare_out)
     if resume:
         for k, (a, b) in run.restore().items():

@@ -1,6 +1,6 @@
 """Vectorized rollouts for the MARL trainers: several env copies, in subprocesses or inline.
 
-    vec = VecEnv(scenario, n_envs=2, seed=0, subprocess=True)
+    vec = VecEnv(scenario, n_envs=2, seed=0, subprocess=True)   # or a list of one scenario per copy
     obs, alive, state = vec.reset()      # (E, N, obs_dim), (E, N) bool, (E, state_dim)
     step = vec.step(actions)             # actions (E, N, 5), or (E, N) ints with discrete=True
     step.terminated, step.truncated      # (E, N) bool, kept apart
@@ -104,8 +104,20 @@ def _worker(conn, scenario, seeds, discrete):
             conn.send(("error", traceback.format_exc()))
 
 
+def per_copy(scenario, n_envs: int, where: str) -> list | None:
+    """``scenario`` as one scenario per env copy (a list or tuple of ``n_envs``), or None for one
+    scenario shared by all; a list of another length is an EnvUsageError."""
+    if isinstance(scenario, list | tuple):
+        if len(scenario) != n_envs:
+            raise EnvUsageError(f"{where}: {len(scenario)} scenarios for {n_envs} env copies "
+                                "(give one, or one per copy)")
+        return list(scenario)
+    return None
+
+
 class VecEnv:
-    """``n_envs`` copies of one scenario; ``subprocess=True`` runs each in its own process."""
+    """``n_envs`` copies of one scenario (or a list of one per copy: domain randomization, all
+    sharing :data:`twin.world.BATCH_SHARED`); ``subprocess=True`` steps them in worker processes."""
 
     def __init__(self, scenario, n_envs: int, seed: int, discrete: bool = False, subprocess: bool = False,
                  copy_offset: int = 0):
@@ -118,7 +130,8 @@ class VecEnv:
         if isinstance(copy_offset, bool) or not isinstance(copy_offset, numbers.Integral) or copy_offset < 0:
             raise EnvUsageError(f"VecEnv: copy_offset must be a non-negative int, got {copy_offset!r:.40}")
         seeds = [int(s) for s in np.random.SeedSequence(seed).generate_state(copy_offset + n_envs)[copy_offset:]]
-        probe = make_env(scenario)
+        self.scenarios = per_copy(scenario, n_envs, "VecEnv")
+        probe = make_env(self.scenarios[0] if self.scenarios else scenario)
         self.agent_names = list(probe.possible_agents)
         self.n_agents = len(probe.possible_agents)
         self.discrete = discrete
@@ -132,7 +145,7 @@ class VecEnv:
         if subprocess:
             self._start_workers(seeds, discrete)
         else:
-            self.batch = BatchEnv(probe.scenario, seeds, discrete)
+            self.batch = BatchEnv(self.scenarios or probe.scenario, seeds, discrete)
 
     def _start_workers(self, seeds, discrete) -> None:
         """One worker process per core (at most one per copy), each stepping its slice of the
@@ -144,8 +157,8 @@ class VecEnv:
         self._slices = np.array_split(np.arange(len(seeds)), n_workers)
         for sl in self._slices:
             parent, child = ctx.Pipe()
-            p = ctx.Process(target=_worker, args=(child, self.scenario, [seeds[i] for i in sl], discrete),
-                            daemon=True)
+            scenario = [self.scenarios[i] for i in sl] if self.scenarios else self.scenario
+            p = ctx.Process(target=_worker, args=(child, scenario, [seeds[i] for i in sl], discrete), daemon=True)
             p.start()
             child.close()
             self.conns.append(parent)

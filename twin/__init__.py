@@ -12,6 +12,7 @@ from twin.config import (
     builtin_scenarios,
     load_curriculum,
     load_scenario,
+    scenario_files,
 )
 from twin.env import ACTION_DIM, REWARD_TERMS, BorderEnv, EnvUsageError, OracleView, make_env, make_envs
 from twin.records import EpisodeHeader, Event, StepRecord
@@ -35,4 +36,5 @@ __all__ = [
     "load_scenario",
     "make_env",
     "make_envs",
+    "scenario_files",
 ]

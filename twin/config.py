@@ -46,6 +46,7 @@ __all__ = [
     "CurriculumStage",
     "load_scenario",
     "load_curriculum",
+    "scenario_files",
     "builtin_scenarios",
     "apply_overrides",
     "estimate_memory_bytes",
@@ -939,6 +940,27 @@ def load_scenario(name_or_path: str | Path, **overrides) -> Scenario:
     data = _resolve_extends(data, label, path)
     data = _apply_dict_overrides(data, overrides, label)
     return _finish(data, text, label, path)
+
+
+MAX_FOLDER_FILES = 10_000
+
+
+def scenario_files(folder: str | Path) -> list[Path]:
+    """The scenario files of a folder (its ``*.toml``, not its subfolders, sorted by name), such as
+    ``bordertwin scenario generate --out DIR`` writes; a ScenarioError (one line) if there are none."""
+    p = Path(folder)
+    label = _label(p)
+    if not p.is_dir():
+        raise ScenarioError(f"{label}: no such folder")
+    try:
+        files = sorted(f for f in p.iterdir() if f.suffix == ".toml" and f.is_file())
+    except OSError as e:
+        raise ScenarioError(f"{label}: cannot list it ({e.strerror or e})") from None
+    if not files:
+        raise ScenarioError(f"{label}: a folder with no scenario files (*.toml) in it")
+    if len(files) > MAX_FOLDER_FILES:
+        raise ScenarioError(f"{label}: {len(files)} scenario files, at most {MAX_FOLDER_FILES} in one folder")
+    return files
 
 
 def _apply_dict_overrides(data: dict, overrides: dict, label: str) -> dict:

@@ -37,7 +37,7 @@ from bordertwin.evaluation.grid import set_policy_params, split_overrides
 from bordertwin.evaluation.harness import ResultsDamaged
 from bordertwin.keyvalues import parse_value, split_key_value
 from bordertwin.outputs import output_dir
-from twin.config import apply_overrides, load_scenario
+from twin.config import apply_overrides, load_scenario, scenario_files
 from twin.env import make_env
 
 BASELINES = "random,rule,central,idleness"
@@ -51,7 +51,7 @@ def register(sub) -> None:
     p.add_argument("--policies", default=BASELINES,
                    help=f"comma list of {', '.join(policy_names())} or .pt checkpoints (default: {BASELINES})")
     p.add_argument("--scenarios", default=SCENARIOS,
-                   help=f"comma list of built-ins or .toml paths (default: {SCENARIOS})")
+                   help=f"comma list of built-ins, .toml paths or folders of them (default: {SCENARIOS})")
     p.add_argument("--seeds", default="10",
                    help="a count N (seeds 0..N-1) or a comma list such as 7,19,23 (default: 10)")
     p.add_argument("--drones", default="20", help="comma list of swarm sizes (default: 20)")
@@ -77,6 +77,14 @@ def _list(text: str, what: str) -> list[str]:
     if not items:
         raise CliError(f"--{what}: empty list")
     return items
+
+
+def scenario_list(text: str) -> list[str]:
+    """``--scenarios``: names and files, each folder among them replaced by its scenario files."""
+    out = []
+    for item in _list(text, "scenarios"):
+        out += [str(f) for f in scenario_files(item)] if Path(item).is_dir() else [item]
+    return out
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -146,7 +154,7 @@ def run(args) -> int:
         drones = [int(n) for n in _list(args.drones, "drones")]
     except ValueError:
         raise CliError(f"--drones: expected a comma list of integers, not '{args.drones}'") from None
-    scenarios = _list(args.scenarios, "scenarios")
+    scenarios = scenario_list(args.scenarios)
     out = Path(args.out)
     record_dir = ""
     if args.record:

@@ -12,6 +12,9 @@ seed, env copies, evaluation and checkpoint cadence) and the algorithm's own con
 every field with its type, default and doc, and a bad value exits 2 naming it.
 Steps are agent-steps (one drone acting once). ``--set KEY=VALUE`` applies dotted
 scenario overrides to every stage (e.g. ``--set reward.w_redundant=0.1``).
+``--scenario DIR`` trains over the scenario files of a folder (domain randomization, e.g.
+``bordertwin scenario generate --out DIR``; ``--drones N`` gives them one swarm size):
+each env copy flies a drawn file, drawn anew every ``--domain-episodes`` episodes.
 
 ``--resume`` reloads ``OUT/checkpoints/last.pt`` (weights, optimizer, normalizer, RNG,
 step counter, curriculum stage) and continues the run with the settings it was started
