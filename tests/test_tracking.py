@@ -179,7 +179,7 @@ def test_walker_with_the_analytic_sensors_noise_confirms_later():
 
 def test_vehicle_confirms_within_a_few_looks():
     confirm_t = [first(track(walker(10.0), NOISY, seed, 20)[1], "confirmed")[0] for seed in range(10)]
-    assert max(confirm_t) <= 6  # confirm_m = 3 hits: t = 2 is the earliest
+    assert max(confirm_t) <= 6  # confirm_m = 4 hits: t = 3 is the earliest
 
 
 def test_static_decoy_is_rejected_never_confirmed_and_stays_one_track():
@@ -245,7 +245,7 @@ def test_emitter_alerts_alone_never_confirm():
 def test_reject_static_off_confirms_on_hits_alone():
     bank = TrackBank(dataclasses.replace(CFG, reject_static=False), 1)
     bank, events, _, _ = track(walker(0.0), CAM, 0, 10, bank=bank)
-    assert first(events, "confirmed") == (2, 0)
+    assert first(events, "confirmed") == (CFG.confirm_m - 1, 0)  # one hit a second from t = 0
 
 
 def test_evasive_frozen_then_walking_in_view_confirms_once_it_moves():
@@ -275,8 +275,8 @@ def test_evasive_seen_frozen_on_two_visits_confirms_on_the_second():
         bank.fuse_duplicates()
     assert created(events) == [0] and first(events, "rejected") is None
     # the displaced first hit of the second visit shows motion; after the gap the track earns its confirm_m
-    # hits anew, on the visit's third look
-    assert first(events, "confirmed") == (62, 0)
+    # hits anew, on the visit's confirm_m-th look (4 of 5 by default: t = 63)
+    assert first(events, "confirmed") == (60 + CFG.confirm_m - 1, 0)
 
 
 def test_one_stray_detection_after_a_gap_confirms_nothing():

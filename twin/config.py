@@ -375,7 +375,9 @@ class TrackingConfig:
                                 "the constant-velocity model (velocity random walk of sqrt(q) m/s per sqrt(s))")
     init_speed_std_mps: float = _f(5.0, lo=0.01, hi=100.0, doc="prior std of each velocity component of a new "
                                    "track (walkers 1-2 m/s, vehicles 5-15 m/s)")
-    confirm_m: int = _f(3, lo=1, hi=62, doc="hits among the last confirm_n looks that confirm a track")
+    confirm_m: int = _f(4, lo=1, hi=62, doc="hits among the last confirm_n looks that confirm a track (4 of 5: "
+                        "idleness, camera, adversarial, 10 seeds: 75.6 false alarms/h against 116.7 with 3 of 5, "
+                        "detection not lower; docs/detector.md)")
     confirm_n: int = _f(5, lo=1, hi=62, doc="looks the confirmation counts over")
     confirm_max_agl_m: float = _f(10_000.0, lo=0.0, hi=10_000.0, doc="a track confirms only once a camera "
                                   "detection from at most this height above ground has hit it (a close look: "
