@@ -6,12 +6,13 @@ import math
 
 import numpy as np
 import pytest
+from scipy import stats
 
 import bordertwin.evaluation.harness as harness
 from bordertwin.cli import main
 from bordertwin.commands.eval import parse_seeds, parse_sweeps
 from bordertwin.evaluation import EvalSpec, groups_of, run_grid
-from bordertwin.evaluation.report import mean_ci, paired_p, scenario_labels
+from bordertwin.evaluation.report import mean_ci, paired_p, scenario_labels, write_report
 
 TINY = ["--scenarios", "normal", "--drones", "3", "--steps", "30", "--no-progress"]
 
@@ -39,10 +40,26 @@ def test_sweeps_combine_as_a_product():
 def test_ci_and_paired_test_by_hand():
     m, h = mean_ci(np.array([1.0, 2.0, 3.0, 4.0]))
     assert m == 2.5 and h == pytest.approx(3.182446 * np.std([1, 2, 3, 4], ddof=1) / 2, rel=1e-5)
-    a = [{"seed": s, "x": v} for s, v in enumerate([1.0, 2.0, 3.0])]
-    b = [{"seed": s, "x": v} for s, v in enumerate([2.0, 2.5, 4.5])]
+    a = [{"scenario": "normal", "seed": s, "x": v} for s, v in enumerate([1.0, 2.0, 3.0])]
+    b = [{"scenario": "normal", "seed": s, "x": v} for s, v in enumerate([2.0, 2.5, 4.5])]
     p, n = paired_p(a, b, "x")
     assert n == 3 and p == pytest.approx(0.0742, abs=1e-3)  # diffs 1, .5, 1.5: t = 3.46 on 2 dof
+
+
+def test_report_pools_the_scenarios_paired_by_scenario_and_seed(tmp_path):
+    cov = {("m0", "idleness"): [80.0, 81.0], ("m0", "marl"): [82.0, 82.5],
+           ("m1", "idleness"): [60.0, 62.0], ("m1", "marl"): [61.5, 62.5]}
+    recs = [{"policy": pol, "scenario": sc, "scenario_name": sc, "seed": seed, "n_drones": 20, "sweep": "",
+             "coverage_pct": v} for (sc, pol), vals in cov.items() for seed, v in enumerate(vals)]
+    text = write_report(tmp_path / "report.md", recs, "cmd", len(recs))
+    pooled = text.split("## 2 scenarios pooled, 20 drones")[1].split("##")[0]
+    assert "idleness 4, marl 4" in pooled
+    assert "| marl | **72.1 ± " in pooled  # (82 + 82.5 + 61.5 + 62.5) / 4
+    diffs = [2.0, 1.5, 1.5, 0.5]  # marl - idleness per (scenario, seed): paired over all four
+    assert paired_p(recs[2:4] + recs[6:8], recs[0:2] + recs[4:6], "coverage_pct") == pytest.approx(
+        (stats.ttest_1samp(diffs, 0).pvalue, 4))
+    single = write_report(tmp_path / "one.md", [r for r in recs if r["scenario"] == "m0"], "cmd", 4)
+    assert "pooled" not in single
 
 
 def test_grid_outputs_and_pairing(tmp_path):

@@ -5,7 +5,9 @@ over seeds with a 95 % confidence interval from Student's t with n - 1 degrees o
 freedom (n = episodes with a defined value). Seeds are paired across policies, so
 the best policy in a column is compared with every other one by a two-sided paired
 t-test over the seeds both have; a difference with p >= 0.05 is marked as not
-significant. Nothing is dropped: every finished episode is in the numbers.
+significant. Nothing is dropped: every finished episode is in the numbers. Over two or
+more scenarios, a pooled section puts every episode of a swarm size and sweep setting in one
+table (e.g. a folder of generated maps as one set), paired by (scenario, seed).
 
 Scenarios are labelled by their ``name`` (the record's ``scenario_name``), not by the path a
 ``--scenarios`` file was given as; two scenarios of one name are told apart by the file's stem,
@@ -76,9 +78,9 @@ def mean_ci(x: np.ndarray) -> tuple[float, float]:
 
 
 def paired_p(a: list[dict], b: list[dict], metric: str) -> tuple[float, int]:
-    """Two-sided paired t-test p-value over the seeds both record lists have."""
-    va = {r["seed"]: r.get(metric) for r in a}
-    vb = {r["seed"]: r.get(metric) for r in b}
+    """Two-sided paired t-test p-value over the (scenario, seed) episodes both record lists have."""
+    va = {(r["scenario"], r["seed"]): r.get(metric) for r in a}
+    vb = {(r["scenario"], r["seed"]): r.get(metric) for r in b}
     pairs = [(va[s], vb[s]) for s in va if s in vb and va[s] is not None and vb[s] is not None
              and not math.isnan(va[s]) and not math.isnan(vb[s])]
     if len(pairs) < 2:
@@ -151,6 +153,31 @@ def _table(cond: dict[str, list], policies: list[str], columns, notes: list[str]
     return lines
 
 
+POOLED = (*TABLE2[:1], *TABLE2[2:], PATROL[0], *SAFETY[:2])
+
+
+def _pooled(records: list[dict], policies: list[str], notes: list[str]) -> list[str]:
+    """Per swarm size and sweep setting over two or more scenarios: every episode of every scenario
+    in one table (a folder of generated maps read as one set), paired by (scenario, seed)."""
+    by: dict[tuple, dict[str, list]] = defaultdict(lambda: defaultdict(list))
+    scenarios: dict[tuple, set] = defaultdict(set)
+    for r in records:
+        by[(r["n_drones"], r["sweep"])][r["policy"]].append(r)
+        scenarios[(r["n_drones"], r["sweep"])].add(r["scenario"])
+    out = []
+    for (n, sw), cond in by.items():
+        k = len(scenarios[(n, sw)])
+        if k < 2:
+            continue
+        label = f"{k} scenarios pooled, {n} drones" + (f", {sw}" if sw else "")
+        counts = ", ".join(f"{p} {len(v)}" for p, v in cond.items())
+        out += [f"## {label}", "", f"Episodes per policy: {counts} (each scenario's seeds; paired by scenario "
+                "and seed):", ""]
+        out += _table(cond, policies, POOLED, notes, label)
+        out.append("")
+    return out
+
+
 def write_report(path: str | Path, records: list[dict], command: str, total_planned: int,
                  failed: list[dict] = ()) -> str:
     """Write the markdown report; returns its text."""
@@ -188,6 +215,7 @@ def write_report(path: str | Path, records: list[dict], command: str, total_plan
             out += ["", "Resilience (window before vs after the largest loss of drones):", ""]
             out += _table(cond, policies, RESILIENCE, notes, label)
         out.append("")
+    out += _pooled(records, policies, notes)
     out += ["## Not significant", ""]
     out += [f"- {n}" for n in notes] or ["- every best-vs-other difference above is significant at p < 0.05"]
     if failed:
