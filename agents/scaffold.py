@@ -1,5 +1,6 @@
 """The training scaffold every learner runs in: run folder, resume, checkpoints, evaluation,
-curriculum promotion, TensorBoard and the progress bar.
+curriculum promotion, domain randomization over a scenario folder (the rollouts restart on
+each new draw, ``agents.curriculum``), TensorBoard and the progress bar.
 
     from agents import mappo
     from agents.scaffold import train
@@ -17,7 +18,8 @@ A learner (one per algorithm file) only collects experience and updates its netw
         def optimizers(self) -> dict[str, Optimizer]: ...
         def state_dict(self) -> dict: ...                   # its counters and normalizers
         def load_state_dict(self, d: dict) -> None: ...
-        def start(self, scenario) -> None: ...              # start rollouts on a (new) stage
+        def start(self, scenario) -> None: ...              # start rollouts on a (new) stage: one scenario,
+                                                            # or a list of one per env copy (a folder's draw)
         def stop(self) -> None: ...                         # close them
         def iterate(self, run: Scaffold) -> int: ...        # collect + learn; returns agent-steps
         def policy(self) -> MarlPolicy: ...                 # the deterministic policy to evaluate
