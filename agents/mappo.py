@@ -216,11 +216,12 @@ class Learner:
         self.vec = make_vec(self.exp, scenario, seed=self.exp.worker_seed(self.update))
         self.cur = self.vec.reset()
         self.shields = None
-        if self.cfg.shield:  # one per copy: each reads its copy's static map
-            per_copy = scenario if isinstance(scenario, list) else [scenario] * self.vec.n_envs
-            self.shields = [MarlPolicy("mappo", self.actor, "shield") for _ in per_copy]
-            for sh, sc in zip(self.shields, per_copy, strict=True):
+        if self.cfg.shield:  # one per scenario: each reads its static map
+            maps = scenario if isinstance(scenario, list) else [scenario]
+            shields = [MarlPolicy("mappo", self.actor, "shield") for _ in maps]
+            for sh, sc in zip(shields, maps, strict=True):
                 sh.reset(make_env(sc, seed=0))
+            self.shields = shields if isinstance(scenario, list) else shields * self.vec.n_envs
             self.actor.train()
 
     def stop(self) -> None:

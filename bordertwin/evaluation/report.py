@@ -160,13 +160,11 @@ def _pooled(records: list[dict], policies: list[str], notes: list[str]) -> list[
     """Per swarm size and sweep setting over two or more scenarios: every episode of every scenario
     in one table (a folder of generated maps read as one set), paired by (scenario, seed)."""
     by: dict[tuple, dict[str, list]] = defaultdict(lambda: defaultdict(list))
-    scenarios: dict[tuple, set] = defaultdict(set)
     for r in records:
         by[(r["n_drones"], r["sweep"])][r["policy"]].append(r)
-        scenarios[(r["n_drones"], r["sweep"])].add(r["scenario"])
     out = []
     for (n, sw), cond in by.items():
-        k = len(scenarios[(n, sw)])
+        k = len({r["scenario"] for recs in cond.values() for r in recs})
         if k < 2:
             continue
         label = f"{k} scenarios pooled, {n} drones" + (f", {sw}" if sw else "")
