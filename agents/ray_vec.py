@@ -81,19 +81,21 @@ class RayVecEnv:
         sizes = [self.n_envs // self.workers + (k < self.n_envs % self.workers) for k in range(self.workers)]
         bounds = np.concatenate([[0], np.cumsum(sizes)]).tolist()
         self.slices = [(lo, hi) for lo, hi in zip(bounds[:-1], bounds[1:], strict=True)]
+        scenarios = per_copy(scenario, self.n_envs, "RayVecEnv")  # checked before Ray starts
         self.started = start_ray(address, self.workers)
         try:
-            self._start_actors(scenario, seed, discrete)
+            self._start_actors(scenarios or scenario, seed, discrete)
         except BaseException:
             self.close()
             raise
 
     def _start_actors(self, scenario, seed: int, discrete: bool) -> None:
+        """``scenario``: one for every copy, or a list of one per copy (each actor gets its slice)."""
         import ray
 
         actor = ray.remote(num_cpus=1, max_restarts=0, max_task_retries=0)(_Rollouts)
-        scenarios = per_copy(scenario, self.n_envs, "RayVecEnv")
-        self.actors = [actor.remote(scenarios[lo:hi] if scenarios else scenario, hi - lo, seed, discrete, lo)
+        self.actors = [actor.remote(scenario[lo:hi] if isinstance(scenario, list) else scenario, hi - lo, seed,
+                                    discrete, lo)
                        for lo, hi in self.slices]
         refs = [a.spec.remote() for a in self.actors]
         try:
