@@ -29,6 +29,8 @@ from twin.observation import ObservationCodec
 from twin.records import TRACK_STATES
 
 PATROL, RETURN, CHARGE = 0, 1, 2
+MAST_CLEARANCE_M = 10.0  # a drone confirming near a mast stays this far above its top
+MAST_NEAR_M = 100.0  # a mast counts as near within this distance (beyond its radius) of the drone or the track
 
 
 def _return_to_base(codec: ObservationCodec, o: np.ndarray, reserve: float) -> np.ndarray | None:
@@ -95,7 +97,7 @@ class FlightParams:
     waypoint_radius_m: float = 15.0  # a waypoint closer than this counts as reached
     confirm: bool = True  # active confirmation: re-look at tentative tracks (Pilot.confirming)
     confirm_radius_m: float = 300.0  # a tentative track this close (that the drone knows) may be re-looked at
-    confirm_agl_m: float = 50.0  # re-look height: near the detector's best AGL (sensor.best_agl_m 46.8 m)
+    confirm_agl_m: float = 50.0  # re-look height, near the detector's best AGL (46.8 m); higher near masts
     confirm_dwell_s: float = 30.0  # give a track up after this long over it (a decoy, or gone)
 
 
@@ -261,7 +263,8 @@ class Pilot:
 
     def confirming(self, i: int, o) -> np.ndarray | None:
         """Active confirmation: the action that takes drone i over a tentative track to look again
-        (down to ``confirm_agl_m``, loitering over it), or None. Drone i takes a tentative track it
+        (down to ``confirm_agl_m``, but above every mast near it or the track:
+        :meth:`mast_floor_agl_m`; loitering over it), or None. Drone i takes a tentative track it
         knows within ``confirm_radius_m`` when it is nearer to it than every peer it hears now, and
         gives the track up after ``confirm_dwell_s`` (it then stays a tentative track the others may
         take, or is rejected, or dropped)."""
@@ -279,8 +282,21 @@ class Pilot:
             key = (i, int(o.track_id[k]))
             since = self.confirm_since.setdefault(key, o.t_s)
             if o.t_s - since <= p.confirm_dwell_s:
-                return self.goto(i, o, o.track_xy[k], arrive=True, agl_m=p.confirm_agl_m)
+                agl_m = max(p.confirm_agl_m, self.mast_floor_agl_m(o.pos_m[i], o.track_xy[k]))
+                return self.goto(i, o, o.track_xy[k], arrive=True, agl_m=agl_m)
         return None
+
+    def mast_floor_agl_m(self, *xy: np.ndarray) -> float:
+        """The lowest AGL that clears, by ``MAST_CLEARANCE_M``, every mast within ``MAST_NEAR_M`` (beyond its
+        radius) of any of the points ``xy``; 0 where none is near. The patrol AGL already clears them."""
+        m = self.map
+        if not len(m.mast_xy):
+            return 0.0
+        reach = m.mast_radius_m + MAST_NEAR_M
+        near = np.zeros(len(m.mast_xy), dtype=bool)
+        for point in xy:
+            near |= np.linalg.norm(m.mast_xy - point, axis=1) < reach
+        return float((m.mast_height_m[near] + MAST_CLEARANCE_M).max(initial=0.0))
 
     def fly_home(self, i: int, o) -> np.ndarray | None:
         """Return / land / charge / take off; None once the drone is back on patrol."""

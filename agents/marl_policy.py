@@ -22,6 +22,7 @@ import torch
 from torch import nn
 
 from agents import checkpoint
+from agents.baselines import FlightParams, Pilot
 from agents.experiment import MAX_HIDDEN
 from agents.policy import PolicyError
 from twin.wrappers import action_table
@@ -118,7 +119,17 @@ def build_actor(algo: str, obs_dim: int, hidden: int, action: str = "discrete27"
 class MarlPolicy:
     """A trained actor flying every drone from its own observation, behind two shields
     that act on the actor's output at flight time (training runs the raw actor unless
-    MAPPO's ``shield`` option puts the same shields into its rollouts):
+    MAPPO's ``shield`` option puts the same shields into its rollouts), after the
+    classical baselines' active confirmation:
+
+    * active confirmation (``confirm``; False turns it off): a drone that knows of a
+      tentative track within ``FlightParams.confirm_radius_m`` and is nearer to it than
+      every peer it hears flies over it, down to ``confirm_agl_m``, to look again, for at
+      most ``confirm_dwell_s`` (``agents.baselines.Pilot.confirming``, the very logic of
+      ``rule``, ``central`` and ``idleness``). What it reads is on-board knowledge: its own
+      position, the tracks its tracker holds or heard of, and the peers it hears now
+      (``env.oracle()``'s per-drone ``track_known`` and ``neighbors``). Docked drones are
+      left to the actor.
 
     * separation (``separation_m``; 0 turns it off): a drone with a peer it hears closer
       than ``separation_m`` horizontally and within ``SEPARATION_ALT_M`` vertically gets
@@ -134,10 +145,12 @@ class MarlPolicy:
     uses_global_state = False
 
     def __init__(self, algo: str, actor: nn.Module, name: str = "marl", separation_m: float = 15.0,
-                 geofence_m: float = 30.0, action: str = "discrete27"):
+                 geofence_m: float = 30.0, action: str = "discrete27", confirm: bool = True):
         self.algo, self.actor, self.name = algo, actor.eval(), name
         self.separation_m = float(separation_m)
         self.geofence_m = float(geofence_m)
+        self.confirm = bool(confirm)
+        self._pilot, self._env, self._index = None, None, {}
         self.table = torch.from_numpy(action_table()[discrete_rows(action)]) if algo == "qmix" else None
         self._codec, self._polygons, self._max_speed = None, (), 0.0
         self._step = 0  # control steps acted since reset (named when the actor's output is not finite)
@@ -148,6 +161,27 @@ class MarlPolicy:
         self._codec = base.obs_codec  # decodes the own position and the neighbours from an observation
         self._max_speed = base.scenario.drone.max_speed_mps
         self._polygons = tuple(base.oracle().map.no_fly_polygons)
+        self._env, self._index = base, {a: i for i, a in enumerate(base.possible_agents)}
+        self._pilot = Pilot(base, FlightParams(confirm=True)) if self.confirm else None
+
+    def confirming(self, names: list[str], act: np.ndarray) -> np.ndarray:
+        """Active confirmation: ``act`` (N, 5) with each drone that takes a tentative track flying
+        over it instead (see the class docstring); unchanged when ``confirm`` is off."""
+        if self._pilot is None:
+            return act
+        o = self._env.oracle()
+        if not len(o.track_id):
+            return act
+        out = act
+        for row, name in enumerate(names):
+            i = self._index[name]
+            if o.docked[i]:
+                continue
+            look = self._pilot.confirming(i, o)
+            if look is not None:
+                out = out.copy() if out is act else out
+                out[row] = look
+        return out
 
     def geofence(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
         """The geofence: ``act`` (N, 5) with commands into a no-fly box (grown by geofence_m) removed."""
@@ -210,7 +244,7 @@ class MarlPolicy:
         if not np.isfinite(raw).all():
             self._non_finite(names, x, raw)
         self._step += 1
-        a = self.shield(x, raw)
+        a = self.shield(x, self.confirming(names, raw))
         return {k: a[i] for i, k in enumerate(names)}
 
     def _non_finite(self, names: list[str], x: np.ndarray, raw: np.ndarray) -> None:

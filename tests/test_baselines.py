@@ -212,3 +212,21 @@ def test_active_confirmation_sends_the_nearest_drone_down_over_a_tentative_track
     assert pilot.confirming(0, later) is None  # gave it up after confirm_dwell_s
     off = Pilot(env, FlightParams(confirm=False))
     assert off.confirming(0, track) is None
+
+
+def test_active_confirmation_stays_above_a_mast_near_the_drone_or_the_track():
+    from agents.baselines import MAST_CLEARANCE_M, MAST_NEAR_M, Pilot
+
+    env = twin.make_env("normal", n_drones=3)
+    env.reset(seed=0)
+    o = env.oracle()
+    (mast,), (top_m,) = o.map.mast_xy, o.map.mast_height_m  # normal's 70 m mast
+    pilot = Pilot(env, FlightParams(confirm_agl_m=50.0))
+    assert pilot.mast_floor_agl_m(mast + [300.0, 0.0]) == 0.0
+    assert pilot.mast_floor_agl_m(mast + [300.0, 0.0], mast + [MAST_NEAR_M, 0.0]) == top_m + MAST_CLEARANCE_M
+    o = dataclasses.replace(o, pos_m=np.array([mast + [250.0, 0.0], [4000.0, 900.0], [4200.0, 900.0]]),
+                            agl_m=np.full(3, top_m + MAST_CLEARANCE_M), neighbors=np.full((3, 3), -1))
+    near = pilot.confirming(0, _with_track(o, mast + [20.0, 10.0], known_by=(0,)))
+    far = pilot.confirming(0, _with_track(o, mast + [250.0, 150.0], known_by=(0,)))
+    assert near[2] == 0.0 and near[0] < 0  # toward the track by the mast, holding the height over its top
+    assert far[2] < 0  # away from masts it descends to confirm_agl_m

@@ -113,6 +113,36 @@ def test_separation_shield_pushes_close_peers_apart_and_ignores_far_or_stacked_o
     np.testing.assert_array_equal(pol.separate(obs, act), act)
 
 
+def test_active_confirmation_overrides_the_actor_like_the_baselines_pilot():
+    import dataclasses
+
+    from agents.baselines import FlightParams, Pilot
+    from twin.records import TRACK_STATES
+
+    env = twin.make_env("normal", n_drones=3)
+    env.reset(seed=0)
+    o = env.oracle()
+    known = np.array([[True], [True], [False]])
+    view = dataclasses.replace(o, pos_m=np.array([[1000.0, 500.0], [1400.0, 500.0], [1200.0, 500.0]]),
+                               agl_m=np.full(3, 80.0), neighbors=np.array([[1, 2, -1], [0, 2, -1], [0, 1, -1]]),
+                               track_id=np.array([7]), track_xy=np.array([[1050.0, 560.0]]),
+                               track_state=np.array([TRACK_STATES.index("tentative")], np.int8), track_known=known)
+    env.oracle = lambda: view  # drone 0 knows a tentative track 78 m away; drone 1 knows it but 0 is nearer
+    pol = MarlPolicy("mappo", build_actor("mappo", env.obs_dim, 32))
+    pol.reset(env, seed=0)
+    raw = np.zeros((3, 5), np.float32)
+    out = pol.confirming(list(env.possible_agents), raw)
+    np.testing.assert_array_equal(out[0], Pilot(env, FlightParams()).confirming(0, view))
+    assert out[0, 0] > 0 and out[0, 1] > 0 and out[0, 2] < 0  # toward the track, descending
+    np.testing.assert_array_equal(out[1:], raw[1:])
+    np.testing.assert_array_equal(pol.confirming(list(env.possible_agents)[1:], raw[1:]), raw[1:])  # names map rows
+    view = dataclasses.replace(view, docked=np.array([True, False, False]))
+    np.testing.assert_array_equal(pol.confirming(list(env.possible_agents), raw), raw)  # docked: the actor's
+    pol.confirm = False
+    pol.reset(env, seed=0)
+    np.testing.assert_array_equal(pol.confirming(list(env.possible_agents), raw), raw)
+
+
 def test_geofence_stops_commands_into_no_fly_boxes_and_leads_out():
     env = twin.make_env("normal", n_drones=4)
     env.reset(seed=0)
