@@ -52,6 +52,8 @@ Definitions (names are the keys of :meth:`EpisodeMetrics.summary`, units in the 
 * ``agl_mean_m``: mean AGL of airborne (alive, not docked) drones over drone-steps.
 * ``drones_lost``: drones that failed, crashed, ran flat or landed out (``LOSS_KINDS``).
 * ``drones_landed_out``: of those, drones the autopilot landed away from a base (critical battery).
+* ``drones_failed``: of those, hardware failures (``failure`` events: the scenario's scheduled and
+  random failures, which no policy causes); ``drones_lost - drones_failed`` are the policy's losses.
 * ``failsafes``: times the autopilot took over a drone (``failsafe_*`` events: return, land, hold).
 * ``no_fly_entries``: times a flying drone entered a no-fly zone (``no_fly_enter`` events).
 
@@ -104,6 +106,7 @@ class EpisodeMetrics:
         self.alerts_false = 0
         self.lost = 0
         self.landed_out = 0
+        self.failed = 0
         self.failsafes = 0
         self.no_fly_entries = 0
         self.lost_per_step: list[int] = []
@@ -164,6 +167,7 @@ class EpisodeMetrics:
                 self.lost += 1
                 lost_now += 1
                 self.landed_out += ev.kind == "landed_out"
+                self.failed += ev.kind == "failure"
             elif ev.kind.startswith("failsafe_"):
                 self.failsafes += 1
         self.lost_per_step.append(lost_now)
@@ -279,6 +283,7 @@ class EpisodeMetrics:
             "intrusions": float(n_int),
             "drones_lost": float(self.lost),
             "drones_landed_out": float(self.landed_out),
+            "drones_failed": float(self.failed),
             "failsafes": float(self.failsafes),
             "no_fly_entries": float(self.no_fly_entries),
             "duration_s": self.t_s,

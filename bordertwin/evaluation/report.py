@@ -43,6 +43,7 @@ SAFETY = (
     ("drones_lost", "Drones lost", False),
     ("no_fly_entries", "No-fly entries", False),
     ("agl_mean_m", "Mean AGL (m)", None),
+    ("drones_failed", "Of them hardware failures", None),
 )
 RESILIENCE = (
     ("coverage_before_loss_pct", "Coverage before loss (%)", True),
@@ -204,7 +205,7 @@ def write_report(path: str | Path, records: list[dict], command: str, total_plan
         out += _table(cond, policies, TABLE2, notes, label)
         out += ["", "Patrolling:", ""]
         out += _table(cond, policies, PATROL, notes, label)
-        out += ["", "Safety and flight (drones lost include scheduled failures):", ""]
+        out += ["", "Safety and flight (drones lost include hardware failures, counted apart in the last column):", ""]
         out += _table(cond, policies, SAFETY, notes, label)
         if any(values(v, "tracks_started").sum() > 0 for v in cond.values()):
             out += ["", "Alerts and tracking (an alert is a confirmed track; twin.tracking):", ""]
