@@ -172,14 +172,11 @@ class MarlPolicy:
         o = self._env.oracle()
         if not len(o.track_id):
             return act
-        out = act
+        out = act.copy()
         for row, name in enumerate(names):
             i = self._index[name]
-            if o.docked[i]:
-                continue
-            look = self._pilot.confirming(i, o)
+            look = None if o.docked[i] else self._pilot.confirming(i, o)
             if look is not None:
-                out = out.copy() if out is act else out
                 out[row] = look
         return out
 
