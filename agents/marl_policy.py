@@ -14,6 +14,7 @@ the 9 that hold altitude: :func:`discrete_rows`).
 
 from __future__ import annotations
 
+import dataclasses
 from importlib import resources
 from pathlib import Path
 
@@ -126,7 +127,9 @@ class MarlPolicy:
       tentative track within ``FlightParams.confirm_radius_m`` and is nearer to it than
       every peer it hears flies over it, down to ``confirm_agl_m``, to look again, for at
       most ``confirm_dwell_s`` (``agents.baselines.Pilot.confirming``, the very logic of
-      ``rule``, ``central`` and ``idleness``). What it reads is on-board knowledge: its own
+      ``rule``, ``central`` and ``idleness``), flown with ``flight``, the baselines'
+      :class:`~agents.baselines.FlightParams` (``--sweep policy.flight.confirm_agl_m=40,50``
+      varies one as ``policy.confirm_agl_m`` does for a baseline). What it reads is on-board knowledge: its own
       position, the tracks its tracker holds or heard of, and the peers it hears now
       (``env.oracle()``'s per-drone ``track_known`` and ``neighbors``). Docked drones are
       left to the actor.
@@ -150,6 +153,7 @@ class MarlPolicy:
         self.separation_m = float(separation_m)
         self.geofence_m = float(geofence_m)
         self.confirm = bool(confirm)
+        self.flight = FlightParams(confirm=True)  # how a confirming drone flies (the confirm_* fields, speed)
         self._pilot, self._env, self._index = None, None, {}
         self.table = torch.from_numpy(action_table()[discrete_rows(action)]) if algo == "qmix" else None
         self._codec, self._polygons, self._max_speed = None, (), 0.0
@@ -162,7 +166,7 @@ class MarlPolicy:
         self._max_speed = base.scenario.drone.max_speed_mps
         self._polygons = tuple(base.oracle().map.no_fly_polygons)
         self._env, self._index = base, {a: i for i, a in enumerate(base.possible_agents)}
-        self._pilot = Pilot(base, FlightParams(confirm=True)) if self.confirm else None
+        self._pilot = Pilot(base, dataclasses.replace(self.flight, confirm=True)) if self.confirm else None
 
     def confirming(self, names: list[str], act: np.ndarray) -> np.ndarray:
         """Active confirmation: ``act`` (N, 5) with each drone that takes a tentative track flying

@@ -247,7 +247,8 @@ def test_sigterm_stops_the_pool_workers_too(tmp_path):
 
     proc = subprocess.Popen([sys.executable, "-m", "bordertwin.cli", "eval", "--policies", "rule", "--seeds", "40",
                              "--jobs", "2", "--out", str(tmp_path / "ev"), "--scenarios", "normal", "--drones", "3",
-                             "--steps", "300", "--no-progress"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                             "--steps", "300", "--worlds", "1", "--sweep", "sensor.kind=analytic", "--no-progress"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while not (tmp_path / "ev" / "episodes.jsonl").exists() and time.time() < deadline:
         time.sleep(0.2)

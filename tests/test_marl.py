@@ -16,6 +16,7 @@ from agents.marl_policy import MarlPolicy, build_actor, load_checkpoint
 from agents.scaffold import evaluate, train
 from agents.vec import VecEnv
 from bordertwin.cli import main
+from bordertwin.evaluation.grid import set_policy_params
 
 # 3 drones over an 800 m x 600 m corridor, 60 s episodes, no intruders, no redundancy penalty,
 # no clutter alerts, altitude nearly fixed (climb limited to 0.1 m/s), on the analytic sensor
@@ -138,6 +139,16 @@ def test_active_confirmation_overrides_the_actor_like_the_baselines_pilot():
     np.testing.assert_array_equal(pol.confirming(list(env.possible_agents)[1:], raw[1:]), raw[1:])  # names map rows
     view = dataclasses.replace(view, docked=np.array([True, False, False]))
     np.testing.assert_array_equal(pol.confirming(list(env.possible_agents), raw), raw)  # docked: the actor's
+    view = dataclasses.replace(view, docked=np.zeros(3, bool))
+    set_policy_params(pol, {"flight.confirm_radius_m": "50"})  # what --sweep policy.flight.confirm_radius_m=50 does
+    pol.reset(env, seed=0)
+    assert pol.flight.confirm_radius_m == 50.0
+    np.testing.assert_array_equal(pol.confirming(list(env.possible_agents), raw), raw)  # the track is 78 m away
+    set_policy_params(pol, {"flight.confirm_radius_m": 300.0, "flight.confirm_agl_m": 75.0})
+    pol.reset(env, seed=0)
+    out = pol.confirming(list(env.possible_agents), raw)
+    np.testing.assert_array_equal(out[0], Pilot(env, FlightParams(confirm_agl_m=75.0)).confirming(0, view))
+    assert -0.5 < out[0, 2] < -0.3  # 5 m to descend at 75 m, against the full descent to 50 m
     pol.confirm = False
     pol.reset(env, seed=0)
     np.testing.assert_array_equal(pol.confirming(list(env.possible_agents), raw), raw)
