@@ -153,7 +153,7 @@ class MarlPolicy:
         self.separation_m = float(separation_m)
         self.geofence_m = float(geofence_m)
         self.confirm = bool(confirm)
-        self.flight = FlightParams(confirm=True)  # how a confirming drone flies (the confirm_* fields, speed)
+        self.flight = FlightParams()  # how a confirming drone flies; its own confirm is not read (``confirm`` is)
         self._pilot, self._env, self._index = None, None, {}
         self.table = torch.from_numpy(action_table()[discrete_rows(action)]) if algo == "qmix" else None
         self._codec, self._polygons, self._max_speed = None, (), 0.0

@@ -140,13 +140,12 @@ def test_failures_are_counted_apart_from_the_policys_losses():
     from agents import make_policy
     from agents.episode import run_episode
 
-    env = twin.make_env("agent_loss", n_drones=10, max_steps=60, **{"sensor.kind": "analytic",
-                        "failures.scheduled": [{"time_s": 30.0, "fraction": 0.2}], "failures.random_rate_per_h": 0.0,
-                        "battery.initial_fraction": 0.002})
+    kw = {"sensor.kind": "analytic", "failures.scheduled": [{"time_s": 30.0, "fraction": 0.2}],
+          "failures.random_rate_per_h": 0.0}
+    env = twin.make_env("agent_loss", n_drones=10, max_steps=60, **kw, **{"battery.initial_fraction": 0.002})
     m = run_episode(env, make_policy("random", env), seed=1)
     assert m["drones_failed"] == 0.0 and m["drones_lost"] == 10.0  # every battery ran flat before the failure
-    env = twin.make_env("agent_loss", n_drones=10, max_steps=60, **{"sensor.kind": "analytic",
-                        "failures.scheduled": [{"time_s": 30.0, "fraction": 0.2}], "failures.random_rate_per_h": 0.0})
+    env = twin.make_env("agent_loss", n_drones=10, max_steps=60, **kw)
     m = run_episode(env, make_policy("idleness", env), seed=1)
     assert m["drones_failed"] == 2.0 and m["drones_lost"] == 2.0
 
