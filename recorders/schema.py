@@ -258,6 +258,8 @@ def header_from_json(text: str) -> EpisodeHeader:
         _check_header_field(name, kw.get(name), check)
     if "match_radius_m" in kw:  # recorded since the tracker (issue 14); older files go without
         _check_header_field("match_radius_m", kw["match_radius_m"], ("float", 1e-6, 1e9))
+    if "fov_deg" in kw:  # recorded since the miss anatomy (2026-12-17); older files go without
+        _check_header_field("fov_deg", kw["fov_deg"], ("float", 1.0, 170.0))
     bounds = np.asarray(kw.get("bounds_m"), dtype=object)
     if bounds.shape != (4,) or not all(isinstance(b, int | float) and np.isfinite(b) for b in bounds):
         raise ValueError("field bounds_m is not 4 finite numbers")

@@ -7,7 +7,11 @@ The summary rebuilds what it needs from the recorded step states:
 
 * ``intrusions``: per intruder, when it entered, whether and when it was first
   truly detected (``time_to_detect_s``), and how it ended (``detected``, ``missed``
-  when it left undetected, ``inside`` when still in the corridor at the end);
+  when it left undetected, ``inside`` when still in the corridor at the end); and what the
+  swarm saw of it (:meth:`twin.metrics.EpisodeMetrics.intrusion_views`): ``view_steps`` in a
+  scanning drone's footprint, ``lowest_agl_m``, ``tracked``, ``why_missed`` (``unseen``,
+  ``unreported``, ``unconfirmed``; None when detected) and ``late`` (entered less than tau
+  before the end, still inside);
 * ``tracks``: per track (``twin.tracking``), its life: first look (``track_new``: time,
   place), confirmation (the alert: time and the matched intruder, or ``false``), rejection
   as a decoy, loss, the last step it was listed and how it ended (``rejected``, ``lost``,
@@ -107,6 +111,14 @@ def track_lives(steps: list[StepRecord]) -> tuple[list[dict], dict]:
 
 def audit(rec: Recording) -> dict:
     h, steps = rec.header, rec.steps
+    summary, views = {}, {}
+    if steps:
+        metrics = EpisodeMetrics()
+        metrics.on_reset(h)
+        for r in rec.iter_steps():
+            metrics.on_step(r)
+        summary = {k: _num(v) for k, v in metrics.summary().items()}
+        views = metrics.intrusion_views()
     events = [ev for r in steps for ev in r.events]
     spawn, detect, exit_ = {}, {}, {}
     for ev in events:
@@ -122,20 +134,13 @@ def audit(rec: Recording) -> dict:
         outcome = "detected" if d is not None else "missed" if j in exit_ else "inside"
         intrusions.append({"intruder": j, "entered_t_s": spawn[j], "detected_t_s": d,
                            "time_to_detect_s": None if d is None else d - spawn[j],
-                           "left_t_s": exit_.get(j), "outcome": outcome})
+                           "left_t_s": exit_.get(j), "outcome": outcome, **views.get(j, {})})
     jam = np.zeros(h.n_drones)
     for r in steps:
         jam += (r.jammed > 0) * (r.status == ACTIVE) * h.control_dt_s
     every = max(1, math.ceil(len(steps) / COVERAGE_SAMPLES))
     coverage = [(r.t_s, 100.0 * r.coverage_frac) for r in steps[every - 1::every]]
     tracks, track_counts = track_lives(steps)
-    summary = {}
-    if steps:
-        metrics = EpisodeMetrics()
-        metrics.on_reset(h)
-        for r in rec.iter_steps():
-            metrics.on_step(r)
-        summary = {k: _num(v) for k, v in metrics.summary().items()}
     return {
         "file": str(rec.path),
         "scenario": h.scenario_name,
@@ -181,6 +186,20 @@ def _who(e: dict) -> str:
     return " ".join(p for p in parts if p)
 
 
+WHY_MISSED = {"unseen": "never in a camera footprint", "unreported": "in view, never reported by the sensor",
+              "unconfirmed": "tracked, never confirmed"}
+
+
+def _why(i: dict) -> str:
+    """What the swarm saw of an undetected intrusion (empty for a detected one, or without step records)."""
+    why = i.get("why_missed")
+    if why is None:
+        return ""
+    seen = f", {i['view_steps']} steps in view, lowest {i['lowest_agl_m']:.0f} m AGL" if i["view_steps"] else ""
+    late = ", entered less than tau before the end" if i["late"] else ""
+    return f": {WHY_MISSED[why]}{seen}{late}"
+
+
 def _t(v) -> str:
     return f"{v:.1f} s"
 
@@ -224,7 +243,7 @@ def format_audit(a: dict) -> str:
     out.append("intrusions")
     for i in a["intrusions"]:
         ttd = f"detected after {i['time_to_detect_s']:.0f} s" if i["time_to_detect_s"] is not None else i["outcome"]
-        out.append(f"  intruder_{i['intruder']:<4} entered {i['entered_t_s']:7.1f} s  {ttd}")
+        out.append(f"  intruder_{i['intruder']:<4} entered {i['entered_t_s']:7.1f} s  {ttd}{_why(i)}")
     out.append(f"  detected {a['detected']}, missed {a['missed']}, inside at end {a['inside_at_end']}")
     out += _format_tracks(a)
     fa = a["false_alarms"]

@@ -41,7 +41,11 @@ from recorders.schema import SCALAR_FIELDS, STATE_TOPIC, STEP_ARRAYS, header_to_
 from replay.reader import RawMessage, Recording, RecordingError, decoder_for_scan, first_line, read_recording
 from twin.config import BEFORE_KEY, Scenario, ScenarioError, apply_overrides, load_scenario, scenario_to_dict
 from twin.env import BorderEnv, EnvUsageError
-from twin.records import StepRecord
+from twin.records import EpisodeHeader, StepRecord
+
+# header fields added after files were first written: a file from before reads them as NaN, which is not a divergence
+LATER_HEADER_FIELDS = frozenset(f.name for f in dataclasses.fields(EpisodeHeader)
+                                if isinstance(f.default, float) and np.isnan(f.default))
 
 DRONE_FIELDS = {n for n, *_ in STEP_ARRAYS if not n.startswith(("intruder_", "alert_", "track_"))}
 
@@ -286,6 +290,8 @@ def _prepare(recording: Recording):
     env.reset(seed=recording.header.seed)
     a, b = json.loads(header_to_json(recording.header)), json.loads(header_to_json(col.header))
     for name in a:
+        if name in LATER_HEADER_FIELDS and a[name] != a[name]:  # NaN: not recorded
+            continue
         if a[name] != b.get(name) and name not in ("scenario_text", "scenario_path"):
             return env, col, None, Divergence(0, "episode", f"header.{name}", _short(a[name]), _short(b.get(name)))
     return env, col, EpisodeEncoder(images), None

@@ -1,5 +1,6 @@
 """Every metric of twin.metrics on hand-built episodes whose answer is known."""
 
+import dataclasses
 import math
 
 import numpy as np
@@ -280,3 +281,35 @@ def test_refresh_credit_pays_the_used_share_of_the_revisit_window():
     assert (new[0], red[0]) == (0, 0) and ref[0] == pytest.approx(0.6)  # neither new nor redundant: 0.6 paid
     new, red, ref = cov.scan(4 * tau, xy, agl, both)
     assert ref[0] == pytest.approx(1.0) and ref[1] == 0.0 and red[1] == 1  # capped at 1; the second looker gets 0
+
+
+def test_why_missed_splits_the_undetected_intrusions_by_what_the_swarm_saw():
+    """Intruder 0 detected; 1 in drone 0's footprint, never near a track (unreported); 2 near only drone 1,
+    which is not scanning (unseen); 3 in view and matched by a tentative track (unconfirmed). At 50 m AGL the
+    70-degree footprint's half-width is 35 m."""
+    xy = np.array([[10.0, 10.0], [20.0, -20.0], [300.0, 0.0], [30.0, 30.0]])
+    spawn = [Event(0.0, "spawn", intruder=i) for i in range(4)]
+
+    def at(t, agl0, events=()):
+        r = step(t, agl=[agl0, 50.0], inside=range(4), events=events)
+        return dataclasses.replace(r, pos_m=np.array([[0.0, 0.0], [300.0, 0.0]]), scanning=np.array([True, False]),
+                                   intruder_xy=xy, track_id=np.array([7]), track_xy=xy[3:], track_cov=np.eye(2)[None],
+                                   track_state=np.zeros(1, np.int8), track_intruder=np.array([3]))
+
+    m = EpisodeMetrics()
+    m.on_reset(header(tau=10.0, max_steps=3))
+    for r in (at(1, 50.0, spawn), at(2, 45.0, [Event(2.0, "detection", intruder=0)]), at(3, 50.0)):
+        m.on_step(r)
+    s = m.summary()
+    assert s["detection_accuracy_pct"] == 25.0
+    assert (s["missed_unseen_pct"], s["missed_unreported_pct"], s["missed_unconfirmed_pct"]) == (25.0, 25.0, 25.0)
+    v = m.intrusion_views()
+    assert [v[i]["why_missed"] for i in range(4)] == [None, "unreported", "unseen", "unconfirmed"]
+    assert (v[0]["view_steps"], v[0]["lowest_agl_m"]) == (3, 45.0)
+    assert (v[2]["view_steps"], v[2]["lowest_agl_m"], v[2]["tracked"]) == (0, None, False)
+    assert all(v[i]["late"] for i in range(4)), "entered within tau of the end, still inside"
+    narrow = EpisodeMetrics()  # a 20-degree camera (8.8 m half-width at 50 m): intruder 1 is out of every view
+    narrow.on_reset(dataclasses.replace(header(tau=10.0, max_steps=3), fov_deg=20.0))
+    for r in (at(1, 50.0, spawn), at(2, 45.0), at(3, 50.0)):
+        narrow.on_step(r)
+    assert narrow.intrusion_views()[1]["why_missed"] == "unseen"

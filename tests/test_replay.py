@@ -20,6 +20,7 @@ from agents.registry import make_policy
 from bordertwin.cli import main
 from recorders import McapRecorder
 from replay import audit, read_recording, scan, verify
+from replay.audit import WHY_MISSED
 from tests.test_recording import WithFrames, record, rrd_verify
 
 
@@ -97,6 +98,11 @@ def test_audit_matches_the_live_metrics(recorded, capsys):
     assert main(["audit", str(path)]) == 0
     text = capsys.readouterr().out
     assert "timeline" in text and "intrusions" in text and "time jammed" in text
+    assert any(i["why_missed"] for i in a["intrusions"]), "the 80-s episode ends with intruders unseen"
+    for i in a["intrusions"]:
+        assert (i["why_missed"] is None) == (i["outcome"] == "detected"), i
+        if i["why_missed"]:
+            assert f"{i['entered_t_s']:7.1f} s  {i['outcome']}: {WHY_MISSED[i['why_missed']]}" in text, i
 
 
 def test_replay_rebuilds_a_valid_rrd(recorded, tmp_path, capsys):
@@ -246,3 +252,16 @@ def test_a_recording_from_before_a_key_existed_replays_with_its_old_behaviour():
     resolved["reward"]["energy_form"] = "physical"
     new = scenario_from_metadata({"scenario_resolved": json.dumps(resolved)}, "new.mcap")
     assert new.reward.energy_form == "physical"
+
+
+def test_a_recording_from_before_the_header_had_a_field_still_verifies_and_audits(recorded):
+    """Files written before ``match_radius_m`` and ``fov_deg`` were in the header read them as NaN: verify
+    does not call that a divergence, and audit falls back to the sensor defaults (which these files flew)."""
+    path, _, live = recorded
+    rec = read_recording(path)
+    old = dataclasses.replace(rec, header=dataclasses.replace(rec.header, match_radius_m=math.nan, fov_deg=math.nan))
+    assert verify(old).ok
+    a = audit(old)
+    assert a["metrics"]["missed_unseen_pct"] == pytest.approx(live["missed_unseen_pct"])
+    bad = dataclasses.replace(rec, header=dataclasses.replace(rec.header, fov_deg=40.0))
+    assert verify(bad).divergence.field == "header.fov_deg"

@@ -597,6 +597,7 @@ class BorderEnv(ParallelEnv):
             hover_power_w=w.power.hover_power_w,
             battery_capacity_wh=sc.battery.capacity_wh,
             match_radius_m=sc.sensor.match_radius_m,
+            fov_deg=sc.sensor.fov_deg,
         )
 
     def _record(self, out: WorldStep, rewards, terms) -> StepRecord:

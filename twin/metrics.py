@@ -17,6 +17,13 @@ Definitions (names are the keys of :meth:`EpisodeMetrics.summary`, units in the 
   (intrusions - censored); ``detection_ceiling_pct``: 100 x (intrusions - censored) / intrusions, the
   most the strict metric could read had every other intrusion been detected (strict = censored-aware x
   ceiling / 100).
+* why the undetected intrusions were missed, each a share of all intrusions (``detection_accuracy_pct`` plus
+  the three make 100): ``missed_unseen_pct`` never inside a scanning drone's footprint (the coverage
+  square, ``twin.footprint``, from the header's ``fov_deg``); ``missed_unreported_pct`` inside one but
+  never within ``match_radius_m`` of a track (the sensor did not report it, or only in a drone's last
+  frame before it stopped looking); ``missed_unconfirmed_pct`` a track matched it, and none was confirmed
+  before it left or the episode ended. :meth:`EpisodeMetrics.intrusion_views` gives the same per
+  intruder (``bordertwin audit`` prints it).
 * ``ttd_median_s`` / ``ttd_p90_s``: time from entering the corridor to first true alert.
 * ``alerts``, ``false_alarms_per_h``, ``alert_precision_pct``: alerts, false alerts per hour
   of episode, true alerts / all alerts. An alert is a confirmed track (``track_confirmed``
@@ -118,6 +125,10 @@ class EpisodeMetrics:
             if not np.isfinite(radius):
                 radius = SensorConfig().match_radius_m
         self.tracks = TrackMetrics(radius, self.tracking_stride)
+        fov = header.fov_deg if np.isfinite(header.fov_deg) else SensorConfig().fov_deg
+        self.fov_deg = float(fov)
+        self.views: dict[int, list[float]] = {}  # intruder -> [steps in a footprint, lowest AGL seeing it]
+        self.tracked: set[int] = set()  # intruders a track has matched
         self._setup_crossings(header)
 
     def _setup_crossings(self, h: EpisodeHeader) -> None:
@@ -180,6 +191,40 @@ class EpisodeMetrics:
         self.agl_count += int(airborne.sum())
         self.tracks.on_step(rec)
         self._observe_crossings(rec)
+        self._observe_views(rec)
+
+    def _observe_views(self, rec: StepRecord) -> None:
+        """Which intruders are inside a scanning drone's footprint, and which a track matches."""
+        self.tracked.update(rec.track_intruder[rec.track_intruder >= 0].tolist())
+        looking = np.nonzero(rec.scanning & (rec.status == ACTIVE) & ~rec.docked)[0]
+        if not len(rec.intruder_id) or not len(looking):
+            return
+        half = half_width_m(rec.agl_m[looking], self.fov_deg)
+        inside = (np.abs(rec.intruder_xy[:, None, :] - rec.pos_m[looking][None]) <= half[None, :, None]).all(-1)
+        for j in np.nonzero(inside.any(1))[0]:
+            v = self.views.setdefault(int(rec.intruder_id[j]), [0, math.inf])
+            v[0] += 1
+            v[1] = min(v[1], float(rec.agl_m[looking][inside[j]].min()))
+
+    def intrusion_views(self) -> dict[int, dict]:
+        """Per intruder that entered: ``view_steps`` (steps inside a scanning drone's footprint), ``lowest_agl_m``
+        (the lowest drone that had it in view, None if none did), ``tracked`` (a track matched it),
+        ``detected``, ``why_missed``: None if detected, else ``unseen``, ``unreported`` or ``unconfirmed``
+        (the module docstring's ``missed_*``), and ``late`` (entered less than tau before the end, still inside)."""
+        out, late = {}, set(self._late())
+        for i in self.spawn_t:
+            steps, low = self.views.get(i, [0, math.inf])
+            detected = i in self.detect_t
+            why = None if detected else "unseen" if not steps else "unconfirmed" if i in self.tracked else "unreported"
+            out[i] = {"view_steps": int(steps), "lowest_agl_m": None if math.isinf(low) else low,
+                      "tracked": i in self.tracked, "detected": detected, "why_missed": why, "late": i in late}
+        return out
+
+    def _misses(self) -> dict[str, float]:
+        n = len(self.spawn_t)
+        why = [v["why_missed"] for v in self.intrusion_views().values()]
+        return {f"missed_{k}_pct": 100.0 * why.count(k) / n if n else math.nan
+                for k in ("unseen", "unreported", "unconfirmed")}
 
     def coverage_series(self) -> tuple[np.ndarray, np.ndarray]:
         """Step times (s) and covered fraction (0..1) at each step."""
@@ -234,9 +279,7 @@ class EpisodeMetrics:
         """Strict detection accuracy and its censoring-aware companions (module docstring)."""
         n = len(self.spawn_t)
         detected = sum(i in self.detect_t for i in self.spawn_t)
-        inside = set(self.inside_ids.tolist())
-        tau = self.header.revisit_window_s
-        late = [i for i, t in self.spawn_t.items() if self.t_s - t < tau and i in inside]
+        late = self._late()
         censored = sum(i not in self.detect_t for i in late)
         return {
             "detection_accuracy_pct": 100.0 * detected / n if n else math.nan,
@@ -245,6 +288,12 @@ class EpisodeMetrics:
             "censored_intrusions": float(censored),
             "late_intrusions": float(len(late)),
         }
+
+    def _late(self) -> list[int]:
+        """Intruders that entered less than tau before the end and are still inside (module docstring)."""
+        inside = set(self.inside_ids.tolist())
+        tau = self.header.revisit_window_s
+        return [i for i, t in self.spawn_t.items() if self.t_s - t < tau and i in inside]
 
     def _alerts(self) -> tuple[int, int]:
         """(true, false) alerts: confirmed tracks when the episode has track events, else the alert arrays."""
@@ -269,6 +318,7 @@ class EpisodeMetrics:
             "energy_wh_per_drone": total_e / h.n_drones,
             "energy_wh_per_km2": total_e / max(h.corridor_area_km2 * cov_pct / 100.0, 1e-9),
             **self._detection(),
+            **self._misses(),
             "ttd_median_s": float(np.median(ttd)) if len(ttd) else math.nan,
             "ttd_p90_s": float(np.percentile(ttd, 90)) if len(ttd) else math.nan,
             "alerts": float(n_alerts),

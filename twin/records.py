@@ -89,6 +89,7 @@ class EpisodeHeader:
     hover_power_w: float
     battery_capacity_wh: float
     match_radius_m: float = float("nan")  # sensor.match_radius_m (NaN: a file from before it was recorded)
+    fov_deg: float = float("nan")  # sensor.fov_deg, the camera footprint's (NaN: a file from before it was recorded)
 
 
 @dataclass(frozen=True)

@@ -59,6 +59,11 @@ TRACKING = (
     ("tracking_motp_m", "MOTP (m)", False),
     ("id_switches", "ID switches", False),
 )
+MISSES = (  # diagnostics, not scores: no best is marked
+    ("missed_unseen_pct", "Never in view (%)", None),
+    ("missed_unreported_pct", "In view, not reported (%)", None),
+    ("missed_unconfirmed_pct", "Tracked, not confirmed (%)", None),
+)
 CONDITION_FACTS = ("coverage_bound_pct",)  # the same for every policy and seed of a condition: shown without a CI
 ALPHA = 0.05
 
@@ -207,6 +212,11 @@ def write_report(path: str | Path, records: list[dict], command: str, total_plan
         out += _table(cond, policies, PATROL, notes, label)
         out += ["", "Safety and flight (drones lost include hardware failures, counted apart in the last column):", ""]
         out += _table(cond, policies, SAFETY, notes, label)
+        if any(values(v, "intrusions").sum() > 0 for v in cond.values()):
+            out += ["", "Why intrusions were missed (shares of all intrusions, twin.metrics; with the strict detection "
+                    "accuracy they make 100):",
+                    ""]
+            out += _table(cond, policies, MISSES, notes, label)
         if any(values(v, "tracks_started").sum() > 0 for v in cond.values()):
             out += ["", "Alerts and tracking (an alert is a confirmed track; twin.tracking):", ""]
             out += _table(cond, policies, TRACKING, notes, label)
