@@ -16,6 +16,10 @@ distance cost, after Chevaleyre, "Theoretical analysis of the multi-agent patrol
 problem", IAT 2004, and Machado et al., MABS 2002), keeps that target until the
 cell is seen (by anyone it hears of) or leaves its region, and picks again.
 Cells in or near no-fly zones are never targets and the pilot flies around them.
+With ``border_weight`` > 0 the idleness of a cell at depth d into the corridor counts
+``1 + border_weight * exp(-d / border_band_m)`` times (a priority-weighted idleness):
+every intruder crosses the border band first, so looking there more often finds
+intruders sooner after they enter, at the price of looking less often deeper in.
 
 Flight: patrol AGL 80 m (112 m camera swath at the 70 degree FOV, one knowledge cell
 wide, above the 70 m mast; per-frame detection there, :func:`twin.sensing.detectability`,
@@ -42,6 +46,8 @@ class IdlenessParams:
     forget_s: float = 10.0  # a neighbour not heard for this long is dropped from the partition
     idleness_cap_tau: float = 2.0  # idleness above cap * tau counts as cap * tau (never-seen cells)
     travel_weight: float = 0.5  # seconds of idleness traded per second of flight to the cell
+    border_weight: float = 0.0  # a cell at the border counts its idleness (1 + this) times (module doc)
+    border_band_m: float = 250.0  # ... and the extra weight falls off as exp(-depth / band) into the corridor
 
 
 class IdlenessPatroller:
@@ -62,6 +68,8 @@ class IdlenessPatroller:
         ok = o.knowledge_corridor & ~in_boxes(centers, self.pilot.boxes)
         self.cells = np.nonzero(ok)[0]
         self.centers = centers[self.cells]
+        depth_m = np.maximum(self.centers[:, 1] - self.pilot.map.border_y(self.centers[:, 0]), 0.0)
+        self.weight = 1.0 + p.border_weight * np.exp(-depth_m / p.border_band_m)
         self.tau_s = o.revisit_window_s
         self.reach_m = 0.5 * o.knowledge_grid.cell_m
         n = self.pilot.n
@@ -97,7 +105,7 @@ class IdlenessPatroller:
             region, d_me = self._region(i, o)
         know = o.knowledge_last_seen[i, self.cells[region]]
         idle = np.minimum(o.t_s - know, p.idleness_cap_tau * self.tau_s)
-        score = idle - p.travel_weight * d_me[region] / self.pilot.speed_mps
+        score = self.weight[region] * idle - p.travel_weight * d_me[region] / self.pilot.speed_mps
         return int(region[np.argmax(score)])
 
     def act(self, obs, env):

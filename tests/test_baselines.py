@@ -230,3 +230,24 @@ def test_active_confirmation_stays_above_a_mast_near_the_drone_or_the_track():
     far = pilot.confirming(0, _with_track(o, mast + [250.0, 150.0], known_by=(0,)))
     assert near[2] == 0.0 and near[0] < 0  # toward the track by the mast, holding the height over its top
     assert far[2] < 0  # away from masts it descends to confirm_agl_m
+
+
+def test_idleness_border_weight_pulls_targets_towards_the_border():
+    """All cells equally stale: without border weight the drone takes a cell near itself, with it a cell at the
+    border (whose idleness counts 1 + border_weight times there, falling off as exp(-depth / band))."""
+    from agents.idleness import IdlenessParams
+
+    env = twin.make_env("normal", n_drones=4, max_steps=20)
+    env.reset(seed=0)
+    o = env.oracle()
+    stale = dataclasses.replace(o, knowledge_last_seen=np.full_like(o.knowledge_last_seen, o.t_s - 200.0))
+    depth = {}
+    for w in (0.0, 3.0):
+        pol = IdlenessPatroller(IdlenessParams(border_weight=w))
+        pol.reset(env, seed=0)
+        xy = pol.centers[pol._choose(0, stale)]
+        depth[w] = float(xy[1] - pol.pilot.map.border_y(xy[0]))
+        d = np.maximum(pol.centers[:, 1] - pol.pilot.map.border_y(pol.centers[:, 0]), 0.0)
+        np.testing.assert_allclose(pol.weight, 1.0 + w * np.exp(-d / 250.0))
+    base_depth = float(o.pos_m[0, 1] - env.map.border_y(o.pos_m[0, 0]))
+    assert depth[3.0] < 120.0 < base_depth - 200.0 and abs(depth[0.0] - base_depth) < 120.0, (depth, base_depth)
