@@ -49,6 +49,16 @@ class IdlenessParams:
     border_weight: float = 0.0  # a cell at the border counts its idleness (1 + this) times (module doc)
     border_band_m: float = 250.0  # ... and the extra weight falls off as exp(-depth / band) into the corridor
 
+    def check(self) -> None:
+        """ValueError naming the first parameter out of its range."""
+        for name, ok, want in (("forget_s", self.forget_s >= 0, ">= 0"), ("idleness_cap_tau", self.idleness_cap_tau > 0,
+                               "> 0"), ("travel_weight", self.travel_weight >= 0, ">= 0"),
+                               ("border_weight", self.border_weight >= 0, ">= 0"),
+                               ("border_band_m", self.border_band_m > 0, "> 0")):
+            value = getattr(self, name)
+            if not (ok and np.isfinite(value)):
+                raise ValueError(f"idleness parameter {name} is {value}, expected a finite number {want}")
+
 
 class IdlenessPatroller:
     """Each drone: go to the stalest reachable cell of its own Voronoi region."""
@@ -61,6 +71,7 @@ class IdlenessPatroller:
 
     def reset(self, env, seed: int | None = None) -> None:
         p = self.params
+        p.check()
         self.pilot = Pilot(env, p.flight)
         o = env.oracle()
         kx, ky = o.knowledge_grid.centers()

@@ -78,7 +78,8 @@ def split_overrides(setting: list[tuple[str, object]]) -> tuple[dict, dict]:
 
 
 def set_policy_params(policy, params: dict) -> None:
-    """Set dotted attributes on ``policy.params`` (or the policy itself); ValueError if unknown."""
+    """Set dotted attributes on ``policy.params`` (or the policy itself); ValueError if unknown, or if
+    the params' own ``check()`` (where they have one) finds a value out of range."""
     for dotted, value in params.items():
         obj = getattr(policy, "params", policy)
         parts = dotted.split(".")
@@ -96,6 +97,9 @@ def set_policy_params(policy, params: dict) -> None:
                 raise ValueError(f"policy '{policy.name}' parameter '{dotted}' is a number "
                                  f"({type(old).__name__}), not {value!r}") from None
         setattr(obj, parts[-1], value)
+    check = getattr(getattr(policy, "params", None), "check", None)
+    if params and check is not None:
+        check()
 
 
 def build_env(key: EpisodeKey):
