@@ -51,12 +51,12 @@ class IdlenessParams:
 
     def check(self) -> None:
         """ValueError naming the first parameter out of its range."""
-        for name, ok, want in (("forget_s", self.forget_s >= 0, ">= 0"), ("idleness_cap_tau", self.idleness_cap_tau > 0,
-                               "> 0"), ("travel_weight", self.travel_weight >= 0, ">= 0"),
-                               ("border_weight", self.border_weight >= 0, ">= 0"),
-                               ("border_band_m", self.border_band_m > 0, "> 0")):
+        positive = ("idleness_cap_tau", "border_band_m")
+        for name in ("forget_s", "idleness_cap_tau", "travel_weight", "border_weight", "border_band_m"):
             value = getattr(self, name)
+            ok = value > 0 if name in positive else value >= 0
             if not (ok and np.isfinite(value)):
+                want = "> 0" if name in positive else ">= 0"
                 raise ValueError(f"idleness parameter {name} is {value}, expected a finite number {want}")
 
 

@@ -47,8 +47,8 @@ def summary(label: str, s: dict, window: int) -> str:
     rate = s.get("charts/agent_steps_per_s", [])
     steps = max((e[0] for e in rate), default=0)
     wall = (max(e[2] for e in rate) - min(e[2] for e in rate)) if rate else float("nan")
-    last = float(rolling([e[1] for e in cov], window)[-1]) if cov else float("nan")
-    best = float(rolling([e[1] for e in cov], window).max()) if cov else float("nan")
+    mean = rolling([e[1] for e in cov], window) if cov else np.full(1, np.nan)
+    last, best = float(mean[-1]), float(mean.max())
     ev = s.get("eval/coverage_pct", [])
     last_eval = f"{ev[-1][1]:.1f}" if ev else "n/a"
     return (f"| {label} | {steps:,} | {wall / 60:.1f} | {np.mean([e[1] for e in rate]) if rate else float('nan'):,.0f} "
