@@ -20,6 +20,16 @@ With ``border_weight`` > 0 the idleness of a cell at depth d into the corridor c
 ``1 + border_weight * exp(-d / border_band_m)`` times (a priority-weighted idleness):
 every intruder crosses the border band first, so looking there more often finds
 intruders sooner after they enter, at the price of looking less often deeper in.
+The extra weight also follows the map's crossing hot-spots (``map.entry_x_m`` and
+``map.entry_weight``: the scenario's ``entry_points`` and the map builder's, the prior
+an operator briefs a patrol with): a cell at along-border position x and depth d
+counts ``entry_weight * h(x) * exp(-d / border_band_m)`` more, where h is the
+hot-spots' weight-mixed Gaussian bump (``entry_spread_m`` wide) scaled to 1 at its
+peak. This is on by default (``entry_weight`` 10): on the camera over 10 seeds it
+raised detection from 78.0 to 90.2 % in ``normal`` and from 67.4 to 80.7 % in
+``adversarial`` for 2.6 and 6.3 points of coverage (docs/detector.md); 0 gives the
+plain idleness patrol, which covers the most. In the twin intruders do cross at the
+hot-spots, so the prior is exact here; a real briefing is not.
 
 Flight: patrol AGL 80 m (112 m camera swath at the 70 degree FOV, one knowledge cell
 wide, above the 70 m mast; per-frame detection there, :func:`twin.sensing.detectability`,
@@ -48,11 +58,15 @@ class IdlenessParams:
     travel_weight: float = 0.5  # seconds of idleness traded per second of flight to the cell
     border_weight: float = 0.0  # a cell at the border counts its idleness (1 + this) times (module doc)
     border_band_m: float = 250.0  # ... and the extra weight falls off as exp(-depth / band) into the corridor
+    entry_weight: float = 10.0  # a border cell at the busiest hot-spot counts its idleness 1 + this times (doc)
+    entry_spread_m: float = 100.0  # standard deviation of each hot-spot's bump along the border
 
     def check(self) -> None:
         """ValueError naming the first parameter out of its range."""
-        positive = ("idleness_cap_tau", "border_band_m")
-        for name in ("forget_s", "idleness_cap_tau", "travel_weight", "border_weight", "border_band_m"):
+        positive = ("idleness_cap_tau", "border_band_m", "entry_spread_m")
+        names = ("forget_s", "idleness_cap_tau", "travel_weight", "border_weight", "border_band_m",
+                 "entry_weight", "entry_spread_m")
+        for name in names:
             value = getattr(self, name)
             ok = value > 0 if name in positive else value >= 0
             if not (ok and np.isfinite(value)):
@@ -80,7 +94,7 @@ class IdlenessPatroller:
         self.cells = np.nonzero(ok)[0]
         self.centers = centers[self.cells]
         depth_m = np.maximum(self.centers[:, 1] - self.pilot.map.border_y(self.centers[:, 0]), 0.0)
-        self.weight = 1.0 + p.border_weight * np.exp(-depth_m / p.border_band_m)
+        self.weight = 1.0 + self._border_bonus(self.centers[:, 0], depth_m)
         self.tau_s = o.revisit_window_s
         self.reach_m = 0.5 * o.knowledge_grid.cell_m
         n = self.pilot.n
@@ -89,6 +103,16 @@ class IdlenessPatroller:
         self.target = np.full(n, -1, dtype=np.int64)
         self.target_seen = np.zeros(n)
         self.index = {a: i for i, a in enumerate(env.possible_agents)}
+
+    def _border_bonus(self, x_m: np.ndarray, depth_m: np.ndarray) -> np.ndarray:
+        """The extra weight of cells at along-border position x and depth d (module doc)."""
+        p, m = self.params, self.pilot.map
+        bonus = np.full(len(x_m), p.border_weight)
+        if p.entry_weight > 0 and len(m.entry_x_m):
+            z = (x_m[:, None] - m.entry_x_m[None]) / p.entry_spread_m
+            hot = np.exp(-0.5 * z**2) @ m.entry_weight
+            bonus = bonus + p.entry_weight * hot / hot.max()
+        return bonus * np.exp(-depth_m / p.border_band_m)
 
     def _listen(self, o) -> None:
         for i in np.nonzero(o.alive)[0]:

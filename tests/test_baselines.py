@@ -233,8 +233,9 @@ def test_active_confirmation_stays_above_a_mast_near_the_drone_or_the_track():
 
 
 def test_idleness_border_weight_pulls_targets_towards_the_border():
-    """All cells equally stale: without border weight the drone takes a cell near itself, with it a cell at the
-    border (whose idleness counts 1 + border_weight times there, falling off as exp(-depth / band))."""
+    """All cells equally stale, no hot-spot weight: without border weight the drone takes a cell near itself, with
+    it a cell at the border (whose idleness counts 1 + border_weight times there, falling off as exp(-depth /
+    band))."""
     from agents.idleness import IdlenessParams
 
     env = twin.make_env("normal", n_drones=4, max_steps=20)
@@ -243,7 +244,7 @@ def test_idleness_border_weight_pulls_targets_towards_the_border():
     stale = dataclasses.replace(o, knowledge_last_seen=np.full_like(o.knowledge_last_seen, o.t_s - 200.0))
     depth = {}
     for w in (0.0, 3.0):
-        pol = IdlenessPatroller(IdlenessParams(border_weight=w))
+        pol = IdlenessPatroller(IdlenessParams(border_weight=w, entry_weight=0.0))
         pol.reset(env, seed=0)
         xy = pol.centers[pol._choose(0, stale)]
         depth[w] = float(xy[1] - pol.pilot.map.border_y(xy[0]))
@@ -251,3 +252,31 @@ def test_idleness_border_weight_pulls_targets_towards_the_border():
         np.testing.assert_allclose(pol.weight, 1.0 + w * np.exp(-d / 250.0))
     base_depth = float(o.pos_m[0, 1] - env.map.border_y(o.pos_m[0, 0]))
     assert depth[3.0] < 120.0 < base_depth - 200.0 and abs(depth[0.0] - base_depth) < 120.0, (depth, base_depth)
+
+
+def test_idleness_entry_weight_follows_the_hot_spots():
+    """entry_weight adds a bump at each of the map's crossing hot-spots, mixed by their weights and scaled to
+    entry_weight at the busiest; with every cell equally stale the drone's target moves to a border cell near a
+    hot-spot."""
+    from agents.idleness import IdlenessParams
+
+    env = twin.make_env("normal", n_drones=4, max_steps=20)
+    env.reset(seed=0)
+    o = env.oracle()
+    m = env.map
+    stale = dataclasses.replace(o, knowledge_last_seen=np.full_like(o.knowledge_last_seen, o.t_s - 200.0))
+    pol = IdlenessPatroller(IdlenessParams(entry_weight=4.0, entry_spread_m=100.0))
+    pol.reset(env, seed=0)
+    x, y = pol.centers[:, 0], pol.centers[:, 1]
+    depth = np.maximum(y - m.border_y(x), 0.0)
+    hot = np.exp(-0.5 * ((x[:, None] - m.entry_x_m[None]) / 100.0) ** 2) @ m.entry_weight
+    np.testing.assert_allclose(pol.weight, 1.0 + 4.0 * hot / hot.max() * np.exp(-depth / 250.0))
+    busiest = m.entry_x_m[np.argmax(m.entry_weight)]
+    at_border = depth < o.knowledge_grid.cell_m
+    near_busiest = at_border & (np.abs(x - busiest) <= o.knowledge_grid.cell_m)
+    assert near_busiest.any() and pol.weight[near_busiest].min() > 3.5  # 1 + 4 exp(-depth / band) h(x)
+    far = at_border & (np.abs(x[:, None] - m.entry_x_m[None]).min(1) > 500.0)
+    assert far.any() and pol.weight[far].max() < 1.01  # away from every hot-spot it is plain idleness
+    xy = pol.centers[pol._choose(0, stale)]
+    gap = np.abs(xy[0] - m.entry_x_m).min()
+    assert xy[1] - m.border_y(xy[0]) < 120.0 and gap < 200.0, (xy, gap)

@@ -198,6 +198,7 @@ def test_failing_episode_is_reported_not_fatal(tmp_path, monkeypatch, capsys):
     (["--policies", "random", "--sweep", "policy.flight.patrol_agl_m=60"], ["random", "patrol_agl_m"]),
     (["--policies", "idleness", "--sweep", "policy.border_band_m=0"], ["border_band_m", "> 0"]),
     (["--policies", "idleness", "--sweep", "policy.border_weight=-1"], ["border_weight", ">= 0"]),
+    (["--policies", "idleness", "--sweep", "policy.entry_spread_m=0"], ["entry_spread_m", "> 0"]),
     (["--policies", "rule", "--seeds", "x"], ["--seeds"]),
     (["--policies", "rule", "--sweep", "wind.mean_speed_mps"], ["--sweep", "KEY=VALUE"]),
     (["--policies", "rule", "--sweep", "=1,2"], ["--sweep", "non-empty KEY"]),

@@ -351,8 +351,8 @@ def test_shipped_policy_flies_any_swarm_size():
 
 @pytest.mark.slow
 def test_shipped_policy_patrols_like_the_strong_baseline():
-    # measured (analytic sensor, normal, 500 s, seed 7): 89.5 vs 90.1 % coverage at 79.0 m, none lost; on the
-    # camera over 10 seeds of normal it covers 90.8 vs 91.5 % (docs/results.md)
+    # measured (analytic sensor, normal, 500 s, seed 7): 89.5 % coverage at 79.0 m, none lost, against 87.6 %
+    # for idleness with its hot-spot weight (90.1 % without it); camera, 10 seeds of normal: docs/results.md
     from agents.episode import run_episode
 
     got = {}
