@@ -23,10 +23,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.stats import binom
 
 from twin.footprint import half_width_m
 from twin.observation import ObservationCodec
 from twin.records import TRACK_STATES
+from twin.sensing import detectability
 
 PATROL, RETURN, CHARGE = 0, 1, 2
 MAST_CLEARANCE_M = 10.0  # a drone confirming near a mast stays this far above its top
@@ -88,6 +90,7 @@ class FlightParams:
     """How the classical baselines fly; shared by rule, central and idleness."""
 
     patrol_agl_m: float = 80.0  # camera swath 112 m at the default 70 degree FOV; above the 70 m mast
+    weather_agl: bool = True  # fly lower where the forecast makes confirming a look less likely (patrol_height_m)
     agl_stagger_m: float = 2.0  # drone i flies (i mod 5) * this higher: no two share an altitude
     speed_mps: float = 0.0  # patrol ground speed; 0 means the rotor model's minimum-power speed
     reserve_frac: float = 0.10  # battery fraction kept on landing
@@ -101,9 +104,29 @@ class FlightParams:
     confirm_dwell_s: float = 30.0  # give a track up after this long over it (a decoy, or gone)
 
 
-def lane_spacing_m(params: FlightParams, fov_deg: float) -> float:
-    """One camera swath at the patrol AGL with the scenario's square field of view ``sensor.fov_deg``."""
-    return float(2.0 * half_width_m(params.patrol_agl_m, fov_deg))
+AGL_LADDER_STEP_M = 10.0  # patrol heights weather_agl chooses among: patrol_agl_m, 10 m lower, ...
+AGL_LADDER_RUNGS = 5
+
+
+def patrol_height_m(params: FlightParams, scenario) -> float:
+    """The patrol AGL: ``patrol_agl_m``, or with ``weather_agl`` the rung of a ladder down from it (10 m steps, 5
+    rungs) where the ground a drone can confirm per second peaks: swath width x P(at least ``tracking.confirm_m``
+    hits in ``confirm_n`` looks) at the forecast's per-frame detection (:func:`twin.sensing.detectability`).
+    It reads 79 m in continuous height in ``normal``'s clear air and 58 m in ``storm``'s fog and rain, so the
+    ladder keeps 80 m in the one and takes 60 m in the other; ties keep the higher rung."""
+    if not params.weather_agl:
+        return float(params.patrol_agl_m)
+    rungs = params.patrol_agl_m - AGL_LADDER_STEP_M * np.arange(AGL_LADDER_RUNGS)
+    rungs = rungs[rungs > 0.0]
+    t = scenario.tracking
+    p = np.clip(scenario.sensor.p_max * detectability(scenario, rungs), 0.0, 1.0)
+    rate = rungs * binom.sf(t.confirm_m - 1, t.confirm_n, p)
+    return float(rungs[np.argmax(rate)])
+
+
+def lane_spacing_m(agl_m: float, fov_deg: float) -> float:
+    """One camera swath at ``agl_m`` with the scenario's square field of view ``sensor.fov_deg``."""
+    return float(2.0 * half_width_m(agl_m, fov_deg))
 
 
 def no_fly_boxes(border_map, margin_m: float) -> np.ndarray:
@@ -217,7 +240,8 @@ class Pilot:
         self.speed_mps = params.speed_mps if params.speed_mps > 0 else o.cruise_speed_mps
         self.boxes = no_fly_boxes(o.map, params.no_fly_margin_m)
         self.inner_boxes = [no_fly_boxes(o.map, m) for m in (0.5 * params.no_fly_margin_m, 0.0)]
-        self.agl_m = params.patrol_agl_m + (np.arange(self.n) % 5) * params.agl_stagger_m
+        self.patrol_agl_m = patrol_height_m(params, sc)
+        self.agl_m = self.patrol_agl_m + (np.arange(self.n) % 5) * params.agl_stagger_m
         self.mode = np.full(self.n, PATROL, dtype=np.int8)
         self.confirm_since: dict[tuple[int, int], float] = {}  # (drone, track id): when it went to re-look
         self.prev_wh = o.battery_wh.copy()
@@ -365,7 +389,7 @@ class RulePatrol:
         self.pilot = Pilot(env, self.params.flight)
         o = env.oracle()
         n, length = self.pilot.n, o.map.length_m
-        spacing = lane_spacing_m(self.params.flight, env.scenario.sensor.fov_deg)
+        spacing = lane_spacing_m(self.pilot.patrol_agl_m, env.scenario.sensor.fov_deg)
         edges = np.linspace(0.0, length, n + 1)
         self.routes = [WaypointRoute(lawnmower(o.map, edges[i], edges[i + 1], spacing, self.pilot.boxes))
                        for i in range(n)]

@@ -47,7 +47,7 @@ class CentralControl:
         self.pilot = Pilot(env, self.params.flight)
         o = env.oracle()
         self.map = o.map
-        self.spacing_m = lane_spacing_m(self.params.flight, env.scenario.sensor.fov_deg)
+        self.spacing_m = lane_spacing_m(self.pilot.patrol_agl_m, env.scenario.sensor.fov_deg)
         n = self.pilot.n
         self.routes: list[WaypointRoute | None] = [None] * n
         self.pending: list[WaypointRoute | None] = [None] * n

@@ -33,7 +33,8 @@ hot-spots, so the prior is exact here; a real briefing is not.
 
 Flight: patrol AGL 80 m (112 m camera swath at the 70 degree FOV, one knowledge cell
 wide, above the 70 m mast; per-frame detection there, :func:`twin.sensing.detectability`,
-is 79 % of its best-altitude value in clear air with the default sensor), ground speed
+is 79 % of its best-altitude value in clear air with the default sensor), lower in fog
+and rain (:func:`agents.baselines.patrol_height_m`: 60 m in ``storm``), ground speed
 12 m/s, above the 9.3 m/s minimum-power speed: it draws 96 W against 91 W but sweeps
 30 % more ground per second, and a 1200 s episode uses under half the battery. Every
 drone broadcasts every step (its knowledge is worth the 2 W). Battery returns as in :class:`agents.baselines.Pilot`.

@@ -280,3 +280,23 @@ def test_idleness_entry_weight_follows_the_hot_spots():
     xy = pol.centers[pol._choose(0, stale)]
     gap = np.abs(xy[0] - m.entry_x_m).min()
     assert xy[1] - m.border_y(xy[0]) < 120.0 and gap < 200.0, (xy, gap)
+
+
+def test_patrol_height_comes_down_the_ladder_in_fog():
+    """weather_agl: the ladder rung (80, 70, ... m) where swath x P(confirm_m of confirm_n hits) peaks; 80 m in
+    normal's clear air, 60 m in storm's fog and rain, never higher in thicker fog; off, the configured height."""
+    from agents.baselines import FlightParams, Pilot, patrol_height_m
+
+    normal, storm = (twin.make_env(s, n_drones=4, max_steps=20) for s in ("normal", "storm"))
+    fp = FlightParams()
+    assert patrol_height_m(fp, normal.scenario) == 80.0 and patrol_height_m(fp, storm.scenario) == 60.0
+    assert patrol_height_m(dataclasses.replace(fp, weather_agl=False), storm.scenario) == 80.0
+    heights = []
+    for vis in (10_000.0, 2_000.0, 800.0, 300.0):
+        weather = dataclasses.replace(normal.scenario.weather, visibility_m=vis)
+        sc = dataclasses.replace(normal.scenario, weather=weather)
+        heights.append(patrol_height_m(fp, sc))
+    assert heights == sorted(heights, reverse=True) and heights[0] == 80.0 and heights[-1] < 60.0, heights
+    storm.reset(seed=0)
+    pilot = Pilot(storm, fp)
+    assert pilot.patrol_agl_m == 60.0 and pilot.agl_m.min() == 60.0

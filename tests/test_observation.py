@@ -64,8 +64,8 @@ def test_env_observations_decode_to_the_world_state():
 
 def test_lane_spacing_follows_the_sensor_fov():
     fp = FlightParams()
-    assert lane_spacing_m(fp, 70.0) == pytest.approx(2 * 80.0 * np.tan(np.deg2rad(35.0)), rel=1e-12)
-    assert lane_spacing_m(fp, 90.0) == pytest.approx(160.0)
+    assert lane_spacing_m(fp.patrol_agl_m, 70.0) == pytest.approx(2 * 80.0 * np.tan(np.deg2rad(35.0)), rel=1e-12)
+    assert lane_spacing_m(fp.patrol_agl_m, 90.0) == pytest.approx(160.0)
     env = twin.make_env("normal", n_drones=4, **{"sensor.fov_deg": 90.0})
     env.reset(seed=0)
     pol = CentralControl()
