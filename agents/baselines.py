@@ -20,11 +20,13 @@ that follow the curved border, spaced one camera swath apart.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.stats import binom
 
+from twin.config import WeatherConfig
 from twin.footprint import half_width_m
 from twin.observation import ObservationCodec
 from twin.records import TRACK_STATES
@@ -90,7 +92,7 @@ class FlightParams:
     """How the classical baselines fly; shared by rule, central and idleness."""
 
     patrol_agl_m: float = 80.0  # camera swath 112 m at the default 70 degree FOV; above the 70 m mast
-    weather_agl: bool = True  # fly lower where the forecast makes confirming a look less likely (patrol_height_m)
+    weather_agl: bool = True  # patrol_agl_m is for clear air: lower in fog and rain (patrol_height_m)
     agl_stagger_m: float = 2.0  # drone i flies (i mod 5) * this higher: no two share an altitude
     speed_mps: float = 0.0  # patrol ground speed; 0 means the rotor model's minimum-power speed
     reserve_frac: float = 0.10  # battery fraction kept on landing
@@ -104,24 +106,32 @@ class FlightParams:
     confirm_dwell_s: float = 30.0  # give a track up after this long over it (a decoy, or gone)
 
 
-AGL_LADDER_STEP_M = 10.0  # patrol heights weather_agl chooses among: patrol_agl_m, 10 m lower, ...
-AGL_LADDER_RUNGS = 5
+AGL_STEP_M = 10.0  # weather_agl moves the patrol height in steps of this
+
+
+def best_confirm_agl_m(scenario, weather=None) -> float:
+    """The height (0.5 m grid) where the ground a drone can confirm per second peaks: swath width x P(at least
+    ``tracking.confirm_m`` hits in ``confirm_n`` looks) at the per-frame detection of ``weather`` (default the
+    scenario's; :func:`twin.sensing.detectability`). 79.5 m in the default clear air, 57.5 m in ``storm``'s fog
+    and rain (swath x per-frame detection alone peaks at 80 m there: the confirmation brings it down)."""
+    if weather is not None:
+        scenario = dataclasses.replace(scenario, weather=weather)
+    agl = np.arange(5.0, 400.0, 0.5)
+    p = np.clip(scenario.sensor.p_max * detectability(scenario, agl), 0.0, 1.0)
+    t = scenario.tracking
+    return float(agl[np.argmax(agl * binom.sf(t.confirm_m - 1, t.confirm_n, p))])
 
 
 def patrol_height_m(params: FlightParams, scenario) -> float:
-    """The patrol AGL: ``patrol_agl_m``, or with ``weather_agl`` the rung of a ladder down from it (10 m steps, 5
-    rungs) where the ground a drone can confirm per second peaks: swath width x P(at least ``tracking.confirm_m``
-    hits in ``confirm_n`` looks) at the forecast's per-frame detection (:func:`twin.sensing.detectability`).
-    It reads 79 m in continuous height in ``normal``'s clear air and 58 m in ``storm``'s fog and rain, so the
-    ladder keeps 80 m in the one and takes 60 m in the other; ties keep the higher rung."""
+    """The patrol AGL: ``patrol_agl_m`` is the height for clear air (the default weather); with ``weather_agl``
+    it is scaled by :func:`best_confirm_agl_m` in the scenario's weather over that in clear air (never up),
+    the drop rounded to 10-m steps. So weather near the default leaves it as set, and ``storm`` (57.5 against
+    79.5 m) flies 80 m as 60 m."""
     if not params.weather_agl:
         return float(params.patrol_agl_m)
-    rungs = params.patrol_agl_m - AGL_LADDER_STEP_M * np.arange(AGL_LADDER_RUNGS)
-    rungs = rungs[rungs > 0.0]
-    t = scenario.tracking
-    p = np.clip(scenario.sensor.p_max * detectability(scenario, rungs), 0.0, 1.0)
-    rate = rungs * binom.sf(t.confirm_m - 1, t.confirm_n, p)
-    return float(rungs[np.argmax(rate)])
+    ratio = best_confirm_agl_m(scenario) / best_confirm_agl_m(scenario, WeatherConfig())
+    drop_m = params.patrol_agl_m * max(0.0, 1.0 - ratio)
+    return float(params.patrol_agl_m - AGL_STEP_M * np.round(drop_m / AGL_STEP_M))
 
 
 def lane_spacing_m(agl_m: float, fov_deg: float) -> float:

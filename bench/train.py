@@ -47,10 +47,16 @@ def throughput(algo: str, n: int, steps: int, seed: int = 0, envs: int | None = 
     return steps / wall
 
 
+# time-to-baseline is about coverage: idleness flies its coverage-first settings (docs/results.md), not its
+# detection-first defaults, so the bar is the highest coverage a baseline reaches
+COVERAGE_FIRST = {"idleness": {"entry_weight": 0.0, "flight.weather_agl": False}}
+
+
 def baseline_coverage(names: list[str], seeds: list[int]) -> dict[str, float]:
     import twin
     from agents import PolicyError, make_policy
     from agents.episode import run_episode
+    from bordertwin.evaluation.grid import set_policy_params
 
     out = {}
     for name in names:
@@ -61,6 +67,7 @@ def baseline_coverage(names: list[str], seeds: list[int]) -> dict[str, float]:
                 pol = make_policy(name, env)
             except PolicyError:
                 break
+            set_policy_params(pol, COVERAGE_FIRST.get(name, {}))
             vals.append(run_episode(env, pol, seed=s)["coverage_pct"])
         if vals:
             out[name] = float(np.mean(vals))

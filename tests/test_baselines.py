@@ -282,21 +282,24 @@ def test_idleness_entry_weight_follows_the_hot_spots():
     assert xy[1] - m.border_y(xy[0]) < 120.0 and gap < 200.0, (xy, gap)
 
 
-def test_patrol_height_comes_down_the_ladder_in_fog():
-    """weather_agl: the ladder rung (80, 70, ... m) where swath x P(confirm_m of confirm_n hits) peaks; 80 m in
-    normal's clear air, 60 m in storm's fog and rain, never higher in thicker fog; off, the configured height."""
-    from agents.baselines import FlightParams, Pilot, patrol_height_m
+def test_patrol_height_comes_down_in_fog():
+    """weather_agl: patrol_agl_m scaled by the best confirming height in this weather over that in clear air,
+    in 10-m steps: 80 m in normal's clear air (whatever height is set), 60 m in storm's fog and rain, lower in
+    thicker fog; off, the configured height."""
+    from agents.baselines import FlightParams, Pilot, best_confirm_agl_m, patrol_height_m
 
     normal, storm = (twin.make_env(s, n_drones=4, max_steps=20) for s in ("normal", "storm"))
     fp = FlightParams()
+    assert best_confirm_agl_m(normal.scenario) == 79.5 and best_confirm_agl_m(storm.scenario) == 57.5
     assert patrol_height_m(fp, normal.scenario) == 80.0 and patrol_height_m(fp, storm.scenario) == 60.0
     assert patrol_height_m(dataclasses.replace(fp, weather_agl=False), storm.scenario) == 80.0
+    assert patrol_height_m(dataclasses.replace(fp, patrol_agl_m=100.0), normal.scenario) == 100.0
+    assert patrol_height_m(dataclasses.replace(fp, patrol_agl_m=100.0), storm.scenario) == 70.0
     heights = []
-    for vis in (10_000.0, 2_000.0, 800.0, 300.0):
+    for vis in (20_000.0, 10_000.0, 2_000.0, 800.0, 300.0):
         weather = dataclasses.replace(normal.scenario.weather, visibility_m=vis)
-        sc = dataclasses.replace(normal.scenario, weather=weather)
-        heights.append(patrol_height_m(fp, sc))
-    assert heights == sorted(heights, reverse=True) and heights[0] == 80.0 and heights[-1] < 60.0, heights
+        heights.append(patrol_height_m(fp, dataclasses.replace(normal.scenario, weather=weather)))
+    assert heights == sorted(heights, reverse=True) and heights[:2] == [80.0, 80.0] and heights[-1] < 60.0, heights
     storm.reset(seed=0)
     pilot = Pilot(storm, fp)
     assert pilot.patrol_agl_m == 60.0 and pilot.agl_m.min() == 60.0
