@@ -284,8 +284,8 @@ def test_idleness_entry_weight_follows_the_hot_spots():
 
 def test_patrol_height_comes_down_in_fog():
     """weather_agl: patrol_agl_m scaled by the best confirming height in this weather over that in clear air,
-    in 10-m steps: 80 m in normal's clear air (whatever height is set), 60 m in storm's fog and rain, lower in
-    thicker fog; off, the configured height."""
+    in 10-m steps: as set in normal's clear air (80 m, or 100 m when set so), 80 m as 60 m in storm's fog and
+    rain, lower in thicker fog, never higher in clearer air; off, the configured height."""
     from agents.baselines import FlightParams, Pilot, best_confirm_agl_m, patrol_height_m
 
     normal, storm = (twin.make_env(s, n_drones=4, max_steps=20) for s in ("normal", "storm"))
