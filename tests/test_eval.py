@@ -199,6 +199,7 @@ def test_failing_episode_is_reported_not_fatal(tmp_path, monkeypatch, capsys):
     (["--policies", "idleness", "--sweep", "policy.border_band_m=0"], ["border_band_m", "> 0"]),
     (["--policies", "idleness", "--sweep", "policy.border_weight=-1"], ["border_weight", ">= 0"]),
     (["--policies", "idleness", "--sweep", "policy.entry_spread_m=0"], ["entry_spread_m", "> 0"]),
+    (["--policies", "idleness", "--sweep", "policy.flight.weather_agl=no"], ["weather_agl", "true or false"]),
     (["--policies", "rule", "--seeds", "x"], ["--seeds"]),
     (["--policies", "rule", "--sweep", "wind.mean_speed_mps"], ["--sweep", "KEY=VALUE"]),
     (["--policies", "rule", "--sweep", "=1,2"], ["--sweep", "non-empty KEY"]),

@@ -90,7 +90,11 @@ def set_policy_params(policy, params: dict) -> None:
         if not hasattr(obj, parts[-1]):
             raise ValueError(f"policy '{policy.name}' has no parameter '{dotted}'")
         old = getattr(obj, parts[-1])
-        if isinstance(old, int | float):
+        if isinstance(old, bool):
+            if not isinstance(value, bool):
+                raise ValueError(f"policy '{policy.name}' parameter '{dotted}' is a switch (true or false), "
+                                 f"not {value!r}")
+        elif isinstance(old, int | float):
             try:
                 value = type(old)(value)
             except (TypeError, ValueError):
