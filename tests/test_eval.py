@@ -62,6 +62,19 @@ def test_report_pools_the_scenarios_paired_by_scenario_and_seed(tmp_path):
     assert "pooled" not in single
 
 
+def test_not_significant_lists_one_line_per_pair_of_policies(tmp_path):
+    vals = {"idleness": ([80.0, 82.0, 81.0], [40.0, 41.0, 39.0]), "marl": ([81.0, 80.0, 80.5], [40.5, 40.0, 40.2])}
+    recs = [{"policy": pol, "scenario": "m0", "scenario_name": "m0", "seed": seed, "n_drones": 20, "sweep": "",
+             "coverage_pct": cov[seed], "energy_wh_per_drone": wh[seed]}
+            for pol, (cov, wh) in vals.items() for seed in range(3)]
+    text = write_report(tmp_path / "report.md", recs, "cmd", len(recs))
+    lines = [ln for ln in text.split("## Not significant")[1].split("##")[0].splitlines() if ln.startswith("- ")]
+    assert len(lines) == 1, lines  # idleness is best on both columns, neither difference significant
+    p_cov, _ = paired_p(recs[:3], recs[3:], "coverage_pct")
+    assert lines[0].startswith("- m0, 20 drones: idleness is not significantly better than marl (paired t-tests) on ")
+    assert f"Coverage (%) (p = {p_cov:.2f}, n = 3)" in lines[0] and "; Energy (Wh/drone) (p = " in lines[0]
+
+
 def test_grid_outputs_and_pairing(tmp_path):
     out = tmp_path / "ev"
     assert cli("--policies", "random,rule", "--seeds", "2", "--jobs", "1", "--out", str(out), *TINY) == 0

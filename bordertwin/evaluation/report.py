@@ -130,7 +130,7 @@ def _fmt(m: float, h: float) -> str:
     return f"{m:.1f}" if math.isnan(h) else f"{m:.1f} ± {h:.1f}"
 
 
-def _table(cond: dict[str, list], policies: list[str], columns, notes: list[str], label: str) -> list[str]:
+def _table(cond: dict[str, list], policies: list[str], columns, notes: list[tuple], label: str) -> list[str]:
     """One markdown table: a row per policy, a cell per column (mean ± CI; the best bold, † where not
     significantly worse than it; a condition fact, CONDITION_FACTS, as its mean alone)."""
     lines = ["| Policy | " + " | ".join(c[1] for c in columns) + " |",
@@ -151,8 +151,7 @@ def _table(cond: dict[str, list], policies: list[str], columns, notes: list[str]
                 pv, n = paired_p(cond[best], cond[p], metric)
                 if not math.isnan(pv) and pv >= ALPHA:
                     text += " †"
-                    notes.append(f"{label}: {best} is not significantly better than {p} on {title} "
-                                 f"(paired t-test, p = {pv:.2f}, n = {n})")
+                    notes.append((label, best, p, f"{title} (p = {pv:.2f}, n = {n})"))
             cells[p].append(text)
     for p in policies:
         lines.append(f"| {p} | " + " | ".join(cells[p]) + " |")
@@ -162,7 +161,7 @@ def _table(cond: dict[str, list], policies: list[str], columns, notes: list[str]
 POOLED = (*TABLE2[:1], *TABLE2[2:], PATROL[0], *SAFETY[:2])
 
 
-def _pooled(records: list[dict], policies: list[str], notes: list[str]) -> list[str]:
+def _pooled(records: list[dict], policies: list[str], notes: list[tuple]) -> list[str]:
     """Per swarm size and sweep setting over two or more scenarios: every episode of every scenario
     in one table (a folder of generated maps read as one set), paired by (scenario, seed)."""
     by: dict[tuple, dict[str, list]] = defaultdict(lambda: defaultdict(list))
@@ -182,6 +181,16 @@ def _pooled(records: list[dict], policies: list[str], notes: list[str]) -> list[
     return out
 
 
+def _not_significant(notes: list[tuple]) -> list[str]:
+    """One line per (condition, best policy, other policy), listing every column where the best is not
+    significantly better (two-sided paired t-test, p >= ALPHA), in the order the tables show them."""
+    grouped: dict[tuple, list[str]] = defaultdict(list)
+    for label, best, other, item in notes:
+        grouped[(label, best, other)].append(item)
+    return [f"- {label}: {best} is not significantly better than {other} (paired t-tests) on " + "; ".join(items)
+            for (label, best, other), items in grouped.items()]
+
+
 def write_report(path: str | Path, records: list[dict], command: str, total_planned: int,
                  failed: list[dict] = ()) -> str:
     """Write the markdown report; returns its text."""
@@ -199,7 +208,7 @@ def write_report(path: str | Path, records: list[dict], command: str, total_plan
            "less than the revisit window before it, still inside and unseen) left out; strict detection ceiling: "
            "the most the strict accuracy could read, had every intrusion but those been detected "
            "(docs/metrics.md).", ""]
-    notes: list[str] = []
+    notes: list[tuple] = []  # (condition, best, other, 'metric (p, n)'): _not_significant
     by = _group(records)
     names = scenario_labels(records)
     for (sc, n, sw), cond in by.items():
@@ -226,7 +235,7 @@ def write_report(path: str | Path, records: list[dict], command: str, total_plan
         out.append("")
     out += _pooled(records, policies, notes)
     out += ["## Not significant", ""]
-    out += [f"- {n}" for n in notes] or ["- every best-vs-other difference above is significant at p < 0.05"]
+    out += _not_significant(notes) or ["- every best-vs-other difference above is significant at p < 0.05"]
     if failed:
         out += ["", "## Failed episodes (not in the numbers above; `--resume` retries them)", ""]
         out += [f"- {r['policy']} on "
