@@ -33,8 +33,9 @@ from twin.records import TRACK_STATES
 from twin.sensing import detectability
 
 PATROL, RETURN, CHARGE = 0, 1, 2
-MAST_CLEARANCE_M = 10.0  # a drone confirming near a mast stays this far above its top
-MAST_NEAR_M = 100.0  # a mast counts as near within this distance (beyond its radius) of the drone or the track
+OBSTACLE_CLEARANCE_M = 10.0  # a drone near a mast or ridge stays this far above its top
+OBSTACLE_NEAR_M = 100.0  # ... near: within this distance (beyond its radius) of the way the drone flies
+OBSTACLE_LEAD_S = 15.0  # the way ahead: this many seconds at patrol speed (a 60 m climb at 6 m/s takes 10)
 
 
 def _return_to_base(codec: ObservationCodec, o: np.ndarray, reserve: float) -> np.ndarray | None:
@@ -202,6 +203,43 @@ def detour(p: np.ndarray, q: np.ndarray, boxes: np.ndarray, *inner: np.ndarray) 
     return q
 
 
+def obstacle_segments(border_map) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray, np.ndarray]:
+    """The map's masts and ridges as segments: ends (a, b), each (S, 2) (a mast is a segment of length 0), radius
+    (S,) and height above ground (S,), m."""
+    m = border_map
+    a, b = [m.mast_xy.reshape(-1, 2)], [m.mast_xy.reshape(-1, 2)]
+    radius, top = [m.mast_radius_m], [m.mast_height_m]
+    for pts, r, h in m.ridges:
+        pts = np.asarray(pts, dtype=float)
+        a.append(pts[:-1])
+        b.append(pts[1:])
+        radius.append(np.full(len(pts) - 1, float(r)))
+        top.append(np.full(len(pts) - 1, float(h)))
+    return (np.concatenate(a), np.concatenate(b)), np.concatenate(radius), np.concatenate(top)
+
+
+def _point_segment_distances_m(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance from each point p (S, 2) to the segment a-b (S, 2)."""
+    ab = b - a
+    t = np.clip(np.einsum("ij,ij->i", p - a, ab) / np.maximum(np.einsum("ij,ij->i", ab, ab), 1e-12), 0.0, 1.0)
+    return np.linalg.norm(p - (a + t[:, None] * ab), axis=1)
+
+
+def _segment_distances_m(p: np.ndarray, q: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Distance from the segment p-q to each segment a-b (S, 2): 0 where they cross, else the least of the four
+    end-to-segment distances."""
+    pp, qq = np.broadcast_to(p, a.shape), np.broadcast_to(q, a.shape)
+    d = np.minimum.reduce([_point_segment_distances_m(pp, a, b), _point_segment_distances_m(qq, a, b),
+                           _point_segment_distances_m(a, pp, qq), _point_segment_distances_m(b, pp, qq)])
+    crosses = (_turn(pp, qq, a) * _turn(pp, qq, b) < 0) & (_turn(a, b, pp) * _turn(a, b, qq) < 0)
+    return np.where(crosses, 0.0, d)
+
+
+def _turn(o: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """The z of (u - o) x (v - o) per row: its sign says on which side of o-u each v lies."""
+    return (u[:, 0] - o[:, 0]) * (v[:, 1] - o[:, 1]) - (u[:, 1] - o[:, 1]) * (v[:, 0] - o[:, 0])
+
+
 def lawnmower(border_map, x0_m: float, x1_m: float, spacing_m: float, boxes: np.ndarray,
               step_m: float = 50.0) -> np.ndarray:
     """Boustrophedon waypoints (W, 2) over the corridor between x0 and x1.
@@ -250,6 +288,8 @@ class Pilot:
         self.speed_mps = params.speed_mps if params.speed_mps > 0 else o.cruise_speed_mps
         self.boxes = no_fly_boxes(o.map, params.no_fly_margin_m)
         self.inner_boxes = [no_fly_boxes(o.map, m) for m in (0.5 * params.no_fly_margin_m, 0.0)]
+        self.obstacle_ends_m, radius_m, self.obstacle_top_m = obstacle_segments(o.map)
+        self.obstacle_reach_m = radius_m + OBSTACLE_NEAR_M
         self.patrol_agl_m = patrol_height_m(params, sc)
         self.agl_m = self.patrol_agl_m + (np.arange(self.n) % 5) * params.agl_stagger_m
         self.mode = np.full(self.n, PATROL, dtype=np.int8)
@@ -285,20 +325,28 @@ class Pilot:
         return np.array([frac[0], frac[1], np.clip(climb, -1, 1), 1.0 if scan else -1.0, 1.0], dtype=np.float32)
 
     def goto(self, i: int, o, target: np.ndarray, arrive: bool = False, agl_m: float | None = None) -> np.ndarray:
-        """Fly toward ``target`` at patrol speed and AGL (or ``agl_m``), around no-fly boxes, camera on."""
+        """Fly toward ``target`` at patrol speed and AGL (or ``agl_m``), around no-fly boxes, camera on, and
+        above the masts and ridges near the way ahead (:meth:`obstacle_floor_agl_m`)."""
         pos = o.pos_m[i]
         aim = detour(pos, np.asarray(target, dtype=float), self.boxes, *self.inner_boxes)
         d = aim - pos
         dist = float(np.linalg.norm(d))
         speed = self.speed_mps if not arrive else min(self.speed_mps, 0.5 * dist)
         v = d / dist * speed if dist > 1e-6 else np.zeros(2)
-        climb = ((self.agl_m[i] if agl_m is None else agl_m) - o.agl_m[i]) / (2.0 * self.max_climb_mps)
-        return self._action(v, climb, scan=True)
+        way_end = aim if arrive else self._ahead(pos, aim)  # a point to stop over: all the way to it counts
+        want = max(self.agl_m[i] if agl_m is None else agl_m, self.obstacle_floor_agl_m(pos, way_end))
+        return self._action(v, (want - o.agl_m[i]) / (2.0 * self.max_climb_mps), scan=True)
+
+    def _ahead(self, pos: np.ndarray, aim: np.ndarray) -> np.ndarray:
+        """The end of the way ahead toward ``aim``: ``OBSTACLE_LEAD_S`` at patrol speed, or ``aim`` if nearer."""
+        d = aim - pos
+        dist = float(np.linalg.norm(d))
+        return pos + d * min(1.0, OBSTACLE_LEAD_S * self.speed_mps / dist) if dist > 1e-6 else pos
 
     def confirming(self, i: int, o) -> np.ndarray | None:
         """Active confirmation: the action that takes drone i over a tentative track to look again
         (down to ``confirm_agl_m``, but above every mast near it or the track:
-        :meth:`mast_floor_agl_m`; loitering over it), or None. Drone i takes a tentative track it
+        :meth:`obstacle_floor_agl_m`; loitering over it), or None. Drone i takes a tentative track it
         knows within ``confirm_radius_m`` when it is nearer to it than every peer it hears now, and
         gives the track up after ``confirm_dwell_s`` (it then stays a tentative track the others may
         take, or is rejected, or dropped)."""
@@ -316,21 +364,20 @@ class Pilot:
             key = (i, int(o.track_id[k]))
             since = self.confirm_since.setdefault(key, o.t_s)
             if o.t_s - since <= p.confirm_dwell_s:
-                agl_m = max(p.confirm_agl_m, self.mast_floor_agl_m(o.pos_m[i], o.track_xy[k]))
-                return self.goto(i, o, o.track_xy[k], arrive=True, agl_m=agl_m)
+                return self.goto(i, o, o.track_xy[k], arrive=True, agl_m=p.confirm_agl_m)
         return None
 
-    def mast_floor_agl_m(self, *xy: np.ndarray) -> float:
-        """The lowest AGL that clears, by ``MAST_CLEARANCE_M``, every mast within ``MAST_NEAR_M`` (beyond its
-        radius) of any of the points ``xy``; 0 where none is near. The patrol AGL already clears them."""
-        m = self.map
-        if not len(m.mast_xy):
+    def obstacle_floor_agl_m(self, p: np.ndarray, q: np.ndarray | None = None) -> float:
+        """The lowest AGL that clears, by ``OBSTACLE_CLEARANCE_M``, every mast and ridge within
+        ``OBSTACLE_NEAR_M`` (beyond its radius) of the segment p-q (of the point p if q is None); 0 where none
+        is near. The default 80-m patrol clears the built-in maps' (a 70 m mast, a 45 m ridge); a lower one (the
+        weather height in fog) or a generated map's taller masts (40-120 m) do not."""
+        if not len(self.obstacle_top_m):
             return 0.0
-        reach = m.mast_radius_m + MAST_NEAR_M
-        near = np.zeros(len(m.mast_xy), dtype=bool)
-        for point in xy:
-            near |= np.linalg.norm(m.mast_xy - point, axis=1) < reach
-        return float((m.mast_height_m[near] + MAST_CLEARANCE_M).max(initial=0.0))
+        q = p if q is None else q
+        a, b = self.obstacle_ends_m
+        near = _segment_distances_m(np.asarray(p, float), np.asarray(q, float), a, b) < self.obstacle_reach_m
+        return float((self.obstacle_top_m[near] + OBSTACLE_CLEARANCE_M).max(initial=0.0))
 
     def fly_home(self, i: int, o) -> np.ndarray | None:
         """Return / land / charge / take off; None once the drone is back on patrol."""
@@ -351,8 +398,8 @@ class Pilot:
         aim = detour(o.pos_m[i], base, self.boxes, *self.inner_boxes)
         da = aim - o.pos_m[i]
         v = da / max(np.linalg.norm(da), 1e-6) * min(self.speed_mps, max(0.5 * dist, 1.0))
-        climb = (self.agl_m[i] - o.agl_m[i]) / (2.0 * self.max_climb_mps)
-        return self._action(v, climb, scan=True)
+        want = max(self.agl_m[i], self.obstacle_floor_agl_m(o.pos_m[i], self._ahead(o.pos_m[i], aim)))
+        return self._action(v, (want - o.agl_m[i]) / (2.0 * self.max_climb_mps), scan=True)
 
     def maybe_home(self, i: int, o, margin: float | None = None) -> np.ndarray | None:
         """The home action if drone i must (or already does) go home, else None."""

@@ -11,6 +11,7 @@ from agents.central import CentralControl
 from agents.episode import run_episode
 from agents.idleness import IdlenessPatroller
 from agents.registry import make_policy
+from tests.conftest import place
 
 
 class Events:
@@ -215,21 +216,66 @@ def test_active_confirmation_sends_the_nearest_drone_down_over_a_tentative_track
 
 
 def test_active_confirmation_stays_above_a_mast_near_the_drone_or_the_track():
-    from agents.baselines import MAST_CLEARANCE_M, MAST_NEAR_M, Pilot
+    from agents.baselines import OBSTACLE_CLEARANCE_M, OBSTACLE_NEAR_M, Pilot
 
     env = twin.make_env("normal", n_drones=3)
     env.reset(seed=0)
     o = env.oracle()
     (mast,), (top_m,) = o.map.mast_xy, o.map.mast_height_m  # normal's 70 m mast
     pilot = Pilot(env, FlightParams(confirm_agl_m=50.0))
-    assert pilot.mast_floor_agl_m(mast + [300.0, 0.0]) == 0.0
-    assert pilot.mast_floor_agl_m(mast + [300.0, 0.0], mast + [MAST_NEAR_M, 0.0]) == top_m + MAST_CLEARANCE_M
+    assert pilot.obstacle_floor_agl_m(mast + [300.0, 0.0]) == 0.0
+    assert pilot.obstacle_floor_agl_m(mast + [300.0, 0.0], mast + [OBSTACLE_NEAR_M, 0.0]) == top_m + OBSTACLE_CLEARANCE_M
     o = dataclasses.replace(o, pos_m=np.array([mast + [250.0, 0.0], [4000.0, 900.0], [4200.0, 900.0]]),
-                            agl_m=np.full(3, top_m + MAST_CLEARANCE_M), neighbors=np.full((3, 3), -1))
+                            agl_m=np.full(3, top_m + OBSTACLE_CLEARANCE_M), neighbors=np.full((3, 3), -1))
     near = pilot.confirming(0, _with_track(o, mast + [20.0, 10.0], known_by=(0,)))
     far = pilot.confirming(0, _with_track(o, mast + [250.0, 150.0], known_by=(0,)))
     assert near[2] == 0.0 and near[0] < 0  # toward the track by the mast, holding the height over its top
     assert far[2] < 0  # away from masts it descends to confirm_agl_m
+
+
+def test_obstacle_floor_covers_masts_and_ridges_along_the_way():
+    """A segment that passes a mast or crosses a ridge gets its top plus the clearance; one that stays
+    OBSTACLE_NEAR_M beyond them, nothing. normal's ridge runs (3900, 650)-(4300, 800), 45 m, radius 10 m."""
+    from agents.baselines import OBSTACLE_CLEARANCE_M, OBSTACLE_NEAR_M, Pilot
+
+    env = twin.make_env("normal", n_drones=3)
+    env.reset(seed=0)
+    pilot = Pilot(env, FlightParams())
+    (mast,), (top_m,) = env.oracle().map.mast_xy, env.oracle().map.mast_height_m
+    side = mast + [0.0, 6.0 + OBSTACLE_NEAR_M + 1.0]
+    assert pilot.obstacle_floor_agl_m(side - [500.0, 0.0], side + [500.0, 0.0]) == 0.0  # passes 107 m off it
+    assert pilot.obstacle_floor_agl_m(side - [500.0, 50.0], side + [500.0, -50.0]) == top_m + OBSTACLE_CLEARANCE_M
+    crossing = pilot.obstacle_floor_agl_m(np.array([4100.0, 500.0]), np.array([4100.0, 1000.0]))
+    assert crossing == 45.0 + OBSTACLE_CLEARANCE_M  # crosses the ridge, both ends far from it
+    assert pilot.obstacle_floor_agl_m(np.array([4100.0, 300.0]), np.array([4100.0, 500.0])) == 0.0
+
+
+def test_a_patrol_below_a_mast_climbs_over_it_instead_of_crashing():
+    """storm's weather height (60 m) is below normal's 70 m mast: a drone sent across the mast climbs before it
+    and is not lost; without the obstacle floor the same flight hits the mast."""
+    import agents.baselines as baselines
+
+    def fly_across(floor: bool) -> tuple[float, bool]:
+        env = twin.make_env("storm", n_drones=1, **{"wind.mean_speed_mps": 0.0, "wind.gust_std_mps": 0.0})
+        env.reset(seed=0)
+        pilot = baselines.Pilot(env, FlightParams(speed_mps=12.0))
+        if not floor:
+            pilot.obstacle_top_m = np.zeros(0)
+        mast = env.oracle().map.mast_xy[0]
+        place(env, 0, mast - [400.0, 0.0], 60.0)
+        highest = 0.0
+        for _ in range(80):
+            o = env.oracle()
+            if not o.alive[0]:
+                return highest, False
+            highest = max(highest, float(o.agl_m[0]) if abs(o.pos_m[0, 0] - mast[0]) < 10 else 0.0)
+            env.step({env.agents[0]: pilot.goto(0, o, mast + [400.0, 0.0])})
+        return highest, bool(env.oracle().alive[0])
+
+    assert baselines.patrol_height_m(FlightParams(), twin.load_scenario("storm")) == 60.0
+    over_m, alive = fly_across(floor=True)
+    assert alive and over_m >= 70.0 + 0.5 * baselines.OBSTACLE_CLEARANCE_M
+    assert fly_across(floor=False)[1] is False
 
 
 def test_idleness_border_weight_pulls_targets_towards_the_border():
