@@ -11,7 +11,9 @@ that the stronger baselines (``agents.central``, ``agents.idleness``) share.
 
 :class:`Pilot` is the on-board autopilot logic all three planners share: fly to a
 point at a set ground speed and AGL, route around no-fly zones (their bounding boxes
-plus a margin), and return to the nearest base to land and recharge when the battery
+plus a margin), climb over the masts and ridges near the way ahead when flying lower than
+they stand (:meth:`Pilot.obstacle_floor_agl_m`: the weather height in fog, or a generated
+map's masts of up to 120 m), and return to the nearest base to land and recharge when the battery
 no longer covers the way home. The energy needed to get home is estimated from the
 drone's own measured drain rate, so headwinds (``storm``) bring returns forward.
 :func:`lawnmower` builds boustrophedon waypoints over a corridor segment with lanes

@@ -214,6 +214,28 @@ def test_detector_cli_trains_evaluates_and_rejects_bad_input(tmp_path, capsys):
     assert set(res["cnn"]["by_altitude"]) == {"30-50 m", "50-70 m", "70-90 m", "90-110 m", "110-130 m", "130-150 m"}
     assert main(["detector", "eval", "--weights", str(tmp_path / "missing.pt")]) == 2
     assert "no such weights file" in capsys.readouterr().err
+    assert main(["detector", "eval", "--scenario", "storm", "--own-weather", "--frames", "12", "--weights", str(out),
+                 "--json"]) == 0
+    res = json.loads(capsys.readouterr().out)["results"]["cnn"]
+    assert res["by_visibility"]["fog < 1 km"]["frames"] == 12  # storm's 800 m, every frame
+    kinds = res["by_kind"]
+    assert set(kinds) == {"person", "vehicle"}
+    assert kinds["person"]["intruders"] + kinds["vehicle"]["intruders"] == res["overall"]["intruders"]
+
+
+def test_storm_fog_hides_vehicles_from_the_shipped_cnn_far_more_than_people(camera, border_map):
+    """In storm's weather (800 m fog, 8 mm/h rain) at the weather patrol height, 55-65 m, the shipped CNN finds
+    most people in view and few vehicles (their contrast is 25-50 grey levels against a person's 200-400):
+    70.3 % of 118 people against 14.0 % of 114 vehicles on this set; 81 % against 21 % on open ground at 60 m
+    (docs/detector.md). This is why storm's detection stays below 70 %."""
+    sc = twin.load_scenario("storm")
+    spec = FrameSampler(agl_m=(55.0, 65.0), visibility_m=(sc.weather.visibility_m,),
+                        rain_mm_per_h=(sc.weather.rain_mm_per_h,), jam_fraction=0.0, vehicle_fraction=0.5,
+                        decoys_per_frame=0.0, forest_bias=0.0, intruders_per_frame=2.0)
+    data = sample_frames(camera, border_map, 120, np.random.default_rng(11), spec)
+    kinds = evaluate(data, CNNDetector(camera).detect(data.frames, sc.sensor.threshold))["by_kind"]
+    assert kinds["person"]["intruders"] > 80 and kinds["vehicle"]["intruders"] > 80
+    assert kinds["person"]["recall"] > 0.55 and kinds["vehicle"]["recall"] < 0.35
 
 
 def test_analytic_defaults_are_the_calibration_of_the_shipped_cnn(camera, border_map):

@@ -211,13 +211,14 @@ VISIBILITY_BINS = (("clear >= 5 km", 5000.0, np.inf), ("haze 1-5 km", 1000.0, 50
 
 
 def evaluate(data: LabelledFrames, det: Detections) -> dict:
-    """Overall, per altitude bin, per visibility bin and per land cover: precision, recall, FA/100 frames."""
+    """Overall, per altitude bin, per visibility bin and per land cover: precision, recall, FA/100 frames; and
+    per kind of intruder (person, vehicle): recall only (a false alarm is of no kind)."""
     mt = match_frames(data, det)
     agl = data.frames.poses[:, 2]
     fa_frame = det.frame[mt.false_alarm]
     out = {"overall": _prf(mt.hit, len(fa_frame), len(agl)),
            "decoy_false_alarm_fraction": float(mt.decoy_alarm.sum() / max(mt.false_alarm.sum(), 1)),
-           "by_altitude": {}, "by_visibility": {}, "by_land_cover": {}}
+           "by_altitude": {}, "by_visibility": {}, "by_land_cover": {}, "by_kind": {}}
 
     def subset(frame_mask):
         it = frame_mask[data.intruder_frame]
@@ -232,6 +233,10 @@ def evaluate(data: LabelledFrames, det: Detections) -> dict:
         it = data.intruder_cover == c
         if fm.any() or it.any():
             out["by_land_cover"][name] = _prf(mt.hit[it], int(fm[fa_frame].sum()), int(fm.sum()))
+    for kind, name in ((PERSON, "person"), (VEHICLE, "vehicle")):
+        it = data.intruder_kind == kind
+        r = _prf(mt.hit[it], 0, len(np.unique(data.intruder_frame[it])))
+        out["by_kind"][name] = {**r, "precision": float("nan"), "false_alarms_per_100_frames": float("nan")}
     return out
 
 

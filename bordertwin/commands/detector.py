@@ -8,7 +8,8 @@ Training frames are rendered fresh each step by the scenario's camera with exact
 labels; ``--heldout`` frames from a different seed are scored at the end. ``eval``
 renders its own held-out set and prints precision, recall and false alarms per
 100 frames for both detectors, overall and binned by altitude, visibility and
-land cover. ``calibrate`` fits the analytic sensor (``sensor.kind = "analytic"``)
+land cover, and recall by kind of intruder (``--own-weather``: every frame in the
+scenario's visibility and rain). ``calibrate`` fits the analytic sensor (``sensor.kind = "analytic"``)
 to the CNN's per-frame recall and false alarms and prints a ``[sensor]`` table.
 Everything uses one CPU thread.
 """
@@ -61,6 +62,9 @@ def register(sub) -> None:
     e.add_argument("--map-seed", type=seed_arg, default=None,
                    help="generator seed of those maps (default: twin.detector_training.HELDOUT_MAP_SEED, "
                         "never trained on)")
+    e.add_argument("--own-weather", action="store_true",
+                   help="render every frame in the scenario's own visibility and rain (e.g. storm's 800 m fog and "
+                        "8 mm/h) instead of the mixed clear, haze and fog set")
     e.add_argument("--plot", default="", help="write a PNG of recall vs altitude here")
     e.add_argument("--pr-plot", default="", help="write a PNG of both detectors' precision-recall curves here")
     e.add_argument("--json", action="store_true", help="print the results as JSON")
@@ -170,7 +174,7 @@ def print_tables(results: dict, frames: int, seed: int, threshold: float) -> Non
     print(f"held-out set: {frames} frames, seed {seed}, threshold {threshold}")
     names = list(results)
     head = "".join(f"  {n + ' R':>8} {n + ' P':>8} {n + ' FA':>8}" for n in names)
-    for section in ("overall", "by_altitude", "by_visibility", "by_land_cover"):
+    for section in ("overall", "by_altitude", "by_visibility", "by_land_cover", "by_kind"):
         print(f"\n{section.replace('_', ' ')}")
         print(f"  {'bin':<16}{'frames':>7}{'truth':>7}{head}")
         rows = {"all": results[names[0]]["overall"]} if section == "overall" else results[names[0]][section]
@@ -240,7 +244,13 @@ def _eval_frames(args):
     """The scenario, its camera, the threshold, the held-out frames (over the scenario's map or generated ones)
     and where they were rendered, in words."""
     from bordertwin.cli import CliError
-    from twin.detector_training import HELDOUT_MAP_SEED, generated_sources, sample_frames, sample_sources
+    from twin.detector_training import (
+        HELDOUT_MAP_SEED,
+        FrameSampler,
+        generated_sources,
+        sample_frames,
+        sample_sources,
+    )
 
     if args.frames < 1:
         raise CliError("--frames must be >= 1")
@@ -257,11 +267,16 @@ def _eval_frames(args):
     if not 0.0 <= thr <= 1.0:
         raise CliError("--threshold must be within [0, 1]")
     rng = np.random.default_rng(args.seed)
+    spec, weather = None, ""
+    if args.own_weather:
+        spec = FrameSampler(visibility_m=(sc.weather.visibility_m,), rain_mm_per_h=(sc.weather.rain_mm_per_h,))
+        weather = f", in {sc.name}'s weather ({sc.weather.visibility_m:g} m, {sc.weather.rain_mm_per_h:g} mm/h)"
     if not args.maps:
-        return sc, camera, thr, sample_frames(camera, border_map, args.frames, rng), f"the {sc.name} map"
+        data = sample_frames(camera, border_map, args.frames, rng, spec)
+        return sc, camera, thr, data, f"the {sc.name} map{weather}"
     seed = HELDOUT_MAP_SEED if args.map_seed is None else args.map_seed
-    data = sample_sources(generated_sources(sc.sensor, seed, args.maps), args.frames, rng)
-    return sc, camera, thr, data, f"{args.maps} generated maps (seed {seed})"
+    data = sample_sources(generated_sources(sc.sensor, seed, args.maps), args.frames, rng, spec)
+    return sc, camera, thr, data, f"{args.maps} generated maps (seed {seed}){weather}"
 
 
 def plot_pr(curves: dict, threshold: float, path: str) -> None:
