@@ -12,7 +12,7 @@ that the stronger baselines (``agents.central``, ``agents.idleness``) share.
 :class:`Pilot` is the on-board autopilot logic all three planners share: fly to a
 point at a set ground speed and AGL, route around no-fly zones (their bounding boxes
 plus a margin), climb over the masts and ridges near the way ahead when flying lower than
-they stand (:meth:`Pilot.obstacle_floor_agl_m`: the weather height in fog, or a generated
+they stand (:meth:`Obstacles.floor_agl_m`: the weather height in fog, or a generated
 map's masts of up to 120 m), and return to the nearest base to land and recharge when the battery
 no longer covers the way home. The energy needed to get home is estimated from the
 drone's own measured drain rate, so headwinds (``storm``) bring returns forward.
@@ -205,19 +205,50 @@ def detour(p: np.ndarray, q: np.ndarray, boxes: np.ndarray, *inner: np.ndarray) 
     return q
 
 
-def obstacle_segments(border_map) -> tuple[tuple[np.ndarray, np.ndarray], np.ndarray, np.ndarray]:
-    """The map's masts and ridges as segments: ends (a, b), each (S, 2) (a mast is a segment of length 0), radius
-    (S,) and height above ground (S,), m."""
-    m = border_map
-    a, b = [m.mast_xy.reshape(-1, 2)], [m.mast_xy.reshape(-1, 2)]
-    radius, top = [m.mast_radius_m], [m.mast_height_m]
-    for pts, r, h in m.ridges:
-        pts = np.asarray(pts, dtype=float)
-        a.append(pts[:-1])
-        b.append(pts[1:])
-        radius.append(np.full(len(pts) - 1, float(r)))
-        top.append(np.full(len(pts) - 1, float(h)))
-    return (np.concatenate(a), np.concatenate(b)), np.concatenate(radius), np.concatenate(top)
+@dataclass(frozen=True)
+class Obstacles:
+    """The map's masts and ridges as segments (a mast is one of length 0): ends ``a_m``, ``b_m`` (S, 2), the
+    distance within which each is near, its radius plus ``OBSTACLE_NEAR_M`` (S,), and its height above ground (S,).
+    Static map data, read once from ``env.oracle().map``."""
+
+    a_m: np.ndarray
+    b_m: np.ndarray
+    reach_m: np.ndarray
+    top_m: np.ndarray
+
+    @staticmethod
+    def of(border_map) -> Obstacles:
+        m = border_map
+        a, b = [m.mast_xy.reshape(-1, 2)], [m.mast_xy.reshape(-1, 2)]
+        radius, top = [m.mast_radius_m], [m.mast_height_m]
+        for pts, r, h in m.ridges:
+            pts = np.asarray(pts, dtype=float)
+            a.append(pts[:-1])
+            b.append(pts[1:])
+            radius.append(np.full(len(pts) - 1, float(r)))
+            top.append(np.full(len(pts) - 1, float(h)))
+        return Obstacles(np.concatenate(a), np.concatenate(b), np.concatenate(radius) + OBSTACLE_NEAR_M,
+                         np.concatenate(top))
+
+    def floor_agl_m(self, p: np.ndarray, q: np.ndarray | None = None) -> float:
+        """The lowest AGL that clears, by ``OBSTACLE_CLEARANCE_M``, every mast and ridge near the segment p-q (the
+        point p if q is None); 0 where none is near. The default 80-m patrol clears the built-in maps' (a 70 m
+        mast, a 45 m ridge); a lower one (the weather height in fog) or a generated map's taller masts (40-120 m)
+        do not."""
+        if not len(self.top_m):
+            return 0.0
+        p = np.asarray(p, dtype=float)
+        q = p if q is None else np.asarray(q, dtype=float)
+        near = _segment_distances_m(p, q, self.a_m, self.b_m) < self.reach_m
+        return float((self.top_m[near] + OBSTACLE_CLEARANCE_M).max(initial=0.0))
+
+
+def way_ahead_m(pos: np.ndarray, aim: np.ndarray, speed_mps: float) -> np.ndarray:
+    """The end of the way ahead from ``pos`` toward ``aim``: ``OBSTACLE_LEAD_S`` at ``speed_mps``, or ``aim`` if
+    nearer."""
+    d = aim - pos
+    dist = float(np.linalg.norm(d))
+    return pos + d * min(1.0, OBSTACLE_LEAD_S * speed_mps / dist) if dist > 1e-6 else pos
 
 
 def _point_segment_distances_m(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -290,8 +321,7 @@ class Pilot:
         self.speed_mps = params.speed_mps if params.speed_mps > 0 else o.cruise_speed_mps
         self.boxes = no_fly_boxes(o.map, params.no_fly_margin_m)
         self.inner_boxes = [no_fly_boxes(o.map, m) for m in (0.5 * params.no_fly_margin_m, 0.0)]
-        self.obstacle_ends_m, radius_m, self.obstacle_top_m = obstacle_segments(o.map)
-        self.obstacle_reach_m = radius_m + OBSTACLE_NEAR_M
+        self.obstacles = Obstacles.of(o.map)
         self.patrol_agl_m = patrol_height_m(params, sc)
         self.agl_m = self.patrol_agl_m + (np.arange(self.n) % 5) * params.agl_stagger_m
         self.mode = np.full(self.n, PATROL, dtype=np.int8)
@@ -328,27 +358,21 @@ class Pilot:
 
     def goto(self, i: int, o, target: np.ndarray, arrive: bool = False, agl_m: float | None = None) -> np.ndarray:
         """Fly toward ``target`` at patrol speed and AGL (or ``agl_m``), around no-fly boxes, camera on, and
-        above the masts and ridges near the way ahead (:meth:`obstacle_floor_agl_m`)."""
+        above the masts and ridges near the way ahead (:meth:`Obstacles.floor_agl_m`)."""
         pos = o.pos_m[i]
         aim = detour(pos, np.asarray(target, dtype=float), self.boxes, *self.inner_boxes)
         d = aim - pos
         dist = float(np.linalg.norm(d))
         speed = self.speed_mps if not arrive else min(self.speed_mps, 0.5 * dist)
         v = d / dist * speed if dist > 1e-6 else np.zeros(2)
-        way_end = aim if arrive else self._ahead(pos, aim)  # a point to stop over: all the way to it counts
-        want = max(self.agl_m[i] if agl_m is None else agl_m, self.obstacle_floor_agl_m(pos, way_end))
+        way_end = aim if arrive else way_ahead_m(pos, aim, self.speed_mps)  # a point to stop over: all the way
+        want = max(self.agl_m[i] if agl_m is None else agl_m, self.obstacles.floor_agl_m(pos, way_end))
         return self._action(v, (want - o.agl_m[i]) / (2.0 * self.max_climb_mps), scan=True)
-
-    def _ahead(self, pos: np.ndarray, aim: np.ndarray) -> np.ndarray:
-        """The end of the way ahead toward ``aim``: ``OBSTACLE_LEAD_S`` at patrol speed, or ``aim`` if nearer."""
-        d = aim - pos
-        dist = float(np.linalg.norm(d))
-        return pos + d * min(1.0, OBSTACLE_LEAD_S * self.speed_mps / dist) if dist > 1e-6 else pos
 
     def confirming(self, i: int, o) -> np.ndarray | None:
         """Active confirmation: the action that takes drone i over a tentative track to look again
         (down to ``confirm_agl_m``, but above every mast near it or the track:
-        :meth:`obstacle_floor_agl_m`; loitering over it), or None. Drone i takes a tentative track it
+        :meth:`Obstacles.floor_agl_m`; loitering over it), or None. Drone i takes a tentative track it
         knows within ``confirm_radius_m`` when it is nearer to it than every peer it hears now, and
         gives the track up after ``confirm_dwell_s`` (it then stays a tentative track the others may
         take, or is rejected, or dropped)."""
@@ -369,18 +393,6 @@ class Pilot:
                 return self.goto(i, o, o.track_xy[k], arrive=True, agl_m=p.confirm_agl_m)
         return None
 
-    def obstacle_floor_agl_m(self, p: np.ndarray, q: np.ndarray | None = None) -> float:
-        """The lowest AGL that clears, by ``OBSTACLE_CLEARANCE_M``, every mast and ridge within
-        ``OBSTACLE_NEAR_M`` (beyond its radius) of the segment p-q (of the point p if q is None); 0 where none
-        is near. The default 80-m patrol clears the built-in maps' (a 70 m mast, a 45 m ridge); a lower one (the
-        weather height in fog) or a generated map's taller masts (40-120 m) do not."""
-        if not len(self.obstacle_top_m):
-            return 0.0
-        q = p if q is None else q
-        a, b = self.obstacle_ends_m
-        near = _segment_distances_m(np.asarray(p, float), np.asarray(q, float), a, b) < self.obstacle_reach_m
-        return float((self.obstacle_top_m[near] + OBSTACLE_CLEARANCE_M).max(initial=0.0))
-
     def fly_home(self, i: int, o) -> np.ndarray | None:
         """Return / land / charge / take off; None once the drone is back on patrol."""
         if self.mode[i] == CHARGE:
@@ -400,7 +412,7 @@ class Pilot:
         aim = detour(o.pos_m[i], base, self.boxes, *self.inner_boxes)
         da = aim - o.pos_m[i]
         v = da / max(np.linalg.norm(da), 1e-6) * min(self.speed_mps, max(0.5 * dist, 1.0))
-        want = max(self.agl_m[i], self.obstacle_floor_agl_m(o.pos_m[i], self._ahead(o.pos_m[i], aim)))
+        want = max(self.agl_m[i], self.obstacles.floor_agl_m(o.pos_m[i], way_ahead_m(o.pos_m[i], aim, self.speed_mps)))
         return self._action(v, (want - o.agl_m[i]) / (2.0 * self.max_climb_mps), scan=True)
 
     def maybe_home(self, i: int, o, margin: float | None = None) -> np.ndarray | None:

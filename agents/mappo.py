@@ -75,7 +75,7 @@ class MAPPOConfig:
     """warm start: a MAPPO ``policy.pt`` or checkpoint whose actor (and its std) this run
     starts from; the critic starts fresh. Empty: a fresh actor"""
     shield: bool = False
-    """roll out behind the flight shields of ``MarlPolicy`` (separation and geofence): the
+    """roll out behind the flight shields of ``MarlPolicy`` (separation, geofence, obstacle floor): the
     env executes the shielded action, the learner keeps the sampled one (the shield is
     part of the environment it learns in, as it is when the policy flies)"""
     critic_warmup_steps: int = 0

@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 from agents import checkpoint
-from agents.baselines import FlightParams, Pilot
+from agents.baselines import OBSTACLE_LEAD_S, FlightParams, Obstacles, Pilot
 from agents.experiment import MAX_HIDDEN
 from agents.policy import PolicyError
 from twin.wrappers import action_table
@@ -31,6 +31,7 @@ from twin.wrappers import action_table
 SHIPPED = "marl_mappo.pt"
 SEPARATION_ALT_M = 10.0  # peers further apart vertically than this are not a collision risk
 GEOFENCE_LOOKAHEAD_S = 3.0  # how far ahead a command is checked against the no-fly boxes
+OBS_AGL_SLACK_M = 0.5  # the obstacle floor ignores a drone this little below it (the float32 observation's rounding)
 MAX_OBS_DIM = 1 << 16  # largest observation size a checkpoint may declare (a damaged one is not allocated)
 
 
@@ -118,7 +119,7 @@ def build_actor(algo: str, obs_dim: int, hidden: int, action: str = "discrete27"
 
 
 class MarlPolicy:
-    """A trained actor flying every drone from its own observation, behind two shields
+    """A trained actor flying every drone from its own observation, behind three shields
     that act on the actor's output at flight time (training runs the raw actor unless
     MAPPO's ``shield`` option puts the same shields into its rollouts), after the
     classical baselines' active confirmation:
@@ -143,16 +144,25 @@ class MarlPolicy:
       ``geofence_m``. A drone whose command would carry it into a box within
       ``GEOFENCE_LOOKAHEAD_S`` loses the velocity component that points into it (it
       slides along the edge); a drone inside a box is sent out through the nearest
-      edge. Its own position comes from its observation."""
+      edge. Its own position comes from its observation.
+    * obstacle floor (``obstacle_floor``; False turns it off): the published masts and ridges
+      (``agents.baselines.Obstacles``, read once at reset, as the baselines' pilot reads
+      them). An airborne drone lower than 10 m above one near its way ahead (its commanded
+      velocity for ``OBSTACLE_LEAD_S``) climbs at least as fast as the pilot would make it;
+      its own position and AGL come from its observation. Applied last, so no other
+      shield can push a drone into a mast."""
 
     uses_global_state = False
 
     def __init__(self, algo: str, actor: nn.Module, name: str = "marl", separation_m: float = 15.0,
-                 geofence_m: float = 30.0, action: str = "discrete27", confirm: bool = True):
+                 geofence_m: float = 30.0, action: str = "discrete27", confirm: bool = True,
+                 obstacle_floor: bool = True):
         self.algo, self.actor, self.name = algo, actor.eval(), name
         self.separation_m = float(separation_m)
         self.geofence_m = float(geofence_m)
         self.confirm = bool(confirm)
+        self.obstacle_floor = bool(obstacle_floor)
+        self._obstacles, self._max_climb = None, 0.0
         self.flight = FlightParams()  # how a confirming drone flies; its own confirm is not read (``confirm`` is)
         self._pilot, self._env, self._index = None, None, {}
         self.table = torch.from_numpy(action_table()[discrete_rows(action)]) if algo == "qmix" else None
@@ -165,6 +175,8 @@ class MarlPolicy:
         self._codec = base.obs_codec  # decodes the own position and the neighbours from an observation
         self._max_speed = base.scenario.drone.max_speed_mps
         self._polygons = tuple(base.oracle().map.no_fly_polygons)
+        self._obstacles = Obstacles.of(base.oracle().map)
+        self._max_climb = base.scenario.drone.max_climb_mps
         self._env, self._index = base, {a: i for i, a in enumerate(base.possible_agents)}
         self._pilot = Pilot(base, dataclasses.replace(self.flight, confirm=True)) if self.confirm else None
 
@@ -225,9 +237,25 @@ class MarlPolicy:
         out[:, 2] -= (w * np.sign(dalt)).sum(1)
         return np.clip(out, -1.0, 1.0)
 
+    def climb_over(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
+        """The obstacle floor: ``act`` (N, 5) with each airborne drone lower than the floor of the masts and
+        ridges near its way ahead climbing at least (floor - AGL) / (2 max_climb), as the baselines' pilot."""
+        if not self.obstacle_floor or self._obstacles is None or not len(self._obstacles.top_m):
+            return act
+        xy, agl = self._codec.own_xy_m(obs), self._codec.own_agl_m(obs)
+        ahead = xy + act[:, 0:2].astype(np.float64) * self._max_speed * OBSTACLE_LEAD_S
+        out = act
+        for i in np.nonzero(~self._codec.docked(obs))[0]:
+            below_m = self._obstacles.floor_agl_m(xy[i], ahead[i]) - agl[i]
+            need = below_m / (2.0 * self._max_climb)
+            if below_m > OBS_AGL_SLACK_M and out[i, 2] < min(need, 1.0):
+                out = act.copy() if out is act else out
+                out[i, 2] = min(need, 1.0)
+        return out
+
     def shield(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
-        """Both shields on the actions (N, 5) of drones with observations (N, obs_dim)."""
-        return self.separate(obs, self.geofence(obs, act))
+        """The three shields on the actions (N, 5) of drones with observations (N, obs_dim)."""
+        return self.climb_over(obs, self.separate(obs, self.geofence(obs, act)))
 
     @torch.no_grad()
     def act_array(self, obs: np.ndarray) -> np.ndarray:

@@ -223,8 +223,9 @@ def test_active_confirmation_stays_above_a_mast_near_the_drone_or_the_track():
     o = env.oracle()
     (mast,), (top_m,) = o.map.mast_xy, o.map.mast_height_m  # normal's 70 m mast
     pilot = Pilot(env, FlightParams(confirm_agl_m=50.0))
-    assert pilot.obstacle_floor_agl_m(mast + [300.0, 0.0]) == 0.0
-    assert pilot.obstacle_floor_agl_m(mast + [300.0, 0.0], mast + [OBSTACLE_NEAR_M, 0.0]) == top_m + OBSTACLE_CLEARANCE_M
+    assert pilot.obstacles.floor_agl_m(mast + [300.0, 0.0]) == 0.0
+    floor = pilot.obstacles.floor_agl_m(mast + [300.0, 0.0], mast + [OBSTACLE_NEAR_M, 0.0])
+    assert floor == top_m + OBSTACLE_CLEARANCE_M
     o = dataclasses.replace(o, pos_m=np.array([mast + [250.0, 0.0], [4000.0, 900.0], [4200.0, 900.0]]),
                             agl_m=np.full(3, top_m + OBSTACLE_CLEARANCE_M), neighbors=np.full((3, 3), -1))
     near = pilot.confirming(0, _with_track(o, mast + [20.0, 10.0], known_by=(0,)))
@@ -243,11 +244,11 @@ def test_obstacle_floor_covers_masts_and_ridges_along_the_way():
     pilot = Pilot(env, FlightParams())
     (mast,), (top_m,) = env.oracle().map.mast_xy, env.oracle().map.mast_height_m
     side = mast + [0.0, 6.0 + OBSTACLE_NEAR_M + 1.0]
-    assert pilot.obstacle_floor_agl_m(side - [500.0, 0.0], side + [500.0, 0.0]) == 0.0  # passes 107 m off it
-    assert pilot.obstacle_floor_agl_m(side - [500.0, 50.0], side + [500.0, -50.0]) == top_m + OBSTACLE_CLEARANCE_M
-    crossing = pilot.obstacle_floor_agl_m(np.array([4100.0, 500.0]), np.array([4100.0, 1000.0]))
+    assert pilot.obstacles.floor_agl_m(side - [500.0, 0.0], side + [500.0, 0.0]) == 0.0  # passes 107 m off it
+    assert pilot.obstacles.floor_agl_m(side - [500.0, 50.0], side + [500.0, -50.0]) == top_m + OBSTACLE_CLEARANCE_M
+    crossing = pilot.obstacles.floor_agl_m(np.array([4100.0, 500.0]), np.array([4100.0, 1000.0]))
     assert crossing == 45.0 + OBSTACLE_CLEARANCE_M  # crosses the ridge, both ends far from it
-    assert pilot.obstacle_floor_agl_m(np.array([4100.0, 300.0]), np.array([4100.0, 500.0])) == 0.0
+    assert pilot.obstacles.floor_agl_m(np.array([4100.0, 300.0]), np.array([4100.0, 500.0])) == 0.0
 
 
 def test_a_patrol_below_a_mast_climbs_over_it_instead_of_crashing():
@@ -260,7 +261,7 @@ def test_a_patrol_below_a_mast_climbs_over_it_instead_of_crashing():
         env.reset(seed=0)
         pilot = baselines.Pilot(env, FlightParams(speed_mps=12.0))
         if not floor:
-            pilot.obstacle_top_m = np.zeros(0)
+            pilot.obstacles = dataclasses.replace(pilot.obstacles, top_m=np.zeros(0))
         mast = env.oracle().map.mast_xy[0]
         place(env, 0, mast - [400.0, 0.0], 60.0)
         highest = 0.0

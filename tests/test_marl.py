@@ -177,6 +177,33 @@ def test_geofence_stops_commands_into_no_fly_boxes_and_leads_out():
     np.testing.assert_array_equal(pol.geofence(obs, act), act)
 
 
+def test_obstacle_floor_climbs_drones_heading_for_a_mast_below_its_top():
+    """normal's 70 m mast at (800, 600): a drone at 60 m flying at it climbs at full rate, one flying away from it
+    (more than 100 m off) or one already 10 m above its top keeps the actor's command; a docked one is left alone,
+    and obstacle_floor = False leaves every command as it was."""
+    env = twin.make_env("normal", n_drones=4)
+    env.reset(seed=0)
+    pol = MarlPolicy("mappo", build_actor("mappo", env.obs_dim, 32))
+    pol.reset(env, seed=0)
+    (mast,), (top_m,) = env.oracle().map.mast_xy, env.oracle().map.mast_height_m
+    x0, y0, x1, y1 = env.oracle().map.bounds
+    d = env.scenario.drone
+    own = env.obs_slices["own"].start
+    at = [(mast[0] - 250.0, 60.0), (mast[0] - 250.0, 60.0), (mast[0] - 250.0, top_m + 10.0), (mast[0] - 20.0, 0.0)]
+    obs = np.zeros((4, env.obs_dim), np.float32)
+    for row, (x, agl) in enumerate(at):
+        obs[row, own:own + 2] = [(x - x0) / (x1 - x0) * 2 - 1, (mast[1] - y0) / (y1 - y0) * 2 - 1]
+        obs[row, own + 4] = np.clip((agl - d.min_agl_m) / (d.max_agl_m - d.min_agl_m) * 2 - 1, -1, 1)
+    obs[3, env.obs_codec.slices["own"].start + 11] = 1.0  # docked
+    act = np.array([[0.6, 0, -0.5, 1, 1], [-0.6, 0, -0.5, 1, 1], [0.6, 0, 0.0, 1, 1], [0.6, 0, 0.0, 1, 1]], np.float32)
+    np.testing.assert_allclose(env.obs_codec.own_agl_m(obs[:3]), [60.0, 60.0, top_m + 10.0], atol=0.05)
+    out = pol.shield(obs, act)
+    assert out[0, 2] == 1.0  # 12.6 m/s toward it: the mast is 250 m ahead, within 15 s
+    np.testing.assert_array_equal(out[1:], act[1:])
+    pol.obstacle_floor = False
+    np.testing.assert_array_equal(pol.climb_over(obs, act), act)
+
+
 def test_qmix_rejects_a_curriculum_that_changes_swarm_size(tmp_path):
     from agents import qmix
 

@@ -132,6 +132,10 @@ class ObservationCodec:
         x0, y0, x1, y1 = self.bounds_m
         return np.stack([(obs[..., X] + 1) / 2 * (x1 - x0) + x0, (obs[..., Y] + 1) / 2 * (y1 - y0) + y0], -1)
 
+    def own_agl_m(self, obs: np.ndarray):
+        """Own height above ground in metres; heights below ``min_agl_m`` (landing, docked) read as ``min_agl_m``."""
+        return (obs[..., AGL].astype(np.float64) + 1) / 2 * (self.max_agl_m - self.min_agl_m) + self.min_agl_m
+
     def battery_frac(self, obs: np.ndarray):
         """Own battery as a fraction of capacity."""
         return (obs[..., BATTERY] + 1) / 2
