@@ -189,3 +189,21 @@ def test_cli_generate_writes_nothing_when_a_draw_is_refused(tmp_path, capsys, mo
     assert main(["scenario", "generate", "--seed", "3", "--n", "2", "--out", str(out)]) == 2
     one_line_error(capsys, "gen-3-0.toml", "BORDERTWIN_MEMORY_LIMIT_GIB")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_a_river_lies_in_a_valley_not_under_a_cliff():
+    """gen-2-5 (a river border, 173 m relief): its water is at elevation 0 and the ground rises from the water's
+    edge no faster than the smoothstep bank allows, relief x smoothstep(d / RIVER_BANK_M). Before, the relief
+    stood over the water as a wall (up to 157 m in one 20-m cell), and idleness lost 4 drones an episode into it."""
+    from twin.terrain import RIVER_BANK_M, WATER, river_half_width_m
+
+    sc = generate_scenario(2, 5)
+    assert sc.map.border_shape == "river" and sc.map.terrain_relief_m > 100
+    m = build_map(sc.map)
+    cx, cy = m.grid.centers()
+    off = np.abs(cy - m.border_y(cx)) - river_half_width_m(sc.map)
+    assert np.all(m.elevation_m[m.land_cover == WATER] == 0.0)
+    s = np.clip(off / RIVER_BANK_M, 0.0, 1.0)
+    assert np.all(m.elevation_m <= sc.map.terrain_relief_m * s * s * (3 - 2 * s) + 1e-3)
+    steps = np.abs(np.diff(m.elevation_m, axis=0))  # between cells 20 m apart across the border
+    assert steps.max() < 20.0  # 18.9 m now; 157.0 m before, at the water's edge

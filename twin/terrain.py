@@ -135,6 +135,9 @@ def points_in_polygon(x: np.ndarray, y: np.ndarray, poly: np.ndarray) -> np.ndar
     return inside
 
 
+RIVER_BANK_M = 250.0  # a river's valley side, water's edge to full relief: the hills' scale (_elevation)
+
+
 def _smooth_noise(rng: np.random.Generator, shape, sigma_cells: float) -> np.ndarray:
     f = gaussian_filter(rng.standard_normal(shape), sigma_cells, mode="reflect")
     f -= f.min()
@@ -193,12 +196,22 @@ def _forest_cover(cfg: MapConfig, rng: np.random.Generator, shape: tuple[int, in
     return cover
 
 
+def river_half_width_m(cfg: MapConfig) -> float:
+    """Half the width of a river border's water, centred on the border line."""
+    return max(cfg.cell_m, 30.0)
+
+
 def _flood_river(cfg: MapConfig, cover: np.ndarray, elevation: np.ndarray, cy: np.ndarray, by: np.ndarray) -> None:
-    """On a river border, turn the cells along the border line into water at elevation 0."""
+    """On a river border, turn the cells along the border line into water at elevation 0, at the bottom of a
+    valley: the relief falls to 0 over ``RIVER_BANK_M`` from the water's edge (a smoothstep), instead of standing
+    over the water as a wall of up to ``terrain_relief_m`` (a 92-m step in one 20-m cell crashed drones flying
+    at 80 m into it)."""
     if cfg.border_shape == "river":
-        water = np.abs(cy - by) <= max(cfg.cell_m, 30.0)
-        cover[water] = WATER
-        elevation[water] = 0.0
+        half = river_half_width_m(cfg)
+        off = np.abs(cy - by)
+        s = np.clip((off - half) / RIVER_BANK_M, 0.0, 1.0)
+        elevation *= (s * s * (3.0 - 2.0 * s)).astype(elevation.dtype)
+        cover[off <= half] = WATER
 
 
 def _add_settlements(
