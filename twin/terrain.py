@@ -6,6 +6,10 @@ b(x) <= y <= b(x) + depth_m. Every grid (coverage cells, elevation, land cover)
 shares one bounding box anchored at (0, y0) with square cells; row i covers
 y in [y0 + i*cell, y0 + (i+1)*cell), column j covers x in [j*cell, (j+1)*cell).
 
+Elevation is smooth random relief (hills about 250 m across, 0 .. ``terrain_relief_m``); a
+river border runs along the bottom of a valley, the relief falling to the water at 0 m over
+``RIVER_BANK_M`` (250 m) on each side.
+
 Terrain (elevation, land cover, random hot-spots) comes from ``map.terrain_seed``
 only, so every episode of a scenario flies over the same ground; what varies per
 episode (intruders, wind gusts, failures) comes from the episode generator.
