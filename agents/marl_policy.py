@@ -244,13 +244,11 @@ class MarlPolicy:
             return act
         xy, agl = self._codec.own_xy_m(obs), self._codec.own_agl_m(obs)
         ahead = xy + act[:, 0:2].astype(np.float64) * self._max_speed * OBSTACLE_LEAD_S
-        out = act
+        out = act.copy()
         for i in np.nonzero(~self._codec.docked(obs))[0]:
             below_m = self._obstacles.floor_agl_m(xy[i], ahead[i]) - agl[i]
-            need = below_m / (2.0 * self._max_climb)
-            if below_m > OBS_AGL_SLACK_M and out[i, 2] < min(need, 1.0):
-                out = act.copy() if out is act else out
-                out[i, 2] = min(need, 1.0)
+            if below_m > OBS_AGL_SLACK_M:
+                out[i, 2] = max(out[i, 2], min(below_m / (2.0 * self._max_climb), 1.0))
         return out
 
     def shield(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
