@@ -242,6 +242,13 @@ class Obstacles:
         near = _segment_distances_m(p, q, self.a_m, self.b_m) < self.reach_m
         return float((self.top_m[near] + OBSTACLE_CLEARANCE_M).max(initial=0.0))
 
+    def clear_agl_m(self, agl_m: float, p: np.ndarray, q: np.ndarray | None = None) -> float:
+        """``agl_m``, or the floor near p-q (:meth:`floor_agl_m`) where that is higher. The floor is not computed
+        when ``agl_m`` clears the tallest obstacle (the 80-m patrol over the built-in maps: no cost there)."""
+        if not len(self.top_m) or agl_m >= self.top_m.max() + OBSTACLE_CLEARANCE_M:
+            return float(agl_m)
+        return max(float(agl_m), self.floor_agl_m(p, q))
+
 
 def way_ahead_m(pos: np.ndarray, aim: np.ndarray, speed_mps: float) -> np.ndarray:
     """The end of the way ahead from ``pos`` toward ``aim``: ``OBSTACLE_LEAD_S`` at ``speed_mps``, or ``aim`` if
@@ -366,7 +373,7 @@ class Pilot:
         speed = self.speed_mps if not arrive else min(self.speed_mps, 0.5 * dist)
         v = d / dist * speed if dist > 1e-6 else np.zeros(2)
         way_end = aim if arrive else way_ahead_m(pos, aim, self.speed_mps)  # a point to stop over: all the way
-        want = max(self.agl_m[i] if agl_m is None else agl_m, self.obstacles.floor_agl_m(pos, way_end))
+        want = self.obstacles.clear_agl_m(self.agl_m[i] if agl_m is None else agl_m, pos, way_end)
         return self._action(v, (want - o.agl_m[i]) / (2.0 * self.max_climb_mps), scan=True)
 
     def confirming(self, i: int, o) -> np.ndarray | None:
@@ -412,7 +419,7 @@ class Pilot:
         aim = detour(o.pos_m[i], base, self.boxes, *self.inner_boxes)
         da = aim - o.pos_m[i]
         v = da / max(np.linalg.norm(da), 1e-6) * min(self.speed_mps, max(0.5 * dist, 1.0))
-        want = max(self.agl_m[i], self.obstacles.floor_agl_m(o.pos_m[i], way_ahead_m(o.pos_m[i], aim, self.speed_mps)))
+        want = self.obstacles.clear_agl_m(self.agl_m[i], o.pos_m[i], way_ahead_m(o.pos_m[i], aim, self.speed_mps))
         return self._action(v, (want - o.agl_m[i]) / (2.0 * self.max_climb_mps), scan=True)
 
     def maybe_home(self, i: int, o, margin: float | None = None) -> np.ndarray | None:

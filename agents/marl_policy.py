@@ -246,7 +246,7 @@ class MarlPolicy:
         ahead = xy + act[:, 0:2].astype(np.float64) * self._max_speed * OBSTACLE_LEAD_S
         out = act.copy()
         for i in np.nonzero(~self._codec.docked(obs))[0]:
-            below_m = self._obstacles.floor_agl_m(xy[i], ahead[i]) - agl[i]
+            below_m = self._obstacles.clear_agl_m(agl[i], xy[i], ahead[i]) - agl[i]
             if below_m > OBS_AGL_SLACK_M:
                 out[i, 2] = max(out[i, 2], min(below_m / (2.0 * self._max_climb), 1.0))
         return out
