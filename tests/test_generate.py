@@ -192,7 +192,7 @@ def test_cli_generate_writes_nothing_when_a_draw_is_refused(tmp_path, capsys, mo
 
 
 def test_a_river_lies_in_a_valley_not_under_a_cliff():
-    """gen-2-5 (a river border, 173 m relief): its water is at elevation 0 and the ground rises from the water's
+    """gen-2-5 (a river border, 171 m relief): its water is at elevation 0 and the ground rises from the water's
     edge no faster than the smoothstep bank allows, relief x smoothstep(d / RIVER_BANK_M). Before, the relief
     stood over the water as a wall (up to 157 m in one 20-m cell), and idleness lost 4 drones an episode into it."""
     from twin.terrain import RIVER_BANK_M, WATER, river_half_width_m
