@@ -23,7 +23,7 @@ around them.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
@@ -255,6 +255,7 @@ class TrainConfig:
     hard_buffer: int = 512  # frames the buffer keeps (first in, first out)
     hard_score: float = 0.3  # a frame joins the buffer when a cell without an intruder scores this high
     flip: bool = False  # mirror half the frames left-right (image, prior and targets together)
+    sampler: FrameSampler = FrameSampler()  # what training frames show (kinds, weather); calibration keeps the default
 
 
 FrameSource = tuple[Camera, BorderMap]
@@ -338,7 +339,7 @@ def _batch(sources: list[FrameSource], cfg: TrainConfig, rng: np.random.Generato
 
     n_hard = min(len(hard.x), int(round(cfg.hard_fraction * cfg.batch)))
     cam, m = sources[int(rng.integers(0, len(sources)))]
-    data = sample_frames(cam, m, cfg.batch - n_hard, rng)
+    data = sample_frames(cam, m, cfg.batch - n_hard, rng, cfg.sampler)
     x, _ = net_input(data.frames)
     y = torch.from_numpy(heatmap_targets(cam, data))
     if cfg.flip:
@@ -404,6 +405,7 @@ def save_weights(net, path: str | Path, cfg: TrainConfig, logit_offset: float | 
     offset = -float(np.log(cfg.pos_weight)) if logit_offset is None else float(logit_offset)
     torch.save({"width": cfg.width, "seed": cfg.seed, "steps": cfg.steps, "maps": cfg.maps, "map_seed": cfg.map_seed,
                 "hard_fraction": cfg.hard_fraction, "flip": cfg.flip, "logit_offset": offset,
+                "sampler": asdict(cfg.sampler),
                 "state_dict": {k: v.detach().clone() for k, v in net.state_dict().items()}}, path)
 
 

@@ -16,6 +16,7 @@ Everything uses one CPU thread.
 
 from __future__ import annotations
 
+import argparse
 import time
 from pathlib import Path
 
@@ -47,6 +48,12 @@ def register(sub) -> None:
                    help="share of each batch replayed from frames it scored false alarms on (default: 0)")
     t.add_argument("--width", type=int, default=8, help="channels of the first conv layer (default: 8, as shipped)")
     t.add_argument("--flip", action="store_true", help="mirror half the frames left-right (augmentation)")
+    t.add_argument("--vehicle-fraction", type=float, default=None,
+                   help="share of intruders in the training frames that are vehicles (default: FrameSampler's 0.2)")
+    t.add_argument("--visibility-m", type=_floats, default=None,
+                   help="visibilities drawn uniformly per frame, comma-separated (default: FrameSampler's)")
+    t.add_argument("--rain-mm-per-h", type=_floats, default=None,
+                   help="rain rates drawn uniformly per frame, comma-separated (default: FrameSampler's)")
     t.add_argument("--heldout", type=int, default=1000, help="held-out frames scored after training")
     t.add_argument("--out", default="twin/weights/detector_cnn.pt", help="weights file to write")
     t.add_argument("--force", action="store_true", help="overwrite --out if it exists")
@@ -99,7 +106,8 @@ def run_train(args) -> int:
     sc, camera, border_map = _setup(args.scenario)
     map_seed = TRAIN_MAP_SEED if args.map_seed is None else args.map_seed
     cfg = TrainConfig(seed=args.seed, steps=args.steps, batch=args.batch, scenario=args.scenario, maps=args.maps,
-                      map_seed=map_seed, hard_fraction=args.hard_fraction, flip=args.flip, width=args.width)
+                      map_seed=map_seed, hard_fraction=args.hard_fraction, flip=args.flip, width=args.width,
+                      sampler=_train_sampler(args))
     t0 = time.perf_counter()
     sources = [(camera, border_map)] + generated_sources(sc.sensor, map_seed, args.maps)
     with tqdm(total=cfg.steps, desc="detector train", unit="step") as bar:
@@ -121,6 +129,25 @@ def run_train(args) -> int:
     return 0
 
 
+def _floats(text: str) -> tuple[float, ...]:
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated numbers, not {text!r}") from None
+    if not all(np.isfinite(values)):
+        raise argparse.ArgumentTypeError(f"expected finite numbers, not {text!r}")
+    return values
+
+
+def _train_sampler(args):
+    """The training frames' FrameSampler: its defaults, with what the options change."""
+    from twin.detector_training import FrameSampler
+
+    given = {"vehicle_fraction": args.vehicle_fraction, "visibility_m": args.visibility_m,
+             "rain_mm_per_h": args.rain_mm_per_h}
+    return FrameSampler(**{k: v for k, v in given.items() if v is not None})
+
+
 def _check_train_args(args) -> None:
     from bordertwin.cli import CliError
     from twin.detector import MAX_WIDTH
@@ -134,6 +161,12 @@ def _check_train_args(args) -> None:
         raise CliError(f"--width must be within [1, {MAX_WIDTH}], not {args.width}")
     if not 0.0 <= args.hard_fraction < 1.0:
         raise CliError(f"--hard-fraction must be within [0, 1), not {args.hard_fraction}")
+    if args.vehicle_fraction is not None and not 0.0 <= args.vehicle_fraction <= 1.0:
+        raise CliError(f"--vehicle-fraction must be within [0, 1], not {args.vehicle_fraction}")
+    if args.visibility_m is not None and min(args.visibility_m) <= 0.0:
+        raise CliError(f"--visibility-m must be > 0 m, not {min(args.visibility_m)}")
+    if args.rain_mm_per_h is not None and min(args.rain_mm_per_h) < 0.0:
+        raise CliError(f"--rain-mm-per-h must be >= 0, not {min(args.rain_mm_per_h)}")
     if args.maps and args.map_seed == HELDOUT_MAP_SEED:
         raise CliError(f"--map-seed {HELDOUT_MAP_SEED} is the held-out maps' seed (detector eval --maps); pick another")
 
