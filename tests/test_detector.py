@@ -321,7 +321,35 @@ def test_detector_train_and_eval_on_generated_maps(tmp_path, capsys):
     text = capsys.readouterr().out
     assert "2 generated maps (seed 2000)" in text and plot.stat().st_size > 1000
     for bad, msg in ((["--maps", "-1"], "--maps"), (["--hard-fraction", "1"], "--hard-fraction"),
-                     (["--maps", "1", "--map-seed", "2000"], "held-out maps' seed"), (["--width", "0"], "--width")):
+                     (["--maps", "1", "--map-seed", "2000"], "held-out maps' seed"), (["--width", "0"], "--width"),
+                     (["--vehicle-fraction", "1.5"], "--vehicle-fraction"),
+                     (["--visibility-m", "800,0"], "--visibility-m"), (["--rain-mm-per-h", "-1"], "--rain-mm-per-h")):
         assert main(["detector", "train", "--steps", "1", "--out", str(tmp_path / "x.pt"), *bad]) == 2
         assert msg in capsys.readouterr().err
         assert not (tmp_path / "x.pt").exists()
+    with pytest.raises(SystemExit) as stop:
+        main(["detector", "train", "--out", str(tmp_path / "x.pt"), "--visibility-m", "fog"])
+    assert stop.value.code == 2 and "--visibility-m: expected comma-separated numbers" in capsys.readouterr().err
+
+
+def test_training_frames_follow_the_sampler_options_and_the_weights_record_them(camera, border_map, tmp_path, capsys):
+    """``--vehicle-fraction``, ``--visibility-m`` and ``--rain-mm-per-h`` reach every training batch (a sampler
+    with no intruders gives no positive cell) and are written into the weights beside the rest of the recipe."""
+    import torch
+
+    from bordertwin.cli import main
+    from twin.detector_training import HardNegatives, TrainConfig, _batch
+
+    empty = TrainConfig(batch=6, sampler=FrameSampler(intruders_per_frame=0.0))
+    _, y = _batch([(camera, border_map)], empty, np.random.default_rng(0), HardNegatives(4))
+    assert y.shape[0] == 6 and float(y.sum()) == 0.0
+    _, y = _batch([(camera, border_map)], TrainConfig(batch=6), np.random.default_rng(0), HardNegatives(4))
+    assert float(y.sum()) > 0.0
+    out = tmp_path / "w.pt"
+    assert main(["detector", "train", "--steps", "1", "--batch", "2", "--heldout", "0", "--vehicle-fraction", "0.5",
+                 "--visibility-m", "10000,800", "--rain-mm-per-h", "0,8", "--out", str(out)]) == 0
+    capsys.readouterr()
+    rec = torch.load(out, weights_only=True)["sampler"]
+    assert rec["vehicle_fraction"] == 0.5
+    assert tuple(rec["visibility_m"]) == (10_000.0, 800.0) and tuple(rec["rain_mm_per_h"]) == (0.0, 8.0)
+    assert tuple(rec["agl_m"]) == FrameSampler().agl_m  # what the options leave alone keeps its default
