@@ -168,8 +168,8 @@ def test_shipped_weights_are_small_and_load_safely(camera):
 
 
 # Held-out frames from a seed the training never used (it draws from seed 0); numbers in
-# docs/detector.md. Measured here: average precision cnn 0.632 vs classical 0.447; at the
-# default threshold recall 0.453 vs 0.304 and precision 0.822 vs 0.707.
+# docs/detector.md. Measured here: average precision cnn 0.647 vs classical 0.447; at the
+# default threshold recall 0.491 vs 0.304 and precision 0.802 vs 0.707.
 def test_cnn_beats_classical_on_held_out_frames(camera, border_map):
     data = sample_frames(camera, border_map, 400, np.random.default_rng(424242))
     thr = SC.sensor.threshold
@@ -179,7 +179,7 @@ def test_cnn_beats_classical_on_held_out_frames(camera, border_map):
         res[d.name] = evaluate(data, every.above(thr))["overall"]
         ap[d.name] = average_precision(data, every)
     assert ap["cnn"] > ap["classical"] + 0.08
-    assert ap["cnn"] >= 0.60
+    assert ap["cnn"] >= 0.62
     assert res["cnn"]["recall"] > res["classical"]["recall"]
     assert res["cnn"]["precision"] > res["classical"]["precision"]
 
@@ -195,17 +195,18 @@ def test_cnn_recall_and_precision_at_default_altitude(camera, border_map):
 
 
 # measured on this set (300 clear frames at 75-85 m, seed 777, 419 intruders in view)
-RECALL_AT_80M = 0.716
-PRECISION_AT_80M = 0.750
+RECALL_AT_80M = 0.752
+PRECISION_AT_80M = 0.802
 
 
 def test_detector_cli_trains_evaluates_and_rejects_bad_input(tmp_path, capsys):
     from bordertwin.cli import main
 
     out = tmp_path / "w.pt"
-    assert main(["detector", "train", "--steps", "3", "--batch", "4", "--heldout", "16", "--out", str(out)]) == 0
+    assert main(["detector", "train", "--steps", "3", "--batch", "4", "--heldout", "16", "--maps", "0",
+                 "--out", str(out)]) == 0
     text = capsys.readouterr().out
-    assert out.is_file() and "held-out (16 frames" in text and "3657 parameters" in text
+    assert out.is_file() and "held-out (16 frames" in text and "14225 parameters" in text  # the shipped width, 16
     assert main(["detector", "eval", "--frames", "24", "--weights", str(out), "--json"]) == 0
     import json
 
@@ -223,11 +224,12 @@ def test_detector_cli_trains_evaluates_and_rejects_bad_input(tmp_path, capsys):
     assert kinds["person"]["intruders"] + kinds["vehicle"]["intruders"] == res["overall"]["intruders"]
 
 
-def test_storm_fog_hides_vehicles_from_the_shipped_cnn_far_more_than_people(camera, border_map):
+def test_the_shipped_cnn_finds_vehicles_in_storm_fog(camera, border_map):
     """In storm's weather (800 m fog, 8 mm/h rain) at the weather patrol height, 55-65 m, the shipped CNN finds
-    most people in view and few vehicles (their contrast is 25-50 grey levels against a person's 200-400):
-    70.3 % of 118 people against 14.0 % of 114 vehicles on this set; 81 % against 21 % on open ground at 60 m
-    (docs/detector.md). This is why storm's detection stays below 70 %."""
+    most people and most vehicles in view, although a vehicle's contrast is 25-50 grey levels against a person's
+    200-400: 79.7 % of 118 people and 59.6 % of 114 vehicles on this set. The CNN shipped until stop 29, trained on
+    fewer vehicles and less fog, found 70.3 % and 14.0 %, which held storm's detection below 70 %
+    (docs/detector.md)."""
     sc = twin.load_scenario("storm")
     spec = FrameSampler(agl_m=(55.0, 65.0), visibility_m=(sc.weather.visibility_m,),
                         rain_mm_per_h=(sc.weather.rain_mm_per_h,), jam_fraction=0.0, vehicle_fraction=0.5,
@@ -235,7 +237,7 @@ def test_storm_fog_hides_vehicles_from_the_shipped_cnn_far_more_than_people(came
     data = sample_frames(camera, border_map, 120, np.random.default_rng(11), spec)
     kinds = evaluate(data, CNNDetector(camera).detect(data.frames, sc.sensor.threshold))["by_kind"]
     assert kinds["person"]["intruders"] > 80 and kinds["vehicle"]["intruders"] > 80
-    assert kinds["person"]["recall"] > 0.55 and kinds["vehicle"]["recall"] < 0.35
+    assert kinds["person"]["recall"] > 0.7 and kinds["vehicle"]["recall"] > 0.5
 
 
 def test_analytic_defaults_are_the_calibration_of_the_shipped_cnn(camera, border_map):
@@ -346,10 +348,28 @@ def test_training_frames_follow_the_sampler_options_and_the_weights_record_them(
     _, y = _batch([(camera, border_map)], TrainConfig(batch=6), np.random.default_rng(0), HardNegatives(4))
     assert float(y.sum()) > 0.0
     out = tmp_path / "w.pt"
-    assert main(["detector", "train", "--steps", "1", "--batch", "2", "--heldout", "0", "--vehicle-fraction", "0.5",
-                 "--visibility-m", "10000,800", "--rain-mm-per-h", "0,8", "--out", str(out)]) == 0
+    assert main(["detector", "train", "--steps", "1", "--batch", "2", "--heldout", "0", "--maps", "0",
+                 "--vehicle-fraction", "0.3", "--visibility-m", "10000,800", "--rain-mm-per-h", "0,8",
+                 "--out", str(out)]) == 0
     capsys.readouterr()
     rec = torch.load(out, weights_only=True)["sampler"]
-    assert rec["vehicle_fraction"] == 0.5
+    assert rec["vehicle_fraction"] == 0.3
     assert tuple(rec["visibility_m"]) == (10_000.0, 800.0) and tuple(rec["rain_mm_per_h"]) == (0.0, 8.0)
     assert tuple(rec["agl_m"]) == FrameSampler().agl_m  # what the options leave alone keeps its default
+
+
+def test_the_shipped_weights_are_what_detector_train_does_by_default():
+    """``bordertwin detector train`` with no options is the shipped weights' recipe (TrainConfig's defaults), so
+    the command in docs/detector.md retrains them; the weights file records the recipe it was trained with."""
+    from dataclasses import asdict
+
+    import torch
+
+    from twin.detector_training import TRAIN_SAMPLER, TrainConfig
+
+    blob = torch.load(default_weights_path(), weights_only=True)
+    d = TrainConfig()
+    for key in ("width", "seed", "steps", "maps", "map_seed", "hard_fraction", "flip"):
+        assert blob[key] == getattr(d, key), key
+    assert blob["sampler"] == asdict(TRAIN_SAMPLER)
+    assert TRAIN_SAMPLER.vehicle_fraction > FrameSampler().vehicle_fraction  # trained on more vehicles than it meets

@@ -361,7 +361,8 @@ def test_detector_train_writes_the_digest_where_a_manifest_is_kept(tmp_path, cap
     folder.mkdir()
     (folder / "SHA256SUMS").write_text("")
     out = folder / "det.pt"
-    assert main(["detector", "train", "--steps", "1", "--batch", "2", "--heldout", "0", "--out", str(out)]) == 0
+    assert main(["detector", "train", "--steps", "1", "--batch", "2", "--heldout", "0", "--maps", "0",
+                 "--out", str(out)]) == 0
     assert digests.read_manifest(folder) == {"det.pt": digests.sha256_file(out)}
     assert sorted(p.name for p in folder.iterdir()) == ["SHA256SUMS", "det.pt"], "no temporary file left"
     detector.load_weights(out)
@@ -369,7 +370,8 @@ def test_detector_train_writes_the_digest_where_a_manifest_is_kept(tmp_path, cap
     with pytest.raises(DetectorWeightsError, match="does not match"):
         detector.load_weights(out)
     capsys.readouterr()
-    assert main(["detector", "train", "--steps", "1", "--batch", "2", "--heldout", "0", "--out", str(out)]) == 2
+    assert main(["detector", "train", "--steps", "1", "--batch", "2", "--heldout", "0", "--maps", "0",
+                 "--out", str(out)]) == 2
     one_line_error(capsys, str(out), "exists (use --force to overwrite)")
 
 
@@ -382,7 +384,8 @@ def test_detector_train_refuses_bad_out_before_training(out, message, tmp_path, 
     (tmp_path / "folder").mkdir()
     target = out if out.startswith("/") else str(tmp_path / out)
     before = snapshot(tmp_path)
-    assert main(["detector", "train", "--steps", "1", "--batch", "2", "--heldout", "0", "--out", target]) == 2
+    assert main(["detector", "train", "--steps", "1", "--batch", "2", "--heldout", "0", "--maps", "0",
+                 "--out", target]) == 2
     one_line_error(capsys, "--out", message)
     assert snapshot(tmp_path) == before
 

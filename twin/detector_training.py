@@ -240,22 +240,30 @@ def evaluate(data: LabelledFrames, det: Detections) -> dict:
     return out
 
 
+TRAIN_SAMPLER = FrameSampler(visibility_m=(10_000.0, 10_000.0, 3000.0, 1200.0, 800.0, 600.0),
+                             rain_mm_per_h=(0.0, 0.0, 0.0, 2.0, 8.0, 8.0), vehicle_fraction=0.5)
+"""What the shipped weights trained on: half the intruders vehicles, a third of the frames in fog (1.2, 0.8 and
+0.6 km) and a third in rain. Evaluation and calibration draw the plain :class:`FrameSampler` (20 % vehicles)."""
+
+
 @dataclass(frozen=True)
 class TrainConfig:
+    """The training recipe; the defaults are the shipped weights' (``bordertwin detector train`` with no options)."""
+
     seed: int = 0  # generator seed for frames and the net's initial weights
-    steps: int = 2500  # optimiser steps (the shipped weights)
+    steps: int = 12_000  # optimiser steps
     batch: int = 32  # frames per step
     lr: float = 3e-3  # Adam learning rate (cosine-decayed to 5 %)
-    width: int = 8  # channels of the first conv layer
+    width: int = 16  # channels of the first conv layer
     pos_weight: float = 5.0  # BCE weight of the positive cells; undone at inference (logit - log w)
     scenario: str = "normal"  # whose camera, and whose map joins the generated ones
-    maps: int = 0  # generated maps (twin.generator, seed map_seed, indices 0 .. maps-1) beside the scenario's
+    maps: int = 12  # generated maps (twin.generator, seed map_seed, indices 0 .. maps-1) beside the scenario's
     map_seed: int = TRAIN_MAP_SEED  # generator seed of those maps; held-out maps use another
-    hard_fraction: float = 0.0  # share of each batch replayed from the hard-negative buffer
+    hard_fraction: float = 0.25  # share of each batch replayed from the hard-negative buffer
     hard_buffer: int = 512  # frames the buffer keeps (first in, first out)
     hard_score: float = 0.3  # a frame joins the buffer when a cell without an intruder scores this high
-    flip: bool = False  # mirror half the frames left-right (image, prior and targets together)
-    sampler: FrameSampler = FrameSampler()  # what training frames show (kinds, weather); calibration keeps the default
+    flip: bool = True  # mirror half the frames left-right (image, prior and targets together)
+    sampler: FrameSampler = TRAIN_SAMPLER  # what the training frames show (kinds of intruder, weather)
 
 
 FrameSource = tuple[Camera, BorderMap]

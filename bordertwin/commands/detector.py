@@ -1,6 +1,6 @@
 """``bordertwin detector``: train the camera CNN detector, and evaluate it against the classical one.
 
-    bordertwin detector train --steps 2500 --seed 0 --out twin/weights/detector_cnn.pt --force
+    bordertwin detector train --out twin/weights/detector_cnn.pt --force
     bordertwin detector eval --frames 3000 --seed 2026 --plot docs/detector_recall_vs_altitude.png
     bordertwin detector calibrate --frames-per-bin 150 --seed 31337
 
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -35,25 +36,10 @@ def register(sub) -> None:
     p = sub.add_parser("detector", help="train or evaluate the camera intrusion detector",
                        description="Train the CNN intrusion detector on the twin's frames, or evaluate it.")
     dsub = p.add_subparsers(dest="detector_command", metavar="ACTION", required=True)
-    t = dsub.add_parser("train", help="train the CNN on freshly rendered, exactly labelled frames")
-    t.add_argument("--scenario", default="normal", help="whose map and camera settings (default: normal)")
-    t.add_argument("--steps", type=int, default=2500, help="optimiser steps (default: 2500, as shipped)")
-    t.add_argument("--batch", type=int, default=32, help="frames per step (default: 32)")
-    t.add_argument("--seed", type=seed_arg, default=0)
-    t.add_argument("--maps", type=int, default=0,
-                   help="generated training maps (twin.generator seed --map-seed) beside the scenario's (default: 0)")
-    t.add_argument("--map-seed", type=seed_arg, default=None,
-                   help="generator seed of the training maps (default: twin.detector_training.TRAIN_MAP_SEED)")
-    t.add_argument("--hard-fraction", type=float, default=0.0,
-                   help="share of each batch replayed from frames it scored false alarms on (default: 0)")
-    t.add_argument("--width", type=int, default=8, help="channels of the first conv layer (default: 8, as shipped)")
-    t.add_argument("--flip", action="store_true", help="mirror half the frames left-right (augmentation)")
-    t.add_argument("--vehicle-fraction", type=float, default=None,
-                   help="share of intruders in the training frames that are vehicles (default: FrameSampler's 0.2)")
-    t.add_argument("--visibility-m", type=_floats, default=None,
-                   help="visibilities drawn uniformly per frame, comma-separated (default: FrameSampler's)")
-    t.add_argument("--rain-mm-per-h", type=_floats, default=None,
-                   help="rain rates drawn uniformly per frame, comma-separated (default: FrameSampler's)")
+    t = dsub.add_parser("train", help="train the CNN on freshly rendered, exactly labelled frames",
+                        description="Train the CNN detector. The defaults are the shipped weights' recipe "
+                        "(twin.detector_training.TrainConfig).")
+    _train_arguments(t)
     t.add_argument("--heldout", type=int, default=1000, help="held-out frames scored after training")
     t.add_argument("--out", default="twin/weights/detector_cnn.pt", help="weights file to write")
     t.add_argument("--force", action="store_true", help="overwrite --out if it exists")
@@ -84,6 +70,36 @@ def register(sub) -> None:
     c.set_defaults(func=run_calibrate)
 
 
+def _train_arguments(t) -> None:
+    from twin.detector_training import TrainConfig
+
+    d = TrainConfig()
+    t.add_argument("--scenario", default=d.scenario, help=f"whose map and camera settings (default: {d.scenario})")
+    t.add_argument("--steps", type=int, default=d.steps, help=f"optimiser steps (default: {d.steps})")
+    t.add_argument("--batch", type=int, default=d.batch, help=f"frames per step (default: {d.batch})")
+    t.add_argument("--seed", type=seed_arg, default=d.seed)
+    t.add_argument("--maps", type=int, default=d.maps,
+                   help=f"generated training maps (twin.generator seed --map-seed) beside the scenario's "
+                   f"(default: {d.maps})")
+    t.add_argument("--map-seed", type=seed_arg, default=d.map_seed,
+                   help=f"generator seed of the training maps (default: {d.map_seed})")
+    t.add_argument("--hard-fraction", type=float, default=d.hard_fraction,
+                   help=f"share of each batch replayed from frames it scored false alarms on "
+                   f"(default: {d.hard_fraction})")
+    t.add_argument("--width", type=int, default=d.width, help=f"channels of the first conv layer (default: {d.width})")
+    t.add_argument("--flip", action=argparse.BooleanOptionalAction, default=d.flip,
+                   help="mirror half the frames left-right (augmentation)")
+    s = d.sampler
+    t.add_argument("--vehicle-fraction", type=float, default=s.vehicle_fraction,
+                   help=f"share of intruders in the training frames that are vehicles (default: {s.vehicle_fraction})")
+    t.add_argument("--visibility-m", type=_floats, default=s.visibility_m,
+                   help="visibilities drawn uniformly per frame, comma-separated (default: "
+                   f"{','.join(f'{v:g}' for v in s.visibility_m)})")
+    t.add_argument("--rain-mm-per-h", type=_floats, default=s.rain_mm_per_h,
+                   help="rain rates drawn uniformly per frame, comma-separated (default: "
+                   f"{','.join(f'{v:g}' for v in s.rain_mm_per_h)})")
+
+
 def _setup(scenario: str):
     import torch
 
@@ -99,15 +115,16 @@ def _setup(scenario: str):
 def run_train(args) -> int:
     from tqdm import tqdm
 
-    from twin.detector_training import TRAIN_MAP_SEED, TrainConfig, fit_logit_offset, generated_sources, train_cnn
+    from twin.detector_training import TrainConfig, fit_logit_offset, generated_sources, train_cnn
 
     _check_train_args(args)
     out = output_file(args.out, force=args.force, label="--out")
     sc, camera, border_map = _setup(args.scenario)
-    map_seed = TRAIN_MAP_SEED if args.map_seed is None else args.map_seed
+    map_seed = args.map_seed
     cfg = TrainConfig(seed=args.seed, steps=args.steps, batch=args.batch, scenario=args.scenario, maps=args.maps,
                       map_seed=map_seed, hard_fraction=args.hard_fraction, flip=args.flip, width=args.width,
-                      sampler=_train_sampler(args))
+                      sampler=replace(TrainConfig().sampler, vehicle_fraction=args.vehicle_fraction,
+                                      visibility_m=args.visibility_m, rain_mm_per_h=args.rain_mm_per_h))
     t0 = time.perf_counter()
     sources = [(camera, border_map)] + generated_sources(sc.sensor, map_seed, args.maps)
     with tqdm(total=cfg.steps, desc="detector train", unit="step") as bar:
@@ -139,15 +156,6 @@ def _floats(text: str) -> tuple[float, ...]:
     return values
 
 
-def _train_sampler(args):
-    """The training frames' FrameSampler: its defaults, with what the options change."""
-    from twin.detector_training import FrameSampler
-
-    given = {"vehicle_fraction": args.vehicle_fraction, "visibility_m": args.visibility_m,
-             "rain_mm_per_h": args.rain_mm_per_h}
-    return FrameSampler(**{k: v for k, v in given.items() if v is not None})
-
-
 def _check_train_args(args) -> None:
     from bordertwin.cli import CliError
     from twin.detector import MAX_WIDTH
@@ -161,11 +169,11 @@ def _check_train_args(args) -> None:
         raise CliError(f"--width must be within [1, {MAX_WIDTH}], not {args.width}")
     if not 0.0 <= args.hard_fraction < 1.0:
         raise CliError(f"--hard-fraction must be within [0, 1), not {args.hard_fraction}")
-    if args.vehicle_fraction is not None and not 0.0 <= args.vehicle_fraction <= 1.0:
+    if not 0.0 <= args.vehicle_fraction <= 1.0:
         raise CliError(f"--vehicle-fraction must be within [0, 1], not {args.vehicle_fraction}")
-    if args.visibility_m is not None and min(args.visibility_m) <= 0.0:
+    if min(args.visibility_m) <= 0.0:
         raise CliError(f"--visibility-m must be > 0 m, not {min(args.visibility_m)}")
-    if args.rain_mm_per_h is not None and min(args.rain_mm_per_h) < 0.0:
+    if min(args.rain_mm_per_h) < 0.0:
         raise CliError(f"--rain-mm-per-h must be >= 0, not {min(args.rain_mm_per_h)}")
     if args.maps and args.map_seed == HELDOUT_MAP_SEED:
         raise CliError(f"--map-seed {HELDOUT_MAP_SEED} is the held-out maps' seed (detector eval --maps); pick another")
