@@ -105,7 +105,7 @@ class FlightParams:
     waypoint_radius_m: float = 15.0  # a waypoint closer than this counts as reached
     confirm: bool = True  # active confirmation: re-look at tentative tracks (Pilot.confirming)
     confirm_radius_m: float = 300.0  # a tentative track this close (that the drone knows) may be re-looked at
-    confirm_agl_m: float = 50.0  # re-look height, near the detector's best AGL (46.8 m); higher near masts
+    confirm_agl_m: float = 50.0  # re-look height, near the detector's best AGL (56.9 m); higher near masts
     confirm_dwell_s: float = 30.0  # give a track up after this long over it (a decoy, or gone)
 
 
@@ -115,7 +115,7 @@ AGL_STEP_M = 10.0  # weather_agl moves the patrol height in steps of this
 def best_confirm_agl_m(scenario, weather=None) -> float:
     """The height (0.5 m grid) where the ground a drone can confirm per second peaks: swath width x P(at least
     ``tracking.confirm_m`` hits in ``confirm_n`` looks) at the per-frame detection of ``weather`` (default the
-    scenario's; :func:`twin.sensing.detectability`). 79.5 m in the default clear air, 57.5 m in ``storm``'s fog
+    scenario's; :func:`twin.sensing.detectability`). 78.5 m in the default clear air, 58.5 m in ``storm``'s fog
     and rain (swath x per-frame detection alone peaks at 80 m there: the confirmation brings it down)."""
     if weather is not None:
         scenario = dataclasses.replace(scenario, weather=weather)
@@ -128,8 +128,8 @@ def best_confirm_agl_m(scenario, weather=None) -> float:
 def patrol_height_m(params: FlightParams, scenario) -> float:
     """The patrol AGL: ``patrol_agl_m`` is the height for clear air (the default weather); with ``weather_agl``
     it is scaled by :func:`best_confirm_agl_m` in the scenario's weather over that in clear air (never up),
-    the drop rounded to 10-m steps. So weather near the default leaves it as set, and ``storm`` (57.5 against
-    79.5 m) flies 80 m as 60 m."""
+    the drop rounded to 10-m steps. So weather near the default leaves it as set, and ``storm`` (58.5 against
+    78.5 m) flies 80 m as 60 m."""
     if not params.weather_agl:
         return float(params.patrol_agl_m)
     ratio = best_confirm_agl_m(scenario) / best_confirm_agl_m(scenario, WeatherConfig())

@@ -337,7 +337,7 @@ def test_patrol_height_comes_down_in_fog():
 
     normal, storm = (twin.make_env(s, n_drones=4, max_steps=20) for s in ("normal", "storm"))
     fp = FlightParams()
-    assert best_confirm_agl_m(normal.scenario) == 79.5 and best_confirm_agl_m(storm.scenario) == 57.5
+    assert best_confirm_agl_m(normal.scenario) == 78.5 and best_confirm_agl_m(storm.scenario) == 58.5
     assert patrol_height_m(fp, normal.scenario) == 80.0 and patrol_height_m(fp, storm.scenario) == 60.0
     assert patrol_height_m(dataclasses.replace(fp, weather_agl=False), storm.scenario) == 80.0
     assert patrol_height_m(dataclasses.replace(fp, patrol_agl_m=100.0), normal.scenario) == 100.0

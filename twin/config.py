@@ -331,14 +331,14 @@ class SensorConfig:
     confirm_k: int = _f(1, lo=1, hi=100, doc="detections near one spot within the window to raise an alert")
     confirm_window_s: float = _f(10.0, lo=0.0, hi=1e5, doc="confirmation window")
     obs_mode: str = _f("vector", choices=("vector", "pixels"), doc="pixels: add each drone's latest frame")
-    p_max: float = _f(0.9818, lo=0.0, hi=1.0, doc="per-frame detection probability at best_agl")
-    best_agl_m: float = _f(61.56, lo=1.0, hi=10_000.0)
-    agl_scale_m: float = _f(72.08, lo=1.0, hi=10_000.0)
-    forest_factor: float = _f(0.662, lo=0.0, hi=1.0)
-    settlement_factor: float = _f(0.9835, lo=0.0, hi=1.0)
-    decoy_confusion: float = _f(0.4609, lo=0.0, hi=1.0, doc="decoy alert prob. / intruder det. prob. at low AGL")
-    clutter_per_frame: float = _f(0.1333, lo=0.0, hi=1.0, doc="spurious alerts per scanned frame, x (1 - a(agl))")
-    fog_extinction: float = _f(2.978, lo=0.0, hi=20.0, doc="k in exp(-k agl / visibility)")
+    p_max: float = _f(0.9817, lo=0.0, hi=1.0, doc="per-frame detection probability at best_agl")
+    best_agl_m: float = _f(56.92, lo=1.0, hi=10_000.0)
+    agl_scale_m: float = _f(76.09, lo=1.0, hi=10_000.0)
+    forest_factor: float = _f(0.6087, lo=0.0, hi=1.0)
+    settlement_factor: float = _f(0.9222, lo=0.0, hi=1.0)
+    decoy_confusion: float = _f(0.2944, lo=0.0, hi=1.0, doc="decoy alert prob. / intruder det. prob. at low AGL")
+    clutter_per_frame: float = _f(0.1467, lo=0.0, hi=1.0, doc="spurious alerts per scanned frame, x (1 - a(agl))")
+    fog_extinction: float = _f(3.53, lo=0.0, hi=20.0, doc="k in exp(-k agl / visibility)")
     position_noise_m: float = _f(2.1, lo=0.0, hi=10_000.0, doc="std of alert ground position error per 100 m of "
                                  "AGL: 1.7 m at 80 m, the camera detection error the tracker models for a real drone "
                                  "(twin.tracking.detection_covariance; it was 8, 20x the CNN's 0.29 m, and hid "
@@ -361,8 +361,8 @@ class TrackingConfig:
     the shipped CNN's error per axis on people in clear air, measured on 200 frames per
     height (0.27 px = 0.30 m at 80 m; a point quantised to the pixel grid would be 1 / sqrt(12)
     = 0.29 px). New objects (clutter, decoys, intruders) appear at about 1 per km^2 per
-    frame: the analytic model's clutter at the 80 m start height, 0.1333 x (1 - a(80 m))
-    = 0.008 per 1.25 ha footprint, 0.7 per km^2 (0.8 with the CNN shipped until stop 29)."""
+    frame: the analytic model's clutter at the 80 m start height, 0.1467 x (1 - a(80 m))
+    = 0.013 per 1.25 ha footprint, 1.0 per km^2 (0.8 with the CNN shipped until stop 29)."""
 
     enabled: bool = _f(True, doc="alerts are confirmed tracks; false: every detection is an alert, merged with "
                        "recent ones within sensor.match_radius_m and sensor.alert_merge_s (the old behaviour)")

@@ -241,9 +241,11 @@ def evaluate(data: LabelledFrames, det: Detections) -> dict:
 
 
 TRAIN_SAMPLER = FrameSampler(visibility_m=(10_000.0, 10_000.0, 3000.0, 1200.0, 800.0, 600.0),
-                             rain_mm_per_h=(0.0, 0.0, 0.0, 2.0, 8.0, 8.0), vehicle_fraction=0.5)
-"""What the shipped weights trained on: half the intruders vehicles, a third of the frames in fog (1.2, 0.8 and
-0.6 km) and a third in rain. Evaluation and calibration draw the plain :class:`FrameSampler` (20 % vehicles)."""
+                             rain_mm_per_h=(0.0, 0.0, 0.0, 2.0, 8.0, 8.0), vehicle_fraction=0.35,
+                             decoys_per_frame=3.0)
+"""What the shipped weights trained on: 35 % of intruders vehicles, twice the decoys, half the frames in fog
+(1.2, 0.8 and 0.6 km) and a third in rain. Evaluation and calibration draw the plain :class:`FrameSampler`
+(20 % vehicles, 1.5 decoys a frame)."""
 
 
 @dataclass(frozen=True)

@@ -92,6 +92,8 @@ def _train_arguments(t) -> None:
     s = d.sampler
     t.add_argument("--vehicle-fraction", type=float, default=s.vehicle_fraction,
                    help=f"share of intruders in the training frames that are vehicles (default: {s.vehicle_fraction})")
+    t.add_argument("--decoys-per-frame", type=float, default=s.decoys_per_frame,
+                   help=f"mean decoys in view per training frame, Poisson (default: {s.decoys_per_frame:g})")
     t.add_argument("--visibility-m", type=_floats, default=s.visibility_m,
                    help="visibilities drawn uniformly per frame, comma-separated (default: "
                    f"{','.join(f'{v:g}' for v in s.visibility_m)})")
@@ -124,7 +126,8 @@ def run_train(args) -> int:
     cfg = TrainConfig(seed=args.seed, steps=args.steps, batch=args.batch, scenario=args.scenario, maps=args.maps,
                       map_seed=map_seed, hard_fraction=args.hard_fraction, flip=args.flip, width=args.width,
                       sampler=replace(TrainConfig().sampler, vehicle_fraction=args.vehicle_fraction,
-                                      visibility_m=args.visibility_m, rain_mm_per_h=args.rain_mm_per_h))
+                                      decoys_per_frame=args.decoys_per_frame, visibility_m=args.visibility_m,
+                                      rain_mm_per_h=args.rain_mm_per_h))
     t0 = time.perf_counter()
     sources = [(camera, border_map)] + generated_sources(sc.sensor, map_seed, args.maps)
     with tqdm(total=cfg.steps, desc="detector train", unit="step") as bar:
@@ -171,6 +174,8 @@ def _check_train_args(args) -> None:
         raise CliError(f"--hard-fraction must be within [0, 1), not {args.hard_fraction}")
     if not 0.0 <= args.vehicle_fraction <= 1.0:
         raise CliError(f"--vehicle-fraction must be within [0, 1], not {args.vehicle_fraction}")
+    if not 0.0 <= args.decoys_per_frame <= 50.0:
+        raise CliError(f"--decoys-per-frame must be within [0, 50], not {args.decoys_per_frame}")
     if min(args.visibility_m) <= 0.0:
         raise CliError(f"--visibility-m must be > 0 m, not {min(args.visibility_m)}")
     if min(args.rain_mm_per_h) < 0.0:
