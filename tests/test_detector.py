@@ -226,7 +226,7 @@ def test_detector_cli_trains_evaluates_and_rejects_bad_input(tmp_path, capsys):
 
 def test_the_shipped_cnn_finds_vehicles_in_storm_fog(camera, border_map):
     """In storm's weather (800 m fog, 8 mm/h rain) at the weather patrol height, 55-65 m, the shipped CNN finds
-    most people and most vehicles in view, although a vehicle's contrast is 25-50 grey levels against a person's
+    most people and two vehicles in five in view, although a vehicle's contrast is 25-50 grey levels against a person's
     200-400: 76.3 % of 118 people and 40.4 % of 114 vehicles on this set. The CNN shipped until stop 29, trained on
     fewer vehicles and less fog, found 70.3 % and 14.0 % (docs/detector.md)."""
     sc = twin.load_scenario("storm")
@@ -335,8 +335,9 @@ def test_detector_train_and_eval_on_generated_maps(tmp_path, capsys):
 
 
 def test_training_frames_follow_the_sampler_options_and_the_weights_record_them(camera, border_map, tmp_path, capsys):
-    """``--vehicle-fraction``, ``--visibility-m`` and ``--rain-mm-per-h`` reach every training batch (a sampler
-    with no intruders gives no positive cell) and are written into the weights beside the rest of the recipe."""
+    """``--vehicle-fraction``, ``--decoys-per-frame``, ``--visibility-m`` and ``--rain-mm-per-h`` reach every
+    training batch (a sampler with no intruders gives no positive cell) and are written into the weights beside
+    the rest of the recipe."""
     import torch
 
     from bordertwin.cli import main

@@ -122,14 +122,13 @@ def run_train(args) -> int:
     _check_train_args(args)
     out = output_file(args.out, force=args.force, label="--out")
     sc, camera, border_map = _setup(args.scenario)
-    map_seed = args.map_seed
     cfg = TrainConfig(seed=args.seed, steps=args.steps, batch=args.batch, scenario=args.scenario, maps=args.maps,
-                      map_seed=map_seed, hard_fraction=args.hard_fraction, flip=args.flip, width=args.width,
+                      map_seed=args.map_seed, hard_fraction=args.hard_fraction, flip=args.flip, width=args.width,
                       sampler=replace(TrainConfig().sampler, vehicle_fraction=args.vehicle_fraction,
                                       decoys_per_frame=args.decoys_per_frame, visibility_m=args.visibility_m,
                                       rain_mm_per_h=args.rain_mm_per_h))
     t0 = time.perf_counter()
-    sources = [(camera, border_map)] + generated_sources(sc.sensor, map_seed, args.maps)
+    sources = [(camera, border_map)] + generated_sources(sc.sensor, cfg.map_seed, cfg.maps)
     with tqdm(total=cfg.steps, desc="detector train", unit="step") as bar:
         def progress(loss):
             bar.update(1)
