@@ -321,6 +321,11 @@ def test_detector_train_and_eval_on_generated_maps(tmp_path, capsys):
                  "--pr-plot", str(plot)]) == 0
     text = capsys.readouterr().out
     assert "2 generated maps (seed 2000)" in text and plot.stat().st_size > 1000
+    before = plot.read_bytes()
+    assert main(["detector", "eval", "--frames", "6", "--weights", str(out), "--pr-plot", str(plot)]) == 2
+    assert "--pr-plot" in capsys.readouterr().err and plot.read_bytes() == before  # not overwritten
+    assert main(["detector", "eval", "--frames", "6", "--weights", str(out), "--pr-plot", str(plot), "--force"]) == 0
+    capsys.readouterr()
     for bad, msg in ((["--maps", "-1"], "--maps"), (["--hard-fraction", "1"], "--hard-fraction"),
                      (["--maps", "1", "--map-seed", "2000"], "held-out maps' seed"), (["--width", "0"], "--width"),
                      (["--vehicle-fraction", "1.5"], "--vehicle-fraction"),

@@ -1,7 +1,7 @@
 """``bordertwin detector``: train the camera CNN detector, and evaluate it against the classical one.
 
     bordertwin detector train --out twin/weights/detector_cnn.pt --force
-    bordertwin detector eval --frames 3000 --seed 2026 --plot docs/detector_recall_vs_altitude.png
+    bordertwin detector eval --frames 3000 --seed 2026 --plot docs/detector_recall_vs_altitude.png --force
     bordertwin detector calibrate --frames-per-bin 150 --seed 31337
 
 Training frames are rendered fresh each step by the scenario's camera with exact
@@ -61,6 +61,7 @@ def register(sub) -> None:
     e.add_argument("--plot", default="", help="write a PNG of recall vs altitude here")
     e.add_argument("--pr-plot", default="", help="write a PNG of both detectors' precision-recall curves here")
     e.add_argument("--json", action="store_true", help="print the results as JSON")
+    e.add_argument("--force", action="store_true", help="overwrite an existing --plot or --pr-plot file")
     e.set_defaults(func=run_eval)
     c = dsub.add_parser("calibrate", help="fit the analytic sensor's parameters to the CNN's measured curves")
     c.add_argument("--scenario", default="normal")
@@ -304,9 +305,9 @@ def _eval_frames(args):
     if args.weights and not Path(args.weights).is_file():
         raise CliError(f"{args.weights}: no such weights file")
     inputs = [args.weights] if args.weights else []
-    for plot in (args.plot, args.pr_plot):
+    for plot, label in ((args.plot, "--plot"), (args.pr_plot, "--pr-plot")):
         if plot:
-            output_file(plot, force=True, inputs=inputs, label="--plot")
+            output_file(plot, force=args.force, inputs=inputs, label=label)
     sc, camera, border_map = _setup(args.scenario)
     thr = sc.sensor.threshold if args.threshold is None else args.threshold
     if not 0.0 <= thr <= 1.0:
