@@ -400,6 +400,11 @@ class TrackingConfig:
     tentative_coast_s: float = _f(10.0, lo=0.0, hi=1e6, doc="a tentative track of fewer than confirm_m hits is "
                                   "dropped after this long without one (clutter: its growing gate would gather "
                                   "unrelated detections); one with more lasts lost_after_s")
+    max_alerted_std_m: float = _f(50.0, lo=0.1, hi=1e7, doc="a confirmed or lost track whose predicted position is "
+                                  "less certain than this (standard deviation, largest axis) takes no detections and "
+                                  "fuses with no track: it has lost its object, and a detection there starts a new "
+                                  "track that confirms (and alerts) on its own (50: sensor.match_radius_m's default, "
+                                  "beyond which an alert no longer marks its intruder); 1e7: the density rule alone")
     retain_s: float = _f(600.0, lo=0.0, hi=1e7, doc="lost and rejected tracks are kept (and still take "
                          "detections) this long after their last hit or their loss, then dropped")
     fuse_gate_chi2: float = _f(18.47, lo=1.0, hi=100.0, doc="two tracks a drone knows fuse within this squared "

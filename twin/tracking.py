@@ -38,7 +38,13 @@ knows. The cost of detection z on track k is the negative log-likelihood
 the innovation; pairs with ``d^2 > gate_chi2`` are not allowed. A detection may instead
 start a new track at cost ``-2 ln beta``, beta = ``new_track_density_per_km2`` per m^2,
 so a track whose prediction has grown too diffuse (sigma beyond about 400 m with the
-default) no longer takes detections. Per drone, one ``scipy.optimize.linear_sum_assignment``
+default) no longer takes detections. An alerted (confirmed or lost) track takes none either once its
+prediction is wider than ``max_alerted_std_m`` (50 m, standard deviation on its largest axis): unseen,
+a track's prediction grows by its velocity error times the time since its last hit (250 m after two
+minutes at 2 m/s), so it no longer says where its object is, and the detection it would take is
+often another intruder, one that crossed at the same hot-spot later; folded into the old track, that
+intruder would never raise an alert of its own. The detection starts a new tentative track instead,
+which confirms (and alerts) like any other. Per drone, one ``scipy.optimize.linear_sum_assignment``
 over [tracks | one new-track column per detection] picks the global nearest neighbour
 assignment. All detections of a step are gated against the prediction; each assigned
 one then updates its track (the Joseph-form update of ``filterpy.kalman.update``,
@@ -439,7 +445,18 @@ class TrackBank:
         nu = det.xy[:, None, :] - self.x[None, :, :2]
         d2 = (nu * np.linalg.solve(s, nu[..., None])[..., 0]).sum(-1)
         cost = d2 + np.linalg.slogdet(2.0 * np.pi * s)[1]
-        return np.where((d2 <= self.cfg.gate_chi2) & self._known[det.drone], cost, FORBIDDEN)
+        ok = (d2 <= self.cfg.gate_chi2) & self._known[det.drone] & ~self._astray()[None, :]
+        return np.where(ok, cost, FORBIDDEN)
+
+    def _astray(self) -> np.ndarray:
+        """(T,) alerted (confirmed or lost) tracks whose predicted position is less certain than
+        ``max_alerted_std_m`` (standard deviation, largest axis): they take no detections and fuse with
+        no track."""
+        alerted = (self.state == CONFIRMED) | (self.state == LOST)
+        p = self.P[:, :2, :2]
+        half_tr, det = 0.5 * (p[:, 0, 0] + p[:, 1, 1]), p[:, 0, 0] * p[:, 1, 1] - p[:, 0, 1] ** 2
+        var_max = half_tr + np.sqrt(np.maximum(half_tr**2 - det, 0.0))
+        return alerted & (var_max > self.cfg.max_alerted_std_m**2)
 
     def _new_cost(self) -> float:
         """-2 ln(beta): the cost of a detection being a new object rather than a known track."""
@@ -650,7 +667,7 @@ class TrackBank:
     def _duplicate_pair(self) -> tuple[int, int] | None:
         """(older, newer) bank indices of the closest fusable pair within the gate, or None."""
         st = self.state
-        idx = np.nonzero(st != LOST)[0]
+        idx = np.nonzero((st != LOST) & ~self._astray())[0]
         if len(idx) < 2:
             return None
         k = self._known[:, idx].astype(np.int64)
