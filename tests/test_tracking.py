@@ -403,6 +403,29 @@ def test_crossing_targets_mostly_keep_their_ids(heading_b):
     assert kept >= 8
 
 
+def test_an_alerted_track_that_lost_its_object_takes_no_detections():
+    """A confirmed track unseen until its prediction is wider than max_alerted_std_m (50 m) takes no detection
+    (it starts a new track, which must confirm and alert on its own: in the twin it was often a later intruder
+    at the same hot-spot) and fuses with none; while it is narrow it takes them, with 1e7 it always does (the
+    density rule alone), and tentative tracks are not held to it."""
+    took = {}
+    for limit in (CFG.max_alerted_std_m, 1e7):
+        cfg = dataclasses.replace(CFG, max_alerted_std_m=limit)
+        bank, _, _, _ = track(walker(1.4), CAM, 3, 12, bank=TrackBank(cfg, 1))
+        assert bank.state[0] == CONFIRMED
+        assert step(bank, 14, [(0, walker(1.4)(14), CAM, True)]).det_track.tolist() == [0]
+        bank._predict(100.0)  # 86 s unseen, less than lost_after_s: still confirmed
+        std_m = float(np.sqrt(np.linalg.eigvalsh(bank.P[0, :2, :2])[-1]))
+        ev = step(bank, 100.0, [(0, bank.x[0, :2] + (30.0, 0.0), CAM, True)])
+        took[limit] = (std_m, ev.det_track.tolist(), ev.created.tolist(), bank.fuse_duplicates().merged.tolist())
+        assert bank.state[0] == CONFIRMED
+    assert took[50.0][0] > 50.0 and took[50.0][1:] == ([1], [1], [])
+    assert took[1e7][1:] == ([0], [], [])
+    tight = TrackBank(dataclasses.replace(CFG, max_alerted_std_m=1.0), 1)
+    step(tight, 0, [(0, (0.0, 0.0), CAM, True)])
+    assert step(tight, 5, [(0, (10.0, 0.0), CAM, True)]).det_track.tolist() == [0]  # tentative, 25 m wide
+
+
 def test_diffuse_tracks_lose_detections_to_new_tracks():
     bank, _, _, _ = track(walker(1.4), CAM, 3, 10)
     far = walker(1.4)(400) + (0.0, 150.0)  # 400 s on: the prediction is ~1.4 km wide
