@@ -406,7 +406,8 @@ class TrackingConfig:
                                   "track that confirms (and alerts) on its own (50: sensor.match_radius_m's default, "
                                   "beyond which an alert no longer marks its intruder); 1e7: the density rule alone")
     retain_s: float = _f(600.0, lo=0.0, hi=1e7, doc="lost and rejected tracks are kept (and still take "
-                         "detections) this long after their last hit or their loss, then dropped")
+                         "detections, a lost one while narrower than max_alerted_std_m) this long after their "
+                         "last hit or their loss, then dropped")
     fuse_gate_chi2: float = _f(18.47, lo=1.0, hi=100.0, doc="two tracks a drone knows fuse within this squared "
                                "Mahalanobis distance of their states (4 dof; 18.47: P = 0.999)")
     pixel_std_px: float = _f(0.27, lo=0.0, hi=100.0, doc="camera localisation error in pixels (the shipped CNN: "

@@ -22,8 +22,9 @@ Definitions (names are the keys of :meth:`EpisodeMetrics.summary`, units in the 
   square, ``twin.footprint``, from the header's ``fov_deg``); ``missed_unreported_pct`` inside one but
   never within ``match_radius_m`` of a track (the sensor did not report it, or only in a drone's last
   frame before it stopped looking); ``missed_unconfirmed_pct`` a track matched it, and no alert marked it
-  before it left or the episode ended (the track never confirmed, or had confirmed on another intruder). :meth:`EpisodeMetrics.intrusion_views` gives the same per
-  intruder (``bordertwin audit`` prints it).
+  before it left or the episode ended (the track never confirmed, or had confirmed on another
+  intruder). :meth:`EpisodeMetrics.intrusion_views` gives the same per intruder (``bordertwin audit``
+  prints it).
 * ``ttd_median_s`` / ``ttd_p90_s``: time from entering the corridor to first true alert.
 * ``alerts``, ``false_alarms_per_h``, ``alert_precision_pct``: alerts, false alerts per hour
   of episode, true alerts / all alerts. An alert is a confirmed track (``track_confirmed``

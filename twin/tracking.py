@@ -77,7 +77,7 @@ transitions, all reported by :class:`TrackEvents`:
   starts a new track);
 * confirmed -> lost (``lost``): ``lost_misses`` consecutive misses or no hit for
   ``lost_after_s``; lost -> confirmed (``reacquired``, same id: the same alert) when a
-  detection joins it within ``retain_s``;
+  detection joins it within ``retain_s`` (while it is narrower than ``max_alerted_std_m``);
 * dropped (``dropped``, gone from the bank): a tentative track that meets the rule for
   lost (it never was an alert), or of fewer than ``confirm_m`` hits and none for
   ``tentative_coast_s`` (clutter: left coasting, its growing gate would gather unrelated
