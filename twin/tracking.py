@@ -453,10 +453,7 @@ class TrackBank:
         ``max_alerted_std_m`` (standard deviation, largest axis): they take no detections and fuse with
         no track."""
         alerted = (self.state == CONFIRMED) | (self.state == LOST)
-        p = self.P[:, :2, :2]
-        half_tr, det = 0.5 * (p[:, 0, 0] + p[:, 1, 1]), p[:, 0, 0] * p[:, 1, 1] - p[:, 0, 1] ** 2
-        var_max = half_tr + np.sqrt(np.maximum(half_tr**2 - det, 0.0))
-        return alerted & (var_max > self.cfg.max_alerted_std_m**2)
+        return alerted & (np.linalg.eigvalsh(self.P[:, :2, :2])[:, -1] > self.cfg.max_alerted_std_m**2)
 
     def _new_cost(self) -> float:
         """-2 ln(beta): the cost of a detection being a new object rather than a known track."""
