@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 from agents import checkpoint
-from agents.baselines import OBSTACLE_LEAD_S, FlightParams, Obstacles, Pilot
+from agents.baselines import OBSTACLE_LEAD_S, FlightParams, Obstacles, Pilot, patrol_height_m
 from agents.experiment import MAX_HIDDEN
 from agents.policy import PolicyError
 from twin.wrappers import action_table
@@ -119,7 +119,7 @@ def build_actor(algo: str, obs_dim: int, hidden: int, action: str = "discrete27"
 
 
 class MarlPolicy:
-    """A trained actor flying every drone from its own observation, behind three shields
+    """A trained actor flying every drone from its own observation, behind four shields
     that act on the actor's output at flight time (training runs the raw actor unless
     MAPPO's ``shield`` option puts the same shields into its rollouts), after the
     classical baselines' active confirmation:
@@ -150,14 +150,22 @@ class MarlPolicy:
       them). An airborne drone lower than 10 m above one near its way ahead (its commanded
       velocity for ``OBSTACLE_LEAD_S``) climbs at least as fast as the pilot would make it;
       its own position and AGL come from its observation. Applied last, so no other
-      shield can push a drone into a mast."""
+      shield can push a drone into a mast.
+    * weather ceiling (``weather_ceiling``; False turns it off): in weather that brings the
+      baselines' patrol down (:func:`agents.baselines.patrol_height_m`: fog and rain, 60 m in
+      ``storm``), an airborne drone above the top of their patrol band there (that height plus
+      four ``FlightParams.agl_stagger_m``: 68 m in ``storm``) descends at least (AGL - ceiling) /
+      (2 max_climb). The weather is the scenario's forecast, read once at reset; the AGL comes from
+      the observation. In clear air, and weather that does not lower the patrol, it never acts."""
 
     uses_global_state = False
 
     def __init__(self, algo: str, actor: nn.Module, name: str = "marl", separation_m: float = 15.0,
                  geofence_m: float = 30.0, action: str = "discrete27", confirm: bool = True,
-                 obstacle_floor: bool = True):
+                 obstacle_floor: bool = True, weather_ceiling: bool = True):
         self.algo, self.actor, self.name = algo, actor.eval(), name
+        self.weather_ceiling = bool(weather_ceiling)
+        self._ceiling_m = np.inf
         self.separation_m = float(separation_m)
         self.geofence_m = float(geofence_m)
         self.confirm = bool(confirm)
@@ -177,6 +185,7 @@ class MarlPolicy:
         self._polygons = tuple(base.oracle().map.no_fly_polygons)
         self._obstacles = Obstacles.of(base.oracle().map)
         self._max_climb = base.scenario.drone.max_climb_mps
+        self._ceiling_m = self.ceiling_m(base.scenario)
         self._env, self._index = base, {a: i for i, a in enumerate(base.possible_agents)}
         self._pilot = Pilot(base, dataclasses.replace(self.flight, confirm=True)) if self.confirm else None
 
@@ -251,9 +260,32 @@ class MarlPolicy:
                 out[i, 2] = max(out[i, 2], min(below_m / (2.0 * self._max_climb), 1.0))
         return out
 
+    def ceiling_m(self, scenario) -> float:
+        """The weather ceiling's AGL in ``scenario``: the top of the baselines' patrol band there
+        (:func:`agents.baselines.patrol_height_m` plus four ``agl_stagger_m``), where the weather lowers
+        it below ``patrol_agl_m``; no ceiling (inf) in weather that does not, or with the shield off."""
+        f = self.flight
+        height = patrol_height_m(f, scenario)
+        if not self.weather_ceiling or height >= f.patrol_agl_m:
+            return float("inf")
+        return float(height + 4 * f.agl_stagger_m)
+
+    def descend_under(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
+        """The weather ceiling: ``act`` (N, 5) with each airborne drone above :meth:`ceiling_m` descending at
+        least (AGL - ceiling) / (2 max_climb), the obstacle floor's rate the other way."""
+        if not np.isfinite(self._ceiling_m) or self._codec is None:
+            return act
+        above_m = self._codec.own_agl_m(obs) - self._ceiling_m
+        high = np.nonzero((above_m > OBS_AGL_SLACK_M) & ~self._codec.docked(obs))[0]
+        if not len(high):
+            return act
+        out = act.copy()
+        out[high, 2] = np.minimum(out[high, 2], -np.minimum(above_m[high] / (2.0 * self._max_climb), 1.0))
+        return out
+
     def shield(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
-        """The three shields on the actions (N, 5) of drones with observations (N, obs_dim)."""
-        return self.climb_over(obs, self.separate(obs, self.geofence(obs, act)))
+        """The shields on the actions (N, 5) of drones with observations (N, obs_dim), the obstacle floor last."""
+        return self.climb_over(obs, self.descend_under(obs, self.separate(obs, self.geofence(obs, act))))
 
     @torch.no_grad()
     def act_array(self, obs: np.ndarray) -> np.ndarray:

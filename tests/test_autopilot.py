@@ -221,3 +221,28 @@ def test_a_drone_that_lands_at_critical_on_a_pad_docks_charges_and_flies_again()
     w.battery_wh[0] = 0.5 * 77.0  # charged
     fly(env, [0, 0, 1, -1, -1], 5)
     assert not w.docked[0] and w.agl[0] > 20.0
+
+
+@pytest.mark.parametrize("radius_m", [0.0, 50.0])
+def test_a_drone_flying_home_passes_under_a_hovering_one_in_its_way(radius_m):
+    """Drone 0 flies home on low battery along the line where drone 1 hovers at the same altitude: with
+    the traffic rule off they collide; on, drone 0 (the lower index at equal altitude) descends to pass
+    the separation below drone 1 and docks, and drone 1, flying itself, never moves off its altitude."""
+    env = make(n=2, **{"failsafe.traffic_radius_m": radius_m})
+    w = env.world
+    base = w.map.base_xy[0]
+    at = np.array([[base[0] + 800.0, base[1]], [base[0] + 400.0, base[1]]])
+    elev = w.map.elevation_at(at)
+    place(env, 0, at[0], 80.0)
+    place(env, 1, at[1], 80.0 + elev[0] - elev[1])  # the same altitude above sea level
+    w.battery_wh[0] = 9.0  # home in half a minute
+    events, recs = fly(env, [0, 0, 0, -1, -1], 200)
+    crashes = {e.drone for e in events if e.kind == "crash"}
+    if radius_m == 0.0:
+        assert crashes == {0, 1}
+        return
+    assert not crashes and "dock" in kinds(events, 0)
+    passing = [r for r in recs if abs(r.pos_m[0, 0] - r.pos_m[1, 0]) < 30.0]  # 14 m a step
+    assert passing and all(r.alt_msl_m[1] - r.alt_msl_m[0] >= env.scenario.failsafe.traffic_separation_m - 1e-6
+                           for r in passing)
+    assert max(abs(r.alt_msl_m[1] - recs[0].alt_msl_m[1]) for r in recs) < 1e-6

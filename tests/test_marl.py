@@ -204,6 +204,41 @@ def test_obstacle_floor_climbs_drones_heading_for_a_mast_below_its_top():
     np.testing.assert_array_equal(pol.climb_over(obs, act), act)
 
 
+def test_weather_ceiling_brings_drones_down_in_storm_and_never_acts_in_clear_air():
+    """storm's fog and rain bring the baselines' patrol to 60 m, so the ceiling is 68 m: a drone at 75 m
+    descends at 7 / (2 max_climb) of full rate or faster, one at 90 m at full rate, one at 60 m, a docked one and
+    every drone in normal keep the actor's command; weather_ceiling = False leaves every command as it was."""
+    ceilings = {}
+    for name in ("storm", "normal"):
+        env = twin.make_env(name, n_drones=5)
+        env.reset(seed=0)
+        pol = MarlPolicy("mappo", build_actor("mappo", env.obs_dim, 32))
+        pol.reset(env, seed=0)
+        ceilings[name] = pol._ceiling_m
+        d = env.scenario.drone
+        own = env.obs_slices["own"].start
+        obs = np.zeros((5, env.obs_dim), np.float32)
+        for row, agl in enumerate((75.0, 75.0, 90.0, 60.0, 90.0)):
+            obs[row, own + 4] = (agl - d.min_agl_m) / (d.max_agl_m - d.min_agl_m) * 2 - 1
+        obs[4, own + 11] = 1.0  # docked
+        act = np.array([[0.5, 0, 0.3, 1, 1], [0.5, 0, -1.0, 1, 1], [0.5, 0, 0.3, 1, 1], [0.5, 0, 0.3, 1, 1],
+                        [0, 0, 0.3, 1, 1]], np.float32)
+        out = pol.descend_under(obs, act)
+        if name == "storm":
+            want = -(env.obs_codec.own_agl_m(obs[:1])[0] - 68.0) / (2.0 * d.max_climb_mps)
+            assert -0.7 < want < -0.4
+            np.testing.assert_allclose(out[0], [0.5, 0, want, 1, 1], rtol=1e-6)
+            np.testing.assert_array_equal(out[2], [0.5, 0, -1.0, 1, 1])
+            np.testing.assert_array_equal(out[[1, 3, 4]], act[[1, 3, 4]])  # descending faster, below it, docked
+            assert pol.shield(obs, act)[2, 2] == -1.0  # the flight-time shields include it
+            pol.weather_ceiling = False
+            pol.reset(env, seed=0)
+            np.testing.assert_array_equal(pol.descend_under(obs, act), act)
+        else:
+            np.testing.assert_array_equal(out, act)
+    assert ceilings == {"storm": 68.0, "normal": math.inf}
+
+
 def test_qmix_rejects_a_curriculum_that_changes_swarm_size(tmp_path):
     from agents import qmix
 

@@ -7,7 +7,13 @@ one mode and turns the policy's velocity and climb commands into the autopilot's
 * ``policy`` -- the policy flies.
 * ``return`` -- fly straight to the base that costs the least energy to reach, at the
   best-range airspeed, hold altitude, descend over the pad and dock; then back to
-  ``policy``. Entered when the battery holds no more than the energy to get there
+  ``policy``. On the way it keeps ``traffic_separation_m`` vertically from every airborne
+  drone within ``traffic_radius_m`` horizontally, as a traffic-collision avoidance system
+  resolves a conflict: of each such pair the higher climbs and the lower descends (equal
+  altitudes: the higher index climbs), each at the full rate, the drone flying itself left to its
+  policy; a drone caught between traffic above and below holds altitude. So drones flying home
+  along converging legs pass over one another, and one waits above the pad while the one under it
+  docks. Entered when the battery holds no more than the energy to get there
   (``return_legs``: distance, the autopilot's wind estimate and the rotor power
   model, times 1 + ``return_margin``) plus the critical reserve (DJI's smart
   return-to-home), or on data-link loss / at the geofence when those actions say so.
@@ -234,3 +240,21 @@ class Autopilot:
         v_cmd[ret] = to / np.maximum(dist, 1e-9)[:, None] * speed[:, None]
         over = dist <= 0.5 * self.maps.base_radius_m[rows, self.target[ret]]
         climb_cmd[ret] = np.where(over, -d.max_climb_mps, 0.0)
+        self._traffic(w, ret, climb_cmd)
+
+    def _traffic(self, w, ret: np.ndarray, climb_cmd: np.ndarray) -> None:
+        """Vertical resolution of conflicts for the drones flying home (``ret``): see the module docstring."""
+        cfg = self.cfg
+        idx = np.nonzero(w.alive & ~w.docked)[0]
+        if cfg.traffic_radius_m <= 0 or len(idx) < 2:
+            return
+        a, b = w.pairs_within(idx, cfg.traffic_radius_m)
+        alt = w.alt_msl
+        close = (np.abs(alt[a] - alt[b]) < cfg.traffic_separation_m) & (ret[a] | ret[b])
+        a, b = a[close], b[close]
+        a_up = np.where((alt[a] > alt[b]) | ((alt[a] == alt[b]) & (a > b)), 1, -1)
+        vote = np.zeros(len(ret), dtype=np.int64)  # climbs minus descents each drone's conflicts ask for
+        np.add.at(vote, a, a_up)
+        np.add.at(vote, b, -a_up)
+        move = ret & (vote != 0)
+        climb_cmd[move] = np.sign(vote[move]) * self.sc.drone.max_climb_mps

@@ -273,6 +273,9 @@ class FailsafeConfig:
     link_loss_action: str = _f("continue", choices=("continue", "hold", "return"))
     geofence_action: str = _f("hold", choices=("hold", "return"), doc="at the map's edge")
     gust_factor: float = _f(1.66, lo=1.0, hi=5.0, doc="peak gust / mean wind for the wind warning (WMO 2010)")
+    traffic_radius_m: float = _f(50.0, lo=0.0, hi=10_000.0, doc="a drone flying home keeps clear vertically of "
+                                 "airborne drones this close horizontally (0: off)")
+    traffic_separation_m: float = _f(5.0, lo=0.1, hi=1000.0, doc="the vertical separation it keeps from them")
 
 
 @dataclass(frozen=True)

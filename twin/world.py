@@ -847,11 +847,9 @@ class WorldBatch:
             return
         r2 = 2 * self.sc.drone.radius_m
         move = _norm(self.pos[idx] - p_prev[idx]).max()
-        pts = np.column_stack([self.pos[idx], (idx // self.n) * WORLD_GAP_M])
-        pairs = cKDTree(pts).query_pairs(r2 + 2 * move, output_type="ndarray")
-        if len(pairs) == 0:
+        a, b = self.pairs_within(idx, r2 + 2 * move)
+        if len(a) == 0:
             return
-        a, b = idx[pairs[:, 0]], idx[pairs[:, 1]]
         d0 = p_prev[a] - p_prev[b]
         dd = (self.pos[a] - self.pos[b]) - d0
         t = np.clip(-(d0 * dd).sum(1) / np.maximum((dd * dd).sum(1), 1e-12), 0.0, 1.0)
@@ -860,6 +858,13 @@ class WorldBatch:
         for i in (*a[hit].tolist(), *b[hit].tolist()):
             k, j = divmod(i, self.n)
             self.worlds[k]._crashed_now.add(j)
+
+    def pairs_within(self, idx: np.ndarray, radius_m: float) -> tuple[np.ndarray, np.ndarray]:
+        """(a, b): the pairs of drone rows ``idx`` of one world within ``radius_m`` horizontally, from one
+        k-d tree over every world (the world index as a third coordinate ``WORLD_GAP_M`` apart)."""
+        pts = np.column_stack([self.pos[idx], (idx // self.n) * WORLD_GAP_M])
+        pairs = cKDTree(pts).query_pairs(radius_m, output_type="ndarray").reshape(-1, 2)
+        return idx[pairs[:, 0]], idx[pairs[:, 1]]
 
     def _climb(self, h: float, alive0: np.ndarray, climb_cmd: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Autopilot climb rate within the AGL band (down to the ground over a base); set ``vz``
