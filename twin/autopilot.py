@@ -10,8 +10,8 @@ one mode and turns the policy's velocity and climb commands into the autopilot's
   ``policy``. On the way it keeps ``traffic_separation_m`` vertically from every airborne
   drone within ``traffic_radius_m`` horizontally, as a traffic-collision avoidance system
   resolves a conflict: of each such pair the higher climbs and the lower descends (equal
-  altitudes: the higher index climbs), each at the full rate, the drone flying itself left to its
-  policy; a drone caught between traffic above and below holds altitude. So drones flying home
+  altitudes: the higher index climbs), each at the full rate, a drone in another mode left as it
+  is; one with as many conflicts asking it up as down keeps its command. So drones flying home
   along converging legs pass over one another, and one waits above the pad while the one under it
   docks. Entered when the battery holds no more than the energy to get there
   (``return_legs``: distance, the autopilot's wind estimate and the rotor power
