@@ -138,7 +138,9 @@ class MarlPolicy:
     * separation (``separation_m``; 0 turns it off): a drone with a peer it hears closer
       than ``separation_m`` horizontally and within ``SEPARATION_ALT_M`` vertically gets
       a velocity command away from it, scaled by how close it is, and a climb (peer
-      below) or descent (peer above); from its own neighbour observation only.
+      below) or descent (peer above); it may not close the vertical gap (with a peer above,
+      no climb; below, no descent; with both, neither) before that is added, so two drones
+      cannot cross altitudes close together; from its own neighbour observation only.
     * geofence (``geofence_m``; 0 turns it off): the published no-fly polygons (static
       map data, read once at reset from ``env.oracle().map``), as boxes grown by
       ``geofence_m``. A drone whose command would carry it into a box within
@@ -242,8 +244,11 @@ class MarlPolicy:
         unit = np.where((d > 1e-3)[..., None], dxy / np.maximum(d, 1e-3)[..., None],
                         np.stack([np.cos(ang), np.sin(ang)], -1))
         out = act.copy()
+        climb = out[:, 2]
+        climb[:] = np.where((close & (dalt > 0)).any(1), np.minimum(climb, 0.0), climb)  # a peer above: no climbing
+        climb[:] = np.where((close & (dalt < 0)).any(1), np.maximum(climb, 0.0), climb)  # below: no descending
         out[:, 0:2] -= 2.0 * (w[..., None] * unit).sum(1)
-        out[:, 2] -= (w * np.sign(dalt)).sum(1)
+        climb -= (w * np.sign(dalt)).sum(1)
         return np.clip(out, -1.0, 1.0)
 
     def climb_over(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
