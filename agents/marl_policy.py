@@ -138,12 +138,7 @@ class MarlPolicy:
     * separation (``separation_m``; 0 turns it off): a drone with a peer it hears closer
       than ``separation_m`` horizontally and within ``SEPARATION_ALT_M`` vertically gets
       a velocity command away from it, scaled by how close it is, and a climb (peer
-      below) or descent (peer above). Before that is added, a drone may not close the vertical
-      gap to a peer within ``SEPARATION_ALT_M`` and :meth:`level_radius_m` horizontally (57 m
-      with the defaults: what two drones at top speed close head-on in a control step, beyond
-      ``separation_m``): with a peer above, no climb; below, no descent; with both, neither. So
-      two drones closing fast cannot cross altitudes as they meet. From its own neighbour
-      observation only.
+      below) or descent (peer above); from its own neighbour observation only.
     * geofence (``geofence_m``; 0 turns it off): the published no-fly polygons (static
       map data, read once at reset from ``env.oracle().map``), as boxes grown by
       ``geofence_m``. A drone whose command would carry it into a box within
@@ -179,7 +174,7 @@ class MarlPolicy:
         self.flight = FlightParams()  # how a confirming drone flies; its own confirm is not read (``confirm`` is)
         self._pilot, self._env, self._index = None, None, {}
         self.table = torch.from_numpy(action_table()[discrete_rows(action)]) if algo == "qmix" else None
-        self._codec, self._polygons, self._max_speed, self._dt_s = None, (), 0.0, 0.0
+        self._codec, self._polygons, self._max_speed = None, (), 0.0
         self._step = 0  # control steps acted since reset (named when the actor's output is not finite)
 
     def reset(self, env, seed: int | None = None) -> None:
@@ -187,7 +182,6 @@ class MarlPolicy:
         base = getattr(env, "unwrapped", env)
         self._codec = base.obs_codec  # decodes the own position and the neighbours from an observation
         self._max_speed = base.scenario.drone.max_speed_mps
-        self._dt_s = base.scenario.episode.control_dt_s
         self._polygons = tuple(base.oracle().map.no_fly_polygons)
         self._obstacles = Obstacles.of(base.oracle().map)
         self._max_climb = base.scenario.drone.max_climb_mps
@@ -234,33 +228,23 @@ class MarlPolicy:
         return out
 
     def separate(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
-        """The shield: ``act`` (N, 5) nudged away from peers closer than ``separation_m``, and never closing
-        the vertical gap to a peer within :meth:`level_radius_m`."""
+        """The shield: ``act`` (N, 5) nudged away from peers closer than ``separation_m``."""
         if self.separation_m <= 0 or self._codec is None:
             return act
         dxy, dalt, _, present = self._codec.neighbors(obs)
         d = np.hypot(dxy[..., 0], dxy[..., 1])
-        near = present & (d < self.level_radius_m()) & (np.abs(dalt) < SEPARATION_ALT_M)
-        if not near.any():
+        close = present & (d < self.separation_m) & (np.abs(dalt) < SEPARATION_ALT_M)
+        if not close.any():
             return act
-        close = near & (d < self.separation_m)
         w = np.where(close, 1.0 - d / self.separation_m, 0.0)
         role = self._codec.agent_index_feature(obs)[:, None]
         ang = np.arange(present.shape[1]) * 2.39996 + role * 7.0  # coincident peers: per-drone direction
         unit = np.where((d > 1e-3)[..., None], dxy / np.maximum(d, 1e-3)[..., None],
                         np.stack([np.cos(ang), np.sin(ang)], -1))
         out = act.copy()
-        climb = out[:, 2]
-        climb[:] = np.where((near & (dalt > 0)).any(1), np.minimum(climb, 0.0), climb)  # a peer above: no climbing
-        climb[:] = np.where((near & (dalt < 0)).any(1), np.maximum(climb, 0.0), climb)  # below: no descending
         out[:, 0:2] -= 2.0 * (w[..., None] * unit).sum(1)
-        climb -= (w * np.sign(dalt)).sum(1)
+        out[:, 2] -= (w * np.sign(dalt)).sum(1)
         return np.clip(out, -1.0, 1.0)
-
-    def level_radius_m(self) -> float:
-        """How near (horizontally) a peer within ``SEPARATION_ALT_M`` must not be closed on vertically:
-        ``separation_m`` plus what two drones at top speed close head-on in one control step."""
-        return self.separation_m + 2.0 * self._max_speed * self._dt_s
 
     def climb_over(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
         """The obstacle floor: ``act`` (N, 5) with each airborne drone lower than the floor of the masts and

@@ -114,28 +114,6 @@ def test_separation_shield_pushes_close_peers_apart_and_ignores_far_or_stacked_o
     np.testing.assert_array_equal(pol.separate(obs, act), act)
 
 
-def test_separation_shield_never_closes_the_vertical_gap_to_a_near_peer():
-    """A peer 5 m away and 8 m above (rows 0, 1) or below (row 2): the actor's climb toward it is cut before the
-    push apart is added, a climb away from it is kept. At 40 m (row 3, inside the 57 m level radius) the climb
-    toward it is cut and nothing pushes; at 70 m (row 4) nothing changes."""
-    env = twin.make_env("normal", n_drones=5)
-    env.reset(seed=0)
-    pol = MarlPolicy("mappo", build_actor("mappo", env.obs_dim, 32))
-    pol.reset(env, seed=0)
-    assert pol.level_radius_m() == 15.0 + 2 * env.scenario.drone.max_speed_mps * env.scenario.episode.control_dt_s
-    radio, nb = env.scenario.comms.radio_range_m, env.obs_slices["neighbors"]
-    obs = np.zeros((5, env.obs_dim), np.float32)
-    for row, (dx_m, dalt_m) in enumerate([(5.0, 8.0), (5.0, 8.0), (5.0, -8.0), (40.0, 8.0), (70.0, 8.0)]):
-        obs[row, nb.start:nb.start + 5] = [dx_m / radio, 0.0, dalt_m / 100.0, 0.0, 1.0]
-    act = np.zeros((5, 5), np.float32)
-    act[:, 2] = [1.0, -0.2, -1.0, 1.0, 1.0]  # toward the peer, away from it, toward it, toward, toward
-    push = 1.0 - 5.0 / pol.separation_m
-    out = pol.separate(obs, act)
-    np.testing.assert_allclose(out[:4, 2], [-push, -0.2 - push, push, 0.0], rtol=1e-6)
-    np.testing.assert_array_equal(out[3, :2], act[3, :2])
-    np.testing.assert_array_equal(out[4], act[4])
-
-
 def test_active_confirmation_overrides_the_actor_like_the_baselines_pilot():
     import dataclasses
 
