@@ -60,10 +60,12 @@ the PER-0.5 threshold, i.e. within the median range once terrain and jamming are
 ``relay_hops`` > 1 repeats the merge over the same links, so a broadcaster relays what it
 just heard. Orders reach a drone from the base with the best mean SINR among the bases
 within reach (the same 1 % at +3 sigma rule), through the same budget with the base's
-EIRP. ``links`` evaluates the base and jammer paths with the drone pairs in one batch and
-keeps that answer for ``command_link`` at the same positions (the world calls them in that
-order; a kept answer equals a fresh one). Random draws are one fixed-shape block per call
-(N x K for links, N for orders; shadowing, then the success draw), whatever the positions.
+EIRP. ``links`` evaluates the base and jammer paths with the drone pairs in one budget call
+and hands the receivers' terms on for the orders at the same positions. ``links_batch`` and
+``commands`` do the same for the W worlds of a batch that share one radio model, every
+world's paths in one call: each budget is elementwise in its path, so a world's answer is
+the one it gets alone. Random draws are one fixed-shape block per world and call (N x K for
+links, N for orders; shadowing, then the success draw), whatever the positions.
 """
 
 from __future__ import annotations
@@ -133,7 +135,6 @@ class Comms:
         self.base_xyz = self._on_ground(m.base_xy, cfg.base_antenna_m)
         self.jam_xyz = self._on_ground(m.jam_center, JAMMER_ANTENNA_M)
         self.jam_eirp_dbm = np.asarray(m.jam_eirp_dbm, dtype=float)
-        self._memo: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None  # see _receiver_terms
         self._ridge_segments(m)
         # bilinear ground never rises above the highest cell centre: the bound for paths that need no sampling
         self._terrain_top_m = float(m.elevation_m.max())
@@ -235,32 +236,30 @@ class Comms:
             return np.full(len(rx_xyz), self.noise_dbm)
         return self._floor_dbm(self._rx_dbm(*self._jammer_paths(rx_xyz)), len(rx_xyz))
 
-    def _receiver_terms(self, drone: np.ndarray, a: np.ndarray | None = None, b: np.ndarray | None = None):
-        """For the live drones (A, 3): (noise + interference floor (A,), the best base's mean power at each
+    def _receiver_terms(self, drone: np.ndarray, a: np.ndarray, b: np.ndarray):
+        """For the receivers (A, 3): (noise + interference floor (A,), the best base's mean power at each
         (A,), -inf beyond every base's reach), both dBm, and the mean power of the drone paths a -> b (P, 3).
-
-        All paths go through one budget call. The answer for the drones is kept, so command_link right after
-        links (the world's order, same positions) reuses it; a kept answer equals a fresh one."""
-        memo = self._memo
-        if a is None and memo is not None and memo[0].shape == drone.shape and np.array_equal(memo[0], drone):
-            return memo[1], memo[2], np.zeros(0)
+        All paths go through one budget call."""
         n_a = len(drone)
         free = self.base_eirp_dbm - self.path_loss_db(np.sqrt(((drone[:, None] - self.base_xyz[None]) ** 2).sum(-1)))
         di, bj = np.nonzero(free >= self.min_rx_dbm)  # the bases within reach
         jam_eirp, jam_src, jam_dst = self._jammer_paths(drone)
-        eirp = [np.full(len(di), self.base_eirp_dbm), jam_eirp]
-        src, dst = [self.base_xyz[bj], jam_src], [drone[di], jam_dst]
-        if a is not None:
-            eirp.append(np.full(len(a), self.drone_eirp_dbm))
-            src.append(a)
-            dst.append(b)
-        rx = self._rx_dbm(np.concatenate(eirp), np.concatenate(src), np.concatenate(dst))
+        eirp = [np.full(len(di), self.base_eirp_dbm), jam_eirp, np.full(len(a), self.drone_eirp_dbm)]
+        rx = self._rx_dbm(np.concatenate(eirp), np.concatenate([self.base_xyz[bj], jam_src, a]),
+                          np.concatenate([drone[di], jam_dst, b]))
         k1, k2 = len(di), len(di) + len(jam_eirp)
         base = np.full(n_a, -np.inf)
         np.maximum.at(base, di, rx[:k1])
         floor = self._floor_dbm(rx[k1:k2], n_a) if len(self.jam_xyz) else np.full(n_a, self.noise_dbm)
-        self._memo = (drone.copy(), floor, base)
         return floor, base, rx[k2:]
+
+    def receiver_terms(self, xyz: np.ndarray, alive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(floor, best base's mean power) in dBm at each drone (M, 3) (see _receiver_terms); -inf where not alive."""
+        floor, base = np.full(len(xyz), -np.inf), np.full(len(xyz), -np.inf)
+        idx = np.nonzero(alive)[0]
+        if len(idx):
+            floor[idx], base[idx], _ = self._receiver_terms(xyz[idx], np.zeros((0, 3)), np.zeros((0, 3)))
+        return floor, base
 
     def _success(self, sinr_db: np.ndarray) -> np.ndarray:
         return dbpsk_packet_success(sinr_db, self.packet_bits) * (1.0 - self.cfg.base_drop_prob)
@@ -308,41 +307,67 @@ class Comms:
     def links(self, xy, alt_msl_m, alive, broadcasting, rng: np.random.Generator):
         """Return (nbr, in_range): nbr (N, K) sender indices heard this step (-1 = none), in distance order;
         in_range (N,) bool, true where some candidate sender's mean SINR reaches the PER-0.5 threshold."""
-        n, k = len(xy), self.cfg.max_messages_per_step
-        shadow_db = rng.standard_normal((n, k)) * self.cfg.shadowing_std_db
-        draw = rng.random((n, k))
-        nbr = np.full((n, k), -1, dtype=np.int64)
-        in_range = np.zeros(n, dtype=bool)
-        senders, receivers = np.nonzero(alive & broadcasting)[0], np.nonzero(alive)[0]
-        if len(senders) == 0 or len(receivers) == 0:
-            return nbr, in_range
-        cand = np.full((n, k), -1, dtype=np.int64)
-        cand[receivers] = self._candidates(xy, senders, receivers)
-        rx, slot = np.nonzero(cand >= 0)
-        tx = cand[rx, slot]
+        nbr, in_range, _ = self.links_batch(xy, alt_msl_m, alive, broadcasting, [rng])
+        return nbr, in_range
+
+    def links_batch(self, xy, alt_msl_m, alive, broadcasting, rngs: list[np.random.Generator]):
+        """:meth:`links` for W worlds of N drones on this radio model at once, rows world-major (W N, ...),
+        ``rngs`` one per world: (nbr (W N, K), each world's own drone indices; in_range (W N,); the
+        receiver terms (floor, base) of :meth:`receiver_terms` for :meth:`commands`). Each world draws its
+        own block, and every budget is elementwise in its path, so world w's answer is what ``links`` gives
+        it alone; the budgets of all worlds go through one call."""
+        k, n = self.cfg.max_messages_per_step, len(xy) // len(rngs)
+        draws = [(r.standard_normal((n, k)), r.random((n, k))) for r in rngs]
+        shadow_db = np.concatenate([s for s, _ in draws]) * self.cfg.shadowing_std_db
+        draw = np.concatenate([d for _, d in draws])
+        cand = np.full((len(xy), k), -1, dtype=np.int64)
+        for w in range(len(rngs)):
+            r = slice(w * n, (w + 1) * n)
+            senders, receivers = np.nonzero(alive[r] & broadcasting[r])[0], np.nonzero(alive[r])[0]
+            if len(senders) and len(receivers):
+                got = self._candidates(xy[r], senders, receivers)
+                cand[w * n + receivers] = np.where(got >= 0, got + w * n, -1)
         xyz = np.column_stack([xy, alt_msl_m])
-        # the path terms are symmetric: one budget per unordered pair
-        pair, inv = np.unique(np.minimum(rx, tx) * n + np.maximum(rx, tx), return_inverse=True)
-        floor, _, pair_dbm = self._receiver_terms(xyz[receivers], xyz[pair // n], xyz[pair % n])
-        floor_dbm = np.empty(n)
-        floor_dbm[receivers] = floor
-        sinr_db = pair_dbm[inv] - floor_dbm[rx]
+        floor_dbm, base_dbm, sinr_db, rx, slot, tx = self._pair_sinr(xyz, alive, cand)
+        in_range = np.zeros(len(xy), dtype=bool)
         in_range[rx[sinr_db >= self.median_sinr_db]] = True
         ok = draw[rx, slot] < self._success(sinr_db - shadow_db[rx, slot])
-        nbr[rx[ok], slot[ok]] = tx[ok]
-        return nbr, in_range
+        nbr = np.full((len(xy), k), -1, dtype=np.int64)
+        nbr[rx[ok], slot[ok]] = tx[ok] - (rx[ok] // n) * n
+        return nbr, in_range, (floor_dbm, base_dbm)
+
+    def _pair_sinr(self, xyz: np.ndarray, alive: np.ndarray, cand: np.ndarray):
+        """The receiver terms at the live rows of ``xyz`` (M, 3) and the mean SINR (dB) of every candidate
+        link (rx, slot) <- tx of ``cand`` (M, K): (floor, base, sinr, rx, slot, tx)."""
+        m = len(xyz)
+        rx, slot = np.nonzero(cand >= 0)
+        tx = cand[rx, slot]
+        # the path terms are symmetric: one budget per unordered pair
+        pair, inv = np.unique(np.minimum(rx, tx) * m + np.maximum(rx, tx), return_inverse=True)
+        floor_dbm, base_dbm = np.full(m, -np.inf), np.full(m, -np.inf)
+        live = np.nonzero(alive)[0]
+        if len(live) == 0:
+            return floor_dbm, base_dbm, np.zeros(0), rx, slot, tx
+        floor_dbm[live], base_dbm[live], pair_dbm = self._receiver_terms(xyz[live], xyz[pair // m], xyz[pair % m])
+        return floor_dbm, base_dbm, pair_dbm[inv] - floor_dbm[rx], rx, slot, tx
 
     def command_link(self, xy, alt_msl_m, alive, rng: np.random.Generator) -> np.ndarray:
         """Whether orders reach each drone this step, from the base with the best mean SINR (terrain counted)."""
-        n = len(xy)
-        shadow_db = rng.standard_normal(n) * self.cfg.shadowing_std_db
-        draw = rng.random(n)
-        ok = np.zeros(n, dtype=bool)
+        return self.commands(alive, [rng], self.receiver_terms(np.column_stack([xy, alt_msl_m]), alive))
+
+    def commands(self, alive, rngs: list[np.random.Generator], terms: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
+        """:meth:`command_link` for W worlds (rows world-major, ``rngs`` one per world) from their receiver
+        terms (floor, base) at the current positions (:meth:`receiver_terms`, or :meth:`links_batch`'s)."""
+        n = len(alive) // len(rngs)
+        draws = [(r.standard_normal(n), r.random(n)) for r in rngs]
+        shadow_db = np.concatenate([s for s, _ in draws]) * self.cfg.shadowing_std_db
+        draw = np.concatenate([d for _, d in draws])
+        ok = np.zeros(len(alive), dtype=bool)
         idx = np.nonzero(alive)[0]
         if len(idx) == 0 or len(self.base_xyz) == 0:
             return ok
-        floor_dbm, base_dbm, _ = self._receiver_terms(np.column_stack([xy[idx], alt_msl_m[idx]]))
-        sinr_db = base_dbm - floor_dbm
+        floor_dbm, base_dbm = terms
+        sinr_db = base_dbm[idx] - floor_dbm[idx]
         ok[idx] = draw[idx] < self._success(sinr_db - shadow_db[idx])
         return ok
 

@@ -632,23 +632,21 @@ class World:
         cov[~a_visual] = isotropic_covariance(EMITTER_SPREAD_M)[0]
         return cov.reshape(-1, 2, 2)
 
-    def _links(self, t: float, alive: np.ndarray, events: list[Event]) -> None:
-        """This step's radio links (``nbr``), with comms-loss events."""
-        self.nbr, in_range = self.comms.links(self.pos, self.alt_msl, alive, self.broadcasting, self.rng_comms)
-        heard = (self.nbr >= 0).any(1)
+    def _links(self, t: float, alive: np.ndarray, events: list[Event], nbr: np.ndarray, in_range: np.ndarray) -> None:
+        """This step's radio links ``nbr`` (from :meth:`Comms.links_batch`), with comms-loss events."""
+        self.nbr = nbr
+        heard = (nbr >= 0).any(1)
         for i in np.nonzero(alive & self.broadcasting & in_range & ~heard & self.had_links)[0]:
             events.append(Event(t, "comms_loss", drone=int(i)))
         self.had_links = heard
 
-    def _share(self, alive: np.ndarray) -> None:
-        """Coverage knowledge and alerts shared over this step's links, and whether the bases'
-        orders reach each drone."""
+    def _share(self) -> None:
+        """Coverage knowledge and alerts shared over this step's links."""
         self.coverage.knowledge = self.comms.merge(self.coverage.knowledge, self.nbr)
         if len(self.tracks):
             self.tracks.known = self.comms.merge(self.tracks.known, self.nbr, op=np.logical_or)
         if self.alerts_known.shape[1]:
             self.alerts_known = self.comms.merge(self.alerts_known, self.nbr, op=np.logical_or)
-        self.command_ok = self.comms.command_link(self.pos, self.alt_msl, alive, self.rng_comms)
 
     def _add_alerts(self, t: float, xy: np.ndarray, drone: np.ndarray) -> None:
         keep = self.alerts_t >= t - self.sc.comms.alert_ttl_s
@@ -916,9 +914,26 @@ class WorldBatch:
         self.battery_wh = np.minimum(self.battery_wh + (charge - p) * h / 3600.0, bat.capacity_wh)
 
     def _comms(self, t: list[float], events: list[list[Event]]) -> None:
-        """Links, knowledge and alert sharing, and orders from the bases: each world's own (a
-        merge over one world's rows keeps in cache; over the whole batch it was 6x slower)."""
+        """Links, knowledge and alert sharing, and orders from the bases. The link budgets of the worlds
+        that share a radio model go through one call (:meth:`Comms.links_batch`); the merges stay per
+        world (over one world's rows they keep in cache; over the whole batch they were 6x slower)."""
         alive = self.alive
+        for comms, ks, rows in self._radio_groups():
+            rngs = [self.worlds[k].rng_comms for k in ks]
+            nbr, in_range, terms = comms.links_batch(self.pos[rows], self.alt_msl[rows], alive[rows],
+                                                     self.broadcasting[rows], rngs)
+            for j, k in enumerate(ks):
+                w, r = self.worlds[k], slice(j * self.n, (j + 1) * self.n)
+                w._links(t[k], alive[w.rows], events[k], nbr[r], in_range[r])
+                w._share()
+            self.command_ok[rows] = comms.commands(alive[rows], rngs, terms)
+
+    def _radio_groups(self) -> list[tuple[Comms, list[int], slice | np.ndarray]]:
+        """The worlds grouped by the radio model they share, in world order: (model, worlds, their rows)."""
+        groups: dict[int, tuple[Comms, list[int]]] = {}
         for k, w in enumerate(self.worlds):
-            w._links(t[k], alive[w.rows], events[k])
-            w._share(alive[w.rows])
+            groups.setdefault(id(w.comms), (w.comms, []))[1].append(k)
+        if len(groups) == 1:
+            return [(*groups.popitem()[1], slice(None))]
+        return [(c, ks, np.concatenate([np.arange(k * self.n, (k + 1) * self.n) for k in ks]))
+                for c, ks in groups.values()]
