@@ -237,10 +237,13 @@ class BlockMean:
 
     def __call__(self, values: np.ndarray) -> np.ndarray:
         """``values`` (..., cells) -> (..., n_blocks) float32."""
+        return self.of_ordered(np.asarray(values, dtype=np.float64)[..., self.order])
+
+    def of_ordered(self, values: np.ndarray) -> np.ndarray:
+        """The same from the values of the cells ``order`` names, in that order (..., len(order)) float64."""
         out = np.zeros((*values.shape[:-1], self.n_blocks), dtype=np.float32)
         if len(self.order):
-            sums = np.add.reduceat(np.asarray(values, dtype=np.float64)[..., self.order], self.starts, axis=-1)
-            out[..., self.blocks] = sums * self.inv_count
+            out[..., self.blocks] = np.add.reduceat(values, self.starts, axis=-1) * self.inv_count
         return out
 
 
@@ -487,21 +490,22 @@ class BorderEnv(ParallelEnv):
         return c.assemble(own, patch, summary, self._neighbor_obs(idx, pos), self._threat_obs(idx, pos), meta)
 
     def _knowledge_obs(self, idx: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Staleness patch around each drone and block summary, from its own coverage knowledge."""
-        cov = self.world.coverage
-        kg = cov.kgrid
-        stale = self.obs_codec.encode_staleness(self.world.t_s - cov.knowledge[idx])
-        stale = np.where(cov.k_corridor[None], stale, -1.0)
+        """Staleness patch around each drone and block summary, from its own coverage knowledge. Both
+        encode only the cells they read: the patch's, and the corridor cells the summary averages."""
+        cov, codec = self.world.coverage, self.obs_codec
+        kg, t = cov.kgrid, self.world.t_s
+        know = cov.knowledge if len(idx) == self.world.n else cov.knowledge[idx]  # idx: sorted drone indices
         kr, kc = kg.index(pos)
-        half = self.obs_codec.patch_cells // 2
+        half = codec.patch_cells // 2
         off = np.arange(-half, half + 1)
         rr = kr[:, None, None] + off[None, :, None]
         cc = kc[:, None, None] + off[None, None, :]
         valid = (rr >= 0) & (rr < kg.n_rows) & (cc >= 0) & (cc < kg.n_cols)
         flat = (np.clip(rr, 0, kg.n_rows - 1) * kg.n_cols + np.clip(cc, 0, kg.n_cols - 1)).reshape(len(idx), -1)
-        patch = np.take_along_axis(stale, flat, axis=1)
-        patch = np.where(valid.reshape(len(idx), -1), patch, -1.0)
-        summary = frac_to_unit(self._summary((stale + 1) / 2))
+        patch = codec.encode_staleness(t - np.take_along_axis(know, flat, axis=1))
+        patch = np.where(valid.reshape(len(idx), -1) & cov.k_corridor[flat], patch, -1.0)
+        seen = codec.encode_staleness(t - know[:, self._summary.order])
+        summary = frac_to_unit(self._summary.of_ordered((seen + 1) / 2))
         return patch, summary
 
     def _neighbor_obs(self, idx: np.ndarray, pos: np.ndarray) -> np.ndarray:
