@@ -48,7 +48,8 @@ from twin.wind import WindField
 DRONE_CT, OBSTACLE_CT = 1, 2
 DOCK_AGL_M = 0.5
 WORLD_GAP_M = 1e9  # worlds of a batch sit this far apart in the contact search's third coordinate
-_PV_LAYOUT = pb.get_body_layout(pb.BodyFields.POSITION | pb.BodyFields.VELOCITY)
+_PV_FIELDS = pb.BodyFields.POSITION | pb.BodyFields.VELOCITY
+_PV_LAYOUT = pb.get_body_layout(_PV_FIELDS)
 _AP_LAYOUT = pb.get_body_layout(pb.BodyFields.ANGLE | pb.BodyFields.POSITION)
 
 
@@ -271,8 +272,6 @@ class World:
         self.alerts_xy = np.zeros((0, 2))
         self.alerts_t = np.zeros(0)
         self.alerts_known = np.zeros((self.n, 0), dtype=bool)
-        self._pos_col = _PV_LAYOUT[pb.BodyFields.POSITION][0]
-        self._vel_col = _PV_LAYOUT[pb.BodyFields.VELOCITY][0]
         self._angle_col = _AP_LAYOUT[pb.BodyFields.ANGLE][0]
 
     def reset(self, rng: np.random.Generator) -> list[Event]:
@@ -371,7 +370,6 @@ class World:
         self._rows = np.nonzero(angle >= 1)[0]
         self._order = angle[self._rows] - 1
         self._n_rows = len(rows)
-        self._state_buf = pb.Buffer()
 
     def _drone_contact(self, arbiter, space, data) -> None:
         a, b = (self._shape_drone[s] for s in arbiter.shapes)
@@ -393,21 +391,6 @@ class World:
     @property
     def alive(self) -> np.ndarray:
         return self.status == ACTIVE
-
-    def _get_bodies(self) -> None:
-        buf = self._state_buf
-        buf.clear()
-        pb.get_space_bodies(self.space, pb.BodyFields.POSITION | pb.BodyFields.VELOCITY, buf)
-        arr = np.frombuffer(memoryview(buf.float_buf()), dtype=np.float64).reshape(-1, 4)[self._rows]
-        self.pos[self._order] = arr[:, self._pos_col : self._pos_col + 2]
-        self.vel[self._order] = arr[:, self._vel_col : self._vel_col + 2]
-
-    def _set_forces(self, force: np.ndarray) -> None:
-        rows = np.zeros((self._n_rows, 2))
-        rows[self._rows] = force[self._order]
-        out = pb.Buffer()
-        out.set_float_buf(rows.tobytes())
-        pb.set_space_bodies(self.space, pb.BodyFields.FORCE, out)
 
     def _fence(self, idx: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> None:
         """Stop drones ``idx`` (outside [lo, hi]) at the fence: clip the position, zero the outward speed."""
@@ -663,6 +646,29 @@ for _field in (*(f[0] for f in DRONE_FIELDS), "nbr"):
     setattr(World, _field, _PerDrone(_field))
 
 
+class _BodyTable:
+    """Where the drones of a batch's worlds sit in their pymunk body records (what :mod:`pymunk.batch`
+    reads and writes, in each space's native order, world after world), with the buffers of those
+    reads and writes. Built from each world's record map (:meth:`World._refresh_order`); stale once a
+    world has rebuilt its map."""
+
+    def __init__(self, worlds: list[World]):
+        self.orders = [w._order for w in worlds]
+        starts = np.cumsum([0, *(w._n_rows for w in worlds)])
+        self.record = np.concatenate([s + w._rows for s, w in zip(starts[:-1], worlds, strict=True)])
+        self.drone = np.concatenate([w.rows.start + w._order for w in worlds])
+        self.force = np.zeros((starts[-1], 2))  # records that are no drone (the static body) stay at 0
+        self.force_bufs = []
+        for a, b in zip(starts[:-1], starts[1:], strict=True):
+            buf = pb.Buffer()
+            buf.set_float_buf(self.force[a:b])
+            self.force_bufs.append(buf)
+        self.state = pb.Buffer()
+
+    def current(self, worlds: list[World]) -> bool:
+        return all(o is w._order for o, w in zip(self.orders, worlds, strict=True))
+
+
 class WorldBatch:
     """K worlds stepped as one: the per-drone state of all of them in (K N, ...) arrays (world k's
     drones are rows k N .. k N + N - 1), so the speed loop, drag, climb, energy and autopilot run
@@ -792,14 +798,16 @@ class WorldBatch:
         return alive0, a, v_cmd, climb_cmd
 
     def _physics(self, alive0: np.ndarray, v_cmd: np.ndarray, climb_cmd: np.ndarray) -> np.ndarray:
-        """Run the physics substeps of one control step; return which drones end it over a base."""
+        """Run the physics substeps of one control step; return which drones end it over a base.
+
+        The drones' ``pos`` and ``vel`` mirror their bodies between steps (every write to a body
+        writes them too), so the step starts from them."""
         h = self.dt_s / self.sub
         self.energy_used_wh = np.zeros(self.k * self.n)
         over_base = np.zeros(self.k * self.n, dtype=bool)
         # the wind is sampled once per control step and held over the substeps (gusts change
         # over seconds and hundreds of metres; a drone moves at most a few metres per substep)
         for w in self.worlds:
-            w._get_bodies()
             w.wind_now = w.wind_est + w.wind.gust_at(w.pos)
             w.wind.step(self.dt_s, w.rng_wind)
         for _ in range(self.sub):
@@ -812,10 +820,10 @@ class WorldBatch:
         over_base, grounded = self._climb(h, alive0, climb_cmd)
         air_speed, force = self._forces(h, alive0, v_cmd, grounded)
         p_prev = self.pos.copy()
+        self._set_forces(force)
         for w in self.worlds:
-            w._set_forces(force[w.rows])
             w.space.step(h)
-            w._get_bodies()
+        self._get_bodies()
         self._geofence()
         self._swept_contacts(p_prev, alive0)
         self.alt_msl = self.alt_msl + self.vz * h
@@ -825,6 +833,33 @@ class WorldBatch:
         self.alt_msl = np.where(ground_ok, elev, self.alt_msl)
         self.agl = self.alt_msl - elev
         return over_base
+
+    _bodies: _BodyTable | None = None  # built on the first step, rebuilt when a world rebuilt its space or lost drones
+
+    def _body_table(self) -> _BodyTable:
+        if self._bodies is None or not self._bodies.current(self.worlds):
+            self._bodies = _BodyTable(self.worlds)
+        return self._bodies
+
+    def _set_forces(self, force: np.ndarray) -> None:
+        """Apply ``force`` (K N, 2) N to the drones' bodies, world by world."""
+        tab = self._body_table()
+        tab.force[tab.record] = force[tab.drone]
+        for w, buf in zip(self.worlds, tab.force_bufs, strict=True):
+            pb.set_space_bodies(w.space, pb.BodyFields.FORCE, buf)
+
+    def _get_bodies(self) -> None:
+        """Read every world's bodies (one buffer, world after world) into ``pos`` and ``vel``."""
+        tab = self._body_table()
+        buf = tab.state
+        buf.clear()
+        for w in self.worlds:
+            pb.get_space_bodies(w.space, _PV_FIELDS, buf)
+        rec = np.frombuffer(memoryview(buf.float_buf()), dtype=np.float64).reshape(-1, _PV_LAYOUT.float_stride)
+        rec = rec[tab.record]
+        p, v = _PV_LAYOUT[pb.BodyFields.POSITION][0], _PV_LAYOUT[pb.BodyFields.VELOCITY][0]
+        self.pos[tab.drone] = rec[:, p : p + 2]
+        self.vel[tab.drone] = rec[:, v : v + 2]
 
     def _geofence(self) -> None:
         """Stop the live drones that left their map's box (less 1 m) at its edge."""
