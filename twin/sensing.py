@@ -93,8 +93,7 @@ class Coverage:
         drone, cell = drone[inside], cell[inside]
         if len(cell):
             seen = self.last_seen.ravel()
-            first = np.zeros(len(cell), dtype=bool)
-            first[np.unique(cell, return_index=True)[1]] = True
+            first = _first_visits(drone, cell, seen.size)
             ls = np.where(first, seen[cell], t_s)
             fresh, prev_step = t_s - self.redundant_s, t_s - self.dt_s
             counts = np.bincount(drone, minlength=len(idx))
@@ -104,7 +103,7 @@ class Coverage:
             gain = np.minimum((t_s - ls) / self.tau_s, 1.0)
             ends = np.cumsum(counts).tolist()
             # each drone's own sum (numpy's pairwise one, as over its footprint alone: reduceat rounds differently)
-            refresh[idx] = [float(gain[a:b].sum()) for a, b in zip([0, *ends[:-1]], ends, strict=True)]
+            refresh[idx] = [np.add.reduce(gain[a:b]) for a, b in zip([0, *ends[:-1]], ends, strict=True)]
             seen[cell] = t_s
         self._mark_knowledge(t_s, xy, idx, half)
         return new, red, refresh
@@ -116,10 +115,10 @@ class Coverage:
         win = _windows(kg, xy[idx], half)
         empty = (win[:, 1] <= win[:, 0]) | (win[:, 3] <= win[:, 2])
         drone, cell = _footprint_cells(win, kg.n_cols)
-        r, c = kg.index(xy[idx[empty]])
-        know = self.knowledge
-        know[idx[drone], cell] = t_s
-        know[idx[empty], r * kg.n_cols + c] = t_s
+        self.knowledge[idx[drone], cell] = t_s
+        if empty.any():
+            r, c = kg.index(xy[idx[empty]])
+            self.knowledge[idx[empty], r * kg.n_cols + c] = t_s
 
     def covered_fraction(self, t_s: float) -> float:
         return float(np.count_nonzero(self.corridor & (self.last_seen >= t_s - self.tau_s))) / max(self.n_cells, 1)
@@ -130,13 +129,21 @@ class Coverage:
         return float(idle.mean()), float(idle.max())
 
 
+def _first_visits(drone: np.ndarray, cell: np.ndarray, n_cells: int) -> np.ndarray:
+    """Which (drone, cell) pairs, drone-major with each drone's cells distinct, are their cell's first visit:
+    the one by the lowest drone that visits it."""
+    owner = np.empty(n_cells, dtype=drone.dtype)
+    owner[cell] = np.iinfo(owner.dtype).max
+    np.minimum.at(owner, cell, drone)
+    return owner[cell] == drone
+
+
 def _windows(g: Grid, xy: np.ndarray, half: np.ndarray) -> np.ndarray:
     """(K, 4) int [c0, c1, r0, r1): the cells of ``g`` whose centres lie in each square footprint."""
-    c0 = np.maximum(0, np.ceil((xy[:, 0] - half - g.x0_m) / g.cell_m - 0.5))
-    c1 = np.minimum(g.n_cols, np.floor((xy[:, 0] + half - g.x0_m) / g.cell_m - 0.5) + 1)
-    r0 = np.maximum(0, np.ceil((xy[:, 1] - half - g.y0_m) / g.cell_m - 0.5))
-    r1 = np.minimum(g.n_rows, np.floor((xy[:, 1] + half - g.y0_m) / g.cell_m - 0.5) + 1)
-    return np.stack([c0, c1, r0, r1], 1).astype(np.int64)
+    origin, size = np.array([g.x0_m, g.y0_m]), np.array([g.n_cols, g.n_rows])
+    lo = np.maximum(0, np.ceil((xy - half[:, None] - origin) / g.cell_m - 0.5))
+    hi = np.minimum(size, np.floor((xy + half[:, None] - origin) / g.cell_m - 0.5) + 1)
+    return np.stack([lo, hi], 2).reshape(-1, 4).astype(np.int64)
 
 
 def _footprint_cells(win: np.ndarray, n_cols: int) -> tuple[np.ndarray, np.ndarray]:
@@ -147,8 +154,8 @@ def _footprint_cells(win: np.ndarray, n_cols: int) -> tuple[np.ndarray, np.ndarr
     sizes = w * h
     drone = np.repeat(np.arange(len(win)), sizes)
     off = np.arange(len(drone)) - np.repeat(np.cumsum(sizes) - sizes, sizes)
-    ww = np.maximum(w[drone], 1)
-    return drone, (r0[drone] + off // ww) * n_cols + c0[drone] + off % ww
+    row, col = np.divmod(off, np.maximum(w, 1)[drone])
+    return drone, (r0 * n_cols + c0)[drone] + row * n_cols + col
 
 
 def altitude_curve(agl_m: np.ndarray, best_agl_m: float, agl_scale_m: float) -> np.ndarray:
