@@ -70,10 +70,23 @@ class WindField:
 
     def gust_at(self, xy: np.ndarray) -> np.ndarray:
         """The gust field (m/s, (N, 2)) at each point."""
-        if self.cfg.gust_std_mps == 0.0:
-            return np.zeros((len(xy), 2))
-        # einsum's own loops, not BLAS: a drone's gust must not depend on how many others are
-        # evaluated with it (batched and single worlds stay bit-identical)
-        phase = np.einsum("nd,md->nm", xy, self.k_per_m)
-        g = np.einsum("nm,mc->nc", np.cos(phase), self.amp[0]) + np.einsum("nm,mc->nc", np.sin(phase), self.amp[1])
-        return g * (self.cfg.gust_std_mps / np.sqrt(GUST_MODES))
+        return gusts_at([self], xy[None])[0]
+
+
+def gusts_at(fields: list[WindField], xy: np.ndarray) -> np.ndarray:
+    """Each field's gusts (m/s) at its own points, for all at once: ``xy`` (K, N, 2) holds field k's
+    points in row k; returns (K, N, 2)."""
+    out = np.zeros(xy.shape)
+    live = [k for k, f in enumerate(fields) if f.cfg.gust_std_mps != 0.0]
+    if not live:
+        return out
+    kx, ky = (np.stack([fields[k].k_per_m[:, c, None] for k in live]) for c in (0, 1))  # (K, M, 1)
+    x, y = (np.ascontiguousarray(xy[live, None, :, c]) for c in (0, 1))  # (K, 1, N)
+    phase = kx * x + ky * y  # (K, M, N)
+    amp = np.stack([fields[k].amp for k in live])[..., None]  # (K, cos/sin, M, 2, 1)
+    # summed mode after mode, each point on its own (no BLAS): a drone's gust does not depend on
+    # how many others are evaluated with it (batched and single worlds stay bit-identical)
+    g = (amp[:, 0] * np.cos(phase)[:, :, None]).sum(1) + (amp[:, 1] * np.sin(phase)[:, :, None]).sum(1)
+    std = np.array([fields[k].cfg.gust_std_mps for k in live])
+    out[live] = g.transpose(0, 2, 1) * (std / np.sqrt(GUST_MODES))[:, None, None]
+    return out

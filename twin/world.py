@@ -43,7 +43,7 @@ from twin.records import ACTIVE, BATTERY_EMPTY, CRASHED, FAILED, LANDED_OUT, Eve
 from twin.sensing import EMITTER_SPREAD_M, Coverage, make_sensor, match_alerts, repeat_alerts
 from twin.terrain import BorderMap, build_map
 from twin.tracking import TrackBank, analytic_covariance, detection_covariance, isotropic_covariance
-from twin.wind import WindField
+from twin.wind import WindField, gusts_at
 
 DRONE_CT, OBSTACLE_CT = 1, 2
 DOCK_AGL_M = 0.5
@@ -807,8 +807,9 @@ class WorldBatch:
         over_base = np.zeros(self.k * self.n, dtype=bool)
         # the wind is sampled once per control step and held over the substeps (gusts change
         # over seconds and hundreds of metres; a drone moves at most a few metres per substep)
+        gust = gusts_at([w.wind for w in self.worlds], self.pos.reshape(self.k, self.n, 2))
+        self.wind_now = self.wind_est + gust.reshape(-1, 2)
         for w in self.worlds:
-            w.wind_now = w.wind_est + w.wind.gust_at(w.pos)
             w.wind.step(self.dt_s, w.rng_wind)
         for _ in range(self.sub):
             over_base = self._substep(h, alive0, v_cmd, climb_cmd)
