@@ -462,10 +462,9 @@ class World:
         """Per drone the status it is lost with this step, or -1; a crash wins over an empty battery,
         which wins over landing out (touching down away from a base), which wins over a failure."""
         lost_reason = np.full(self.n, -1, dtype=np.int8)
-        terrain = alive0 & (self.agl < -1e-6)
-        for i in sorted(self._crashed_now | set(np.nonzero(terrain)[0].tolist())):
-            if alive0[i]:
-                lost_reason[i] = CRASHED
+        crashed = self.agl < -1e-6  # into the terrain
+        crashed[list(self._crashed_now)] = True
+        lost_reason[alive0 & crashed] = CRASHED
         self._crashed_now = set()
         empty_wh = (1.0 - self.sc.battery.usable_fraction) * self.sc.battery.capacity_wh
         flat = alive0 & (self.battery_wh <= empty_wh) & (lost_reason < 0)
