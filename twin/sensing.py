@@ -227,7 +227,6 @@ class AnalyticSensor:
         if len(idx) == 0:
             return _no_alerts()
         sxy, sagl, shalf = xy[idx], agl_m[idx], half_m[idx]
-        noise_std = analytic_position_std_m(c, sagl)
         for objs, conf in ((intruder_xy, None), (decoy_xy, c.decoy_confusion)):
             if len(objs) == 0:
                 continue
@@ -240,7 +239,7 @@ class AnalyticSensor:
             hit = view & (rng.random(view.shape) < p)
             di, oi = np.nonzero(hit)
             drones.append(idx[di])
-            points.append(objs[oi] + rng.normal(0.0, 1.0, (len(di), 2)) * noise_std[di, None])
+            points.append(objs[oi] + rng.normal(0.0, 1.0, (len(di), 2)) * analytic_position_std_m(c, sagl[di])[:, None])
         lam_clutter = c.clutter_per_frame * (1.0 - altitude_factor(c, sagl)) * weather_factor(c, self.weather, sagl)
         n_clutter = rng.poisson(lam_clutter)
         if n_clutter.any():
