@@ -463,7 +463,8 @@ class World:
         which wins over landing out (touching down away from a base), which wins over a failure."""
         lost_reason = np.full(self.n, -1, dtype=np.int8)
         crashed = self.agl < -1e-6  # into the terrain
-        crashed[list(self._crashed_now)] = True
+        if self._crashed_now:
+            crashed[list(self._crashed_now)] = True
         lost_reason[alive0 & crashed] = CRASHED
         self._crashed_now = set()
         empty_wh = (1.0 - self.sc.battery.usable_fraction) * self.sc.battery.capacity_wh
