@@ -251,7 +251,7 @@ class _Events:
         self.det_track = np.full(n_det, -1, dtype=np.int64)
 
     def add(self, kind: str, ids) -> None:
-        self.lists[kind].extend(int(i) for i in np.atleast_1d(ids))
+        self.lists[kind].extend(np.atleast_1d(ids).tolist())
 
     def result(self) -> TrackEvents:
         merged = np.asarray(self.merged, dtype=np.int64).reshape(-1, 2)
@@ -434,6 +434,8 @@ class TrackBank:
         if dt <= 0 or not cv.any():
             return
         f, q = cv_model(dt, self.cfg.accel_psd_m2ps3)
+        if cv.all():
+            cv = slice(None)  # views, not copies
         self.x[cv] = self.x[cv] @ f.T
         p = f @ self.P[cv] @ f.T + q
         self.P[cv] = 0.5 * (p + p.transpose(0, 2, 1))
@@ -452,8 +454,10 @@ class TrackBank:
         """(T,) alerted (confirmed or lost) tracks whose predicted position is less certain than
         ``max_alerted_std_m`` (standard deviation, largest axis): they take no detections and fuse with
         no track."""
-        alerted = (self.state == CONFIRMED) | (self.state == LOST)
-        return alerted & (np.linalg.eigvalsh(self.P[:, :2, :2])[:, -1] > self.cfg.max_alerted_std_m**2)
+        astray = (self.state == CONFIRMED) | (self.state == LOST)
+        if astray.any():
+            astray[astray] = np.linalg.eigvalsh(self.P[astray, :2, :2])[:, -1] > self.cfg.max_alerted_std_m**2
+        return astray
 
     def _new_cost(self) -> float:
         """-2 ln(beta): the cost of a detection being a new object rather than a known track."""
@@ -464,6 +468,8 @@ class TrackBank:
         updates the hit tracks and returns the (track, drone) hits and the detections that start new tracks."""
         births: list[int] = []
         pairs: list[tuple[int, int]] = []  # (track, detection), in drone order
+        if len(det.xy) == 0:
+            return set(), births
         cost = self._costs(det) if len(self) else np.zeros((len(det.xy), 0))
         new_cost = self._new_cost()
         for i in np.unique(det.drone):
