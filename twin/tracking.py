@@ -617,23 +617,24 @@ class TrackBank:
     def _judge(self, ev: _Events) -> None:
         """Tentative tracks: latch motion evidence, then confirm or reject."""
         c, st = self.cfg, self.state
-        tent = np.nonzero((st == TENTATIVE) & (self.last_hit_t_s > self.first_t_s))[0]
-        static = np.zeros(len(self), dtype=bool)
-        if len(tent):
-            _, v, pv, _, _ = self.motion(tent)
-            fresh = [k for k in tent.tolist() if int(self.ids[k]) in self._dirty and not self.moving[k]]
-            self.moving[fresh] = [self.robust_motion(int(self.ids[k])) >= c.motion_gate_chi2 for k in fresh]
-            bound = np.hypot(v[:, 0], v[:, 1]) + np.sqrt(c.motion_gate_chi2 * np.linalg.eigvalsh(pv)[:, -1])
-            static[tent] = bound <= c.min_speed_mps
+        tent = (st == TENTATIVE) & (self.last_hit_t_s > self.first_t_s)  # hits at two or more times
+        fresh = [k for k in np.nonzero(tent)[0].tolist() if int(self.ids[k]) in self._dirty and not self.moving[k]]
+        self.moving[fresh] = [self.robust_motion(int(self.ids[k])) >= c.motion_gate_chi2 for k in fresh]
         ok = (self._recent_hits() >= c.confirm_m) & self.visual & (self.moving | (not c.reject_static))
         confirm = (st == TENTATIVE) & ok
         st[confirm] = CONFIRMED
         self.confirm_t_s[confirm] = self.t_s
         ev.add("confirmed", self.ids[confirm])
         span = self.last_hit_t_s - self.first_t_s
-        reject = (st == TENTATIVE) & static & ~self.moving & (span >= c.static_window_s) & c.reject_static
-        for k in np.nonzero(reject)[0]:
-            self._make_static(int(k), *(arr[0] for arr in self.motion([k])[3:]))
+        reject = tent & (st == TENTATIVE) & ~self.moving & (span >= c.static_window_s) & c.reject_static
+        if reject.any():
+            idx = np.nonzero(reject)[0]
+            _, v, pv, pos, cov = self.motion(idx)
+            bound = np.hypot(v[:, 0], v[:, 1]) + np.sqrt(c.motion_gate_chi2 * np.linalg.eigvalsh(pv)[:, -1])
+            static = bound <= c.min_speed_mps
+            reject[idx] = static
+            for k, p, s in zip(idx[static].tolist(), pos[static], cov[static], strict=True):
+                self._make_static(k, p, s)
         st[reject] = REJECTED
         self.end_t_s[reject] = self.t_s
         ev.add("rejected", self.ids[reject])
@@ -664,7 +665,8 @@ class TrackBank:
                 ev.add("confirmed" if self.state[a] == CONFIRMED else "rejected", self.ids[a])
             ev.merged.append((int(self.ids[b]), int(self.ids[a])))
             self._keep(np.arange(len(self)) != b)
-        self._judge(ev)
+        if ev.merged:  # else nothing changed since the last step's judgement
+            self._judge(ev)
         return ev.result()
 
     def _duplicate_pair(self) -> tuple[int, int] | None:
