@@ -685,10 +685,12 @@ class TrackBank:
         if len(a) == 0:
             return None
         dx, s = self.x[a] - self.x[b], self.P[a] + self.P[b]
-        d2 = (dx * np.linalg.solve(s, dx[..., None])[..., 0]).sum(1)
         d2_pos = (dx[:, :2] * np.linalg.solve(s[:, :2, :2], dx[:, :2, None])[..., 0]).sum(1)
         likely = d2_pos + np.linalg.slogdet(2.0 * np.pi * s[:, :2, :2])[1] <= self._new_cost()
-        d2 = np.where(likely, d2, np.inf)
+        if not likely.any():
+            return None
+        a, b, dx, s = a[likely], b[likely], dx[likely], s[likely]
+        d2 = (dx * np.linalg.solve(s, dx[..., None])[..., 0]).sum(1)
         best = int(np.argmin(d2))
         if d2[best] > self.cfg.fuse_gate_chi2:
             return None
