@@ -226,10 +226,6 @@ def cv_model(dt_s: float, q: float) -> tuple[np.ndarray, np.ndarray]:
     return f, qm
 
 
-def _ids(values) -> np.ndarray:
-    return np.asarray(values, dtype=np.int64).reshape(-1)
-
-
 @dataclass(frozen=True)
 class TrackEvents:
     """What one :meth:`TrackBank.step` (or :meth:`TrackBank.fuse_duplicates`) changed, as track ids."""
@@ -250,12 +246,13 @@ class _Events:
         self.merged: list[tuple[int, int]] = []
         self.det_track = np.full(n_det, -1, dtype=np.int64)
 
-    def add(self, kind: str, ids) -> None:
-        self.lists[kind].extend(np.atleast_1d(ids).tolist())
+    def add(self, kind: str, ids: np.ndarray) -> None:
+        self.lists[kind] += ids.tolist()
 
     def result(self) -> TrackEvents:
-        merged = np.asarray(self.merged, dtype=np.int64).reshape(-1, 2)
-        return TrackEvents(**{k: _ids(v) for k, v in self.lists.items()}, merged=merged, det_track=self.det_track)
+        merged = np.array(self.merged, dtype=np.int64).reshape(-1, 2)
+        return TrackEvents(*(np.array(v, dtype=np.int64) for v in self.lists.values()), merged=merged,
+                           det_track=self.det_track)
 
 
 @dataclass(frozen=True)
@@ -289,19 +286,21 @@ class _Detections:
         visual = np.asarray(visual, dtype=bool).reshape(-1)
         if len(drone) != d or len(visual) != d:
             raise ValueError(f"detections: {d} positions but {len(drone)} drones and {len(visual)} visual flags")
-        if d and not np.issubdtype(drone.dtype, np.integer):
+        if d == 0:
+            return _Detections(xy, cov, drone.astype(np.int64), visual, cov)
+        if not np.issubdtype(drone.dtype, np.integer):
             raise ValueError("detections: drone indices must be integers")
         drone = drone.astype(np.int64)
-        if d and (drone.min() < 0 or drone.max() >= n_drones):
+        if drone.min() < 0 or drone.max() >= n_drones:
             raise ValueError(f"detections: drone index outside [0, {n_drones})")
         if not (np.isfinite(xy).all() and np.isfinite(cov).all()):
             raise ValueError("detections: positions and covariances must be finite")
         skew = np.abs(cov[:, 0, 1] - cov[:, 1, 0]) > 1e-9 * (np.abs(cov[:, 0, 0]) + np.abs(cov[:, 1, 1]))
         cov = 0.5 * (cov + cov.transpose(0, 2, 1))
         det2 = cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] ** 2
-        if d and (skew.any() or (cov[:, 0, 0] <= 0).any() or (det2 <= 0).any()):
+        if skew.any() or (cov[:, 0, 0] <= 0).any() or (det2 <= 0).any():
             raise ValueError("detections: covariances must be symmetric positive definite")
-        return _Detections(xy, cov, drone, visual, np.linalg.inv(cov) if d else cov)
+        return _Detections(xy, cov, drone, visual, np.linalg.inv(cov))
 
 
 def _check_looks(n_drones: int, drone, xy, half_m) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -392,11 +391,15 @@ class TrackBank:
         self._apart = {pair for pair in self._apart if pair[0] in ids and pair[1] in ids}
         self._hits = {i: h for i, h in self._hits.items() if i in ids}
 
+    @property
+    def live(self) -> np.ndarray:
+        """(T,) bool: the tentative and confirmed tracks."""
+        return (self.state == TENTATIVE) | (self.state == CONFIRMED)
+
     def snapshot(self) -> TrackSnapshot:
-        live = (self.state == TENTATIVE) | (self.state == CONFIRMED)
-        return TrackSnapshot(self.ids[live].copy(), self.x[live, :2].copy(), self.P[live, :2, :2].copy(),
-                             self.x[live, 2:].copy(), self.state[live].copy(), self.first_t_s[live].copy(),
-                             self.confirm_t_s[live].copy(), self._known[:, live].copy())
+        live = self.live
+        return TrackSnapshot(self.ids[live], self.x[live, :2], self.P[live, :2, :2], self.x[live, 2:],  # copies
+                             self.state[live], self.first_t_s[live], self.confirm_t_s[live], self._known[:, live])
 
     def step(self, t_s: float, det_xy, det_cov, det_drone, det_visual, look_drone, look_xy,
              look_half_m) -> TrackEvents:
@@ -423,6 +426,8 @@ class TrackBank:
 
     def _mark_apart(self, drone: np.ndarray, det_track: np.ndarray) -> None:
         """Tracks that detections of one drone's frame updated or started are different objects."""
+        if len(drone) < 2:
+            return
         for i in np.unique(drone):
             ids = sorted(det_track[drone == i].tolist())
             self._apart.update((a, b) for n, a in enumerate(ids) for b in ids[n + 1 :])
@@ -563,15 +568,17 @@ class TrackBank:
         """Reacquire, lose and drop by hits, misses and time."""
         c, t, st = self.cfg, self.t_s, self.state
         back = (st == LOST) & hit_now
-        st[back] = CONFIRMED
-        self.end_t_s[back] = np.nan
-        ev.add("reacquired", self.ids[back])
+        if back.any():
+            st[back] = CONFIRMED
+            self.end_t_s[back] = np.nan
+            ev.add("reacquired", self.ids[back])
         missed = self.miss_run >= c.lost_misses
         stale = missed | (t - self.last_hit_t_s > c.lost_after_s)
         lose = (st == CONFIRMED) & stale
-        st[lose] = LOST
-        self.end_t_s[lose] = t
-        ev.add("lost", self.ids[lose])
+        if lose.any():
+            st[lose] = LOST
+            self.end_t_s[lose] = t
+            ev.add("lost", self.ids[lose])
         since = t - np.fmax(self.last_hit_t_s, self.end_t_s)  # fmax skips the NaN of tracks not ended
         weak = (self.n_hits < c.confirm_m) & (t - self.last_hit_t_s > c.tentative_coast_s)
         drop = ((st == TENTATIVE) & (stale | weak)) | ((st == REJECTED) & missed)
@@ -622,9 +629,10 @@ class TrackBank:
         self.moving[fresh] = [self.robust_motion(int(self.ids[k])) >= c.motion_gate_chi2 for k in fresh]
         ok = (self._recent_hits() >= c.confirm_m) & self.visual & (self.moving | (not c.reject_static))
         confirm = (st == TENTATIVE) & ok
-        st[confirm] = CONFIRMED
-        self.confirm_t_s[confirm] = self.t_s
-        ev.add("confirmed", self.ids[confirm])
+        if confirm.any():
+            st[confirm] = CONFIRMED
+            self.confirm_t_s[confirm] = self.t_s
+            ev.add("confirmed", self.ids[confirm])
         span = self.last_hit_t_s - self.first_t_s
         reject = tent & (st == TENTATIVE) & ~self.moving & (span >= c.static_window_s) & c.reject_static
         if reject.any():
@@ -635,9 +643,9 @@ class TrackBank:
             reject[idx] = static
             for k, p, s in zip(idx[static].tolist(), pos[static], cov[static], strict=True):
                 self._make_static(k, p, s)
-        st[reject] = REJECTED
-        self.end_t_s[reject] = self.t_s
-        ev.add("rejected", self.ids[reject])
+            st[reject] = REJECTED
+            self.end_t_s[reject] = self.t_s
+            ev.add("rejected", self.ids[reject])
         for i in self.ids[st != TENTATIVE].tolist():
             self._hits.pop(i, None)
         self._dirty.clear()
@@ -662,7 +670,7 @@ class TrackBank:
             before = int(self.state[a])
             self._fuse(a, b)
             if self.state[a] != before:
-                ev.add("confirmed" if self.state[a] == CONFIRMED else "rejected", self.ids[a])
+                ev.add("confirmed" if self.state[a] == CONFIRMED else "rejected", self.ids[a : a + 1])
             ev.merged.append((int(self.ids[b]), int(self.ids[a])))
             self._keep(np.arange(len(self)) != b)
         if ev.merged:  # else nothing changed since the last step's judgement
@@ -675,9 +683,10 @@ class TrackBank:
         idx = np.nonzero((st != LOST) & ~self._astray())[0]
         if len(idx) < 2:
             return None
-        k = self._known[:, idx].astype(np.int64)
-        i, j = np.nonzero(np.triu(k.T @ k > 0, 1))
-        a, b = idx[i], idx[j]
+        k = self._known[:, idx]
+        i, j = np.nonzero(k.T @ k)  # a drone knows both (bool matmul), row by row
+        upper = i < j
+        a, b = idx[i[upper]], idx[j[upper]]
         ok = (st[a] == REJECTED) == (st[b] == REJECTED)
         ok &= np.array([pair not in self._apart for pair in zip(self.ids[a].tolist(), self.ids[b].tolist(),
                                                                  strict=True)], dtype=bool)

@@ -607,29 +607,32 @@ class World:
         half = self.coverage.half_width_m(self.agl[look])
         close = a_visual & (self.agl[a_drone] <= self.sc.tracking.confirm_max_agl_m)
         ev = bank.step(t, a_xy, self._alert_cov(a_drone, a_visual), a_drone, close, look, self.pos[look], half)
-        snap = bank.snapshot()
-        row = {int(i): k for k, i in enumerate(snap.ids.tolist())}
+        row = {i: k for k, i in enumerate(bank.ids.tolist())}  # bank index of each track id
         for kind, ids in (("track_new", ev.created), ("track_rejected", ev.rejected), ("track_lost", ev.lost)):
             for i in ids.tolist():
-                at = snap.xy[row[i]] if i in row else bank.x[bank.ids == i, :2].reshape(-1)
-                xy = at[:2] if len(at) else (np.nan, np.nan)
-                events.append(Event(t, kind, track=int(i), x_m=float(xy[0]), y_m=float(xy[1])))
-        new = [i for i in (*fused.confirmed.tolist(), *ev.confirmed.tolist()) if i not in self._alerted and i in row]
+                xy = bank.x[row[i], :2] if i in row else (np.nan, np.nan)
+                events.append(Event(t, kind, track=i, x_m=float(xy[0]), y_m=float(xy[1])))
+        confirmed = (*fused.confirmed.tolist(), *ev.confirmed.tolist())
+        if not confirmed:
+            return np.zeros(0, dtype=np.int64), np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
+        live = bank.live
+        new = [i for i in confirmed if i not in self._alerted and i in row and live[row[i]]]
         self._alerted.update(new)
         by_det = {int(i): int(d) for d, i in zip(a_drone.tolist(), ev.det_track.tolist(), strict=True)}
-        known = snap.known
-        drone = [by_det.get(i, int(np.argmax(known[:, row[i]]))) for i in new]
-        return (np.array(new, dtype=np.int64), snap.xy[[row[i] for i in new]].reshape(-1, 2),
-                np.array(drone, dtype=np.int64))
+        drone = [by_det.get(i, int(np.argmax(bank.known[:, row[i]]))) for i in new]
+        return np.array(new, dtype=np.int64), bank.x[[row[i] for i in new], :2], np.array(drone, dtype=np.int64)
 
     def _alert_cov(self, a_drone: np.ndarray, a_visual: np.ndarray) -> np.ndarray:
         """(A, 2, 2) covariance of each alert's ground position: the sensor's, or an emitter's spread."""
         sc, agl = self.sc, self.agl[a_drone]
+        if len(agl) == 0:
+            return np.zeros((0, 2, 2))
         if sc.sensor.kind == "camera":
             cov = detection_covariance(sc.sensor, sc.tracking, agl)
         else:
             cov = analytic_covariance(sc.sensor, agl)
-        cov[~a_visual] = isotropic_covariance(EMITTER_SPREAD_M)[0]
+        if not a_visual.all():
+            cov[~a_visual] = isotropic_covariance(EMITTER_SPREAD_M)[0]
         return cov.reshape(-1, 2, 2)
 
     def _links(self, t: float, alive: np.ndarray, events: list[Event]) -> None:
