@@ -414,6 +414,8 @@ class TrackBank:
         self._predict(t_s)
         ev = _Events(len(det.xy))
         n_old = len(self)
+        if n_old == 0 and len(det.xy) == 0:  # nothing to track
+            return ev.result()
         hits, births = self._associate(det, ev)
         self._record_looks(hits, n_old, *looks)
         self._birth(det, births, ev)
@@ -421,7 +423,8 @@ class TrackBank:
         hit_now = np.zeros(len(self), dtype=bool)
         hit_now[[k for k, _ in hits]] = True
         self._advance(hit_now, ev)
-        self._judge(ev)
+        if len(det.xy):  # without detections no track gains evidence: the last judgement stands
+            self._judge(ev)
         return ev.result()
 
     def _mark_apart(self, drone: np.ndarray, det_track: np.ndarray) -> None:
@@ -550,7 +553,7 @@ class TrackBank:
         p[:, :2, :2] = det.cov[j]
         p[:, 2:, 2:] = self.cfg.init_speed_std_mps**2 * np.eye(2)
         a = np.zeros((n, 4, 4))
-        a[:, :2, :2] = np.linalg.inv(det.cov[j])
+        a[:, :2, :2] = det.info[j]
         now, nan = np.full(n, self.t_s), np.full(n, np.nan)
         cols = dict(ids=ids, x=np.hstack([det.xy[j], np.zeros((n, 2))]), P=p, state=np.full(n, TENTATIVE),
                     first_t_s=now, confirm_t_s=nan, last_hit_t_s=now, end_t_s=nan, hist=np.ones(n), look_t_s=now,
@@ -673,7 +676,7 @@ class TrackBank:
                 ev.add("confirmed" if self.state[a] == CONFIRMED else "rejected", self.ids[a : a + 1])
             ev.merged.append((int(self.ids[b]), int(self.ids[a])))
             self._keep(np.arange(len(self)) != b)
-        if ev.merged:  # else nothing changed since the last step's judgement
+        if ev.merged:  # else the last judgement stands
             self._judge(ev)
         return ev.result()
 
