@@ -483,6 +483,9 @@ class TrackBank:
         for i in np.unique(det.drone):
             rows = np.nonzero(det.drone == i)[0]
             cand = np.nonzero((cost[rows] < FORBIDDEN).any(0))[0]
+            if len(cand) == 0:  # no track in reach: every detection starts one
+                births += rows.tolist()
+                continue
             m = np.full((len(rows), len(cand) + len(rows)), FORBIDDEN)
             m[:, : len(cand)] = cost[np.ix_(rows, cand)]
             m[np.arange(len(rows)), len(cand) + np.arange(len(rows))] = new_cost
