@@ -397,8 +397,9 @@ class TrackBank:
         return (self.state == TENTATIVE) | (self.state == CONFIRMED)
 
     def snapshot(self) -> TrackSnapshot:
+        """The live tracks' arrays (copies: boolean indexing copies)."""
         live = self.live
-        return TrackSnapshot(self.ids[live], self.x[live, :2], self.P[live, :2, :2], self.x[live, 2:],  # copies
+        return TrackSnapshot(self.ids[live], self.x[live, :2], self.P[live, :2, :2], self.x[live, 2:],
                              self.state[live], self.first_t_s[live], self.confirm_t_s[live], self._known[:, live])
 
     def step(self, t_s: float, det_xy, det_cov, det_drone, det_visual, look_drone, look_xy,
