@@ -226,10 +226,6 @@ def cv_model(dt_s: float, q: float) -> tuple[np.ndarray, np.ndarray]:
     return f, qm
 
 
-def _ids(values) -> np.ndarray:
-    return np.asarray(values, dtype=np.int64).reshape(-1)
-
-
 @dataclass(frozen=True)
 class TrackEvents:
     """What one :meth:`TrackBank.step` (or :meth:`TrackBank.fuse_duplicates`) changed, as track ids."""
@@ -250,12 +246,13 @@ class _Events:
         self.merged: list[tuple[int, int]] = []
         self.det_track = np.full(n_det, -1, dtype=np.int64)
 
-    def add(self, kind: str, ids) -> None:
-        self.lists[kind].extend(int(i) for i in np.atleast_1d(ids))
+    def add(self, kind: str, ids: np.ndarray) -> None:
+        self.lists[kind] += ids.tolist()
 
     def result(self) -> TrackEvents:
-        merged = np.asarray(self.merged, dtype=np.int64).reshape(-1, 2)
-        return TrackEvents(**{k: _ids(v) for k, v in self.lists.items()}, merged=merged, det_track=self.det_track)
+        merged = np.array(self.merged, dtype=np.int64).reshape(-1, 2)
+        return TrackEvents(*(np.array(v, dtype=np.int64) for v in self.lists.values()), merged=merged,
+                           det_track=self.det_track)
 
 
 @dataclass(frozen=True)
@@ -289,19 +286,21 @@ class _Detections:
         visual = np.asarray(visual, dtype=bool).reshape(-1)
         if len(drone) != d or len(visual) != d:
             raise ValueError(f"detections: {d} positions but {len(drone)} drones and {len(visual)} visual flags")
-        if d and not np.issubdtype(drone.dtype, np.integer):
+        if d == 0:
+            return _Detections(xy, cov, drone.astype(np.int64), visual, cov)
+        if not np.issubdtype(drone.dtype, np.integer):
             raise ValueError("detections: drone indices must be integers")
         drone = drone.astype(np.int64)
-        if d and (drone.min() < 0 or drone.max() >= n_drones):
+        if drone.min() < 0 or drone.max() >= n_drones:
             raise ValueError(f"detections: drone index outside [0, {n_drones})")
         if not (np.isfinite(xy).all() and np.isfinite(cov).all()):
             raise ValueError("detections: positions and covariances must be finite")
         skew = np.abs(cov[:, 0, 1] - cov[:, 1, 0]) > 1e-9 * (np.abs(cov[:, 0, 0]) + np.abs(cov[:, 1, 1]))
         cov = 0.5 * (cov + cov.transpose(0, 2, 1))
         det2 = cov[:, 0, 0] * cov[:, 1, 1] - cov[:, 0, 1] ** 2
-        if d and (skew.any() or (cov[:, 0, 0] <= 0).any() or (det2 <= 0).any()):
+        if skew.any() or (cov[:, 0, 0] <= 0).any() or (det2 <= 0).any():
             raise ValueError("detections: covariances must be symmetric positive definite")
-        return _Detections(xy, cov, drone, visual, np.linalg.inv(cov) if d else cov)
+        return _Detections(xy, cov, drone, visual, np.linalg.inv(cov))
 
 
 def _check_looks(n_drones: int, drone, xy, half_m) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -392,11 +391,16 @@ class TrackBank:
         self._apart = {pair for pair in self._apart if pair[0] in ids and pair[1] in ids}
         self._hits = {i: h for i, h in self._hits.items() if i in ids}
 
+    @property
+    def live(self) -> np.ndarray:
+        """(T,) bool: the tentative and confirmed tracks."""
+        return (self.state == TENTATIVE) | (self.state == CONFIRMED)
+
     def snapshot(self) -> TrackSnapshot:
-        live = (self.state == TENTATIVE) | (self.state == CONFIRMED)
-        return TrackSnapshot(self.ids[live].copy(), self.x[live, :2].copy(), self.P[live, :2, :2].copy(),
-                             self.x[live, 2:].copy(), self.state[live].copy(), self.first_t_s[live].copy(),
-                             self.confirm_t_s[live].copy(), self._known[:, live].copy())
+        """The live tracks' arrays (copies: boolean indexing copies)."""
+        live = self.live
+        return TrackSnapshot(self.ids[live], self.x[live, :2], self.P[live, :2, :2], self.x[live, 2:],
+                             self.state[live], self.first_t_s[live], self.confirm_t_s[live], self._known[:, live])
 
     def step(self, t_s: float, det_xy, det_cov, det_drone, det_visual, look_drone, look_xy,
              look_half_m) -> TrackEvents:
@@ -411,6 +415,8 @@ class TrackBank:
         self._predict(t_s)
         ev = _Events(len(det.xy))
         n_old = len(self)
+        if n_old == 0 and len(det.xy) == 0:  # nothing to track
+            return ev.result()
         hits, births = self._associate(det, ev)
         self._record_looks(hits, n_old, *looks)
         self._birth(det, births, ev)
@@ -418,11 +424,14 @@ class TrackBank:
         hit_now = np.zeros(len(self), dtype=bool)
         hit_now[[k for k, _ in hits]] = True
         self._advance(hit_now, ev)
-        self._judge(ev)
+        if len(det.xy):  # without detections no track gains evidence: the last judgement stands
+            self._judge(ev)
         return ev.result()
 
     def _mark_apart(self, drone: np.ndarray, det_track: np.ndarray) -> None:
         """Tracks that detections of one drone's frame updated or started are different objects."""
+        if len(drone) < 2:
+            return
         for i in np.unique(drone):
             ids = sorted(det_track[drone == i].tolist())
             self._apart.update((a, b) for n, a in enumerate(ids) for b in ids[n + 1 :])
@@ -434,6 +443,8 @@ class TrackBank:
         if dt <= 0 or not cv.any():
             return
         f, q = cv_model(dt, self.cfg.accel_psd_m2ps3)
+        if cv.all():
+            cv = slice(None)  # views, not copies
         self.x[cv] = self.x[cv] @ f.T
         p = f @ self.P[cv] @ f.T + q
         self.P[cv] = 0.5 * (p + p.transpose(0, 2, 1))
@@ -452,8 +463,10 @@ class TrackBank:
         """(T,) alerted (confirmed or lost) tracks whose predicted position is less certain than
         ``max_alerted_std_m`` (standard deviation, largest axis): they take no detections and fuse with
         no track."""
-        alerted = (self.state == CONFIRMED) | (self.state == LOST)
-        return alerted & (np.linalg.eigvalsh(self.P[:, :2, :2])[:, -1] > self.cfg.max_alerted_std_m**2)
+        astray = (self.state == CONFIRMED) | (self.state == LOST)
+        if astray.any():
+            astray[astray] = np.linalg.eigvalsh(self.P[astray, :2, :2])[:, -1] > self.cfg.max_alerted_std_m**2
+        return astray
 
     def _new_cost(self) -> float:
         """-2 ln(beta): the cost of a detection being a new object rather than a known track."""
@@ -464,11 +477,16 @@ class TrackBank:
         updates the hit tracks and returns the (track, drone) hits and the detections that start new tracks."""
         births: list[int] = []
         pairs: list[tuple[int, int]] = []  # (track, detection), in drone order
+        if len(det.xy) == 0:
+            return set(), births
         cost = self._costs(det) if len(self) else np.zeros((len(det.xy), 0))
         new_cost = self._new_cost()
         for i in np.unique(det.drone):
             rows = np.nonzero(det.drone == i)[0]
             cand = np.nonzero((cost[rows] < FORBIDDEN).any(0))[0]
+            if len(cand) == 0:  # no track in reach: every detection starts one
+                births += rows.tolist()
+                continue
             m = np.full((len(rows), len(cand) + len(rows)), FORBIDDEN)
             m[:, : len(cand)] = cost[np.ix_(rows, cand)]
             m[np.arange(len(rows)), len(cand) + np.arange(len(rows))] = new_cost
@@ -539,7 +557,7 @@ class TrackBank:
         p[:, :2, :2] = det.cov[j]
         p[:, 2:, 2:] = self.cfg.init_speed_std_mps**2 * np.eye(2)
         a = np.zeros((n, 4, 4))
-        a[:, :2, :2] = np.linalg.inv(det.cov[j])
+        a[:, :2, :2] = det.info[j]
         now, nan = np.full(n, self.t_s), np.full(n, np.nan)
         cols = dict(ids=ids, x=np.hstack([det.xy[j], np.zeros((n, 2))]), P=p, state=np.full(n, TENTATIVE),
                     first_t_s=now, confirm_t_s=nan, last_hit_t_s=now, end_t_s=nan, hist=np.ones(n), look_t_s=now,
@@ -557,15 +575,17 @@ class TrackBank:
         """Reacquire, lose and drop by hits, misses and time."""
         c, t, st = self.cfg, self.t_s, self.state
         back = (st == LOST) & hit_now
-        st[back] = CONFIRMED
-        self.end_t_s[back] = np.nan
-        ev.add("reacquired", self.ids[back])
+        if back.any():
+            st[back] = CONFIRMED
+            self.end_t_s[back] = np.nan
+            ev.add("reacquired", self.ids[back])
         missed = self.miss_run >= c.lost_misses
         stale = missed | (t - self.last_hit_t_s > c.lost_after_s)
         lose = (st == CONFIRMED) & stale
-        st[lose] = LOST
-        self.end_t_s[lose] = t
-        ev.add("lost", self.ids[lose])
+        if lose.any():
+            st[lose] = LOST
+            self.end_t_s[lose] = t
+            ev.add("lost", self.ids[lose])
         since = t - np.fmax(self.last_hit_t_s, self.end_t_s)  # fmax skips the NaN of tracks not ended
         weak = (self.n_hits < c.confirm_m) & (t - self.last_hit_t_s > c.tentative_coast_s)
         drop = ((st == TENTATIVE) & (stale | weak)) | ((st == REJECTED) & missed)
@@ -611,26 +631,28 @@ class TrackBank:
     def _judge(self, ev: _Events) -> None:
         """Tentative tracks: latch motion evidence, then confirm or reject."""
         c, st = self.cfg, self.state
-        tent = np.nonzero((st == TENTATIVE) & (self.last_hit_t_s > self.first_t_s))[0]
-        static = np.zeros(len(self), dtype=bool)
-        if len(tent):
-            _, v, pv, _, _ = self.motion(tent)
-            fresh = [k for k in tent.tolist() if int(self.ids[k]) in self._dirty and not self.moving[k]]
-            self.moving[fresh] = [self.robust_motion(int(self.ids[k])) >= c.motion_gate_chi2 for k in fresh]
-            bound = np.hypot(v[:, 0], v[:, 1]) + np.sqrt(c.motion_gate_chi2 * np.linalg.eigvalsh(pv)[:, -1])
-            static[tent] = bound <= c.min_speed_mps
+        tent = (st == TENTATIVE) & (self.last_hit_t_s > self.first_t_s)  # hits at two or more times
+        fresh = [k for k in np.nonzero(tent)[0].tolist() if int(self.ids[k]) in self._dirty and not self.moving[k]]
+        self.moving[fresh] = [self.robust_motion(int(self.ids[k])) >= c.motion_gate_chi2 for k in fresh]
         ok = (self._recent_hits() >= c.confirm_m) & self.visual & (self.moving | (not c.reject_static))
         confirm = (st == TENTATIVE) & ok
-        st[confirm] = CONFIRMED
-        self.confirm_t_s[confirm] = self.t_s
-        ev.add("confirmed", self.ids[confirm])
+        if confirm.any():
+            st[confirm] = CONFIRMED
+            self.confirm_t_s[confirm] = self.t_s
+            ev.add("confirmed", self.ids[confirm])
         span = self.last_hit_t_s - self.first_t_s
-        reject = (st == TENTATIVE) & static & ~self.moving & (span >= c.static_window_s) & c.reject_static
-        for k in np.nonzero(reject)[0]:
-            self._make_static(int(k), *(arr[0] for arr in self.motion([k])[3:]))
-        st[reject] = REJECTED
-        self.end_t_s[reject] = self.t_s
-        ev.add("rejected", self.ids[reject])
+        reject = tent & (st == TENTATIVE) & ~self.moving & (span >= c.static_window_s) & c.reject_static
+        if reject.any():
+            idx = np.nonzero(reject)[0]
+            _, v, pv, pos, cov = self.motion(idx)
+            bound = np.hypot(v[:, 0], v[:, 1]) + np.sqrt(c.motion_gate_chi2 * np.linalg.eigvalsh(pv)[:, -1])
+            static = bound <= c.min_speed_mps
+            reject[idx] = static
+            for k, p, s in zip(idx[static].tolist(), pos[static], cov[static], strict=True):
+                self._make_static(k, p, s)
+            st[reject] = REJECTED
+            self.end_t_s[reject] = self.t_s
+            ev.add("rejected", self.ids[reject])
         for i in self.ids[st != TENTATIVE].tolist():
             self._hits.pop(i, None)
         self._dirty.clear()
@@ -655,10 +677,11 @@ class TrackBank:
             before = int(self.state[a])
             self._fuse(a, b)
             if self.state[a] != before:
-                ev.add("confirmed" if self.state[a] == CONFIRMED else "rejected", self.ids[a])
+                ev.add("confirmed" if self.state[a] == CONFIRMED else "rejected", self.ids[a : a + 1])
             ev.merged.append((int(self.ids[b]), int(self.ids[a])))
             self._keep(np.arange(len(self)) != b)
-        self._judge(ev)
+        if ev.merged:  # else the last judgement stands
+            self._judge(ev)
         return ev.result()
 
     def _duplicate_pair(self) -> tuple[int, int] | None:
@@ -667,9 +690,10 @@ class TrackBank:
         idx = np.nonzero((st != LOST) & ~self._astray())[0]
         if len(idx) < 2:
             return None
-        k = self._known[:, idx].astype(np.int64)
-        i, j = np.nonzero(np.triu(k.T @ k > 0, 1))
-        a, b = idx[i], idx[j]
+        k = self._known[:, idx]
+        i, j = np.nonzero(k.T @ k)  # a drone knows both (bool matmul), row by row
+        upper = i < j
+        a, b = idx[i[upper]], idx[j[upper]]
         ok = (st[a] == REJECTED) == (st[b] == REJECTED)
         ok &= np.array([pair not in self._apart for pair in zip(self.ids[a].tolist(), self.ids[b].tolist(),
                                                                  strict=True)], dtype=bool)
@@ -677,10 +701,12 @@ class TrackBank:
         if len(a) == 0:
             return None
         dx, s = self.x[a] - self.x[b], self.P[a] + self.P[b]
-        d2 = (dx * np.linalg.solve(s, dx[..., None])[..., 0]).sum(1)
         d2_pos = (dx[:, :2] * np.linalg.solve(s[:, :2, :2], dx[:, :2, None])[..., 0]).sum(1)
         likely = d2_pos + np.linalg.slogdet(2.0 * np.pi * s[:, :2, :2])[1] <= self._new_cost()
-        d2 = np.where(likely, d2, np.inf)
+        if not likely.any():
+            return None
+        a, b, dx, s = a[likely], b[likely], dx[likely], s[likely]
+        d2 = (dx * np.linalg.solve(s, dx[..., None])[..., 0]).sum(1)
         best = int(np.argmin(d2))
         if d2[best] > self.cfg.fuse_gate_chi2:
             return None
