@@ -152,7 +152,10 @@ class EpisodeMetrics:
             return
         self.have_grid = True
         t = rec.t_s
-        act = np.nonzero((self.launch_t < t) & (t <= self.launch_t + self.cross_s + 1e-9))[0]
+        # launch_t is sorted: the crossings under way at t are among those launched in (t - cross_s - 1 s, t)
+        lo, hi = np.searchsorted(self.launch_t, (t - self.cross_s - 1.0, t))
+        cand = self.launch_t[lo:hi]
+        act = lo + np.nonzero((cand < t) & (t <= cand + self.cross_s + 1e-9))[0]
         if len(act) == 0:
             return
         y = self.seg_y0[None, :] + self.crossing_speed_mps * (t - self.launch_t[act, None])
@@ -184,28 +187,29 @@ class EpisodeMetrics:
                 self.failsafes += 1
         self.lost_per_step.append(lost_now)
         self.inside_ids = rec.intruder_id
-        matched = rec.alert_intruder >= 0
-        self.alerts_true += int(matched.sum())
-        self.alerts_false += int((~matched).sum())
+        n_true = int(np.count_nonzero(rec.alert_intruder >= 0))
+        self.alerts_true += n_true
+        self.alerts_false += len(rec.alert_intruder) - n_true
         airborne = (rec.status == ACTIVE) & ~rec.docked
         self.agl_sum += float(rec.agl_m[airborne].sum())
-        self.agl_count += int(airborne.sum())
+        self.agl_count += int(np.count_nonzero(airborne))
         self.tracks.on_step(rec)
         self._observe_crossings(rec)
-        self._observe_views(rec)
+        self._observe_views(rec, airborne)
 
-    def _observe_views(self, rec: StepRecord) -> None:
-        """Which intruders are inside a scanning drone's footprint, and which a track matches."""
+    def _observe_views(self, rec: StepRecord, airborne: np.ndarray) -> None:
+        """Which intruders are inside a scanning ``airborne`` drone's footprint, and which a track matches."""
         self.tracked.update(rec.track_intruder[rec.track_intruder >= 0].tolist())
-        looking = np.nonzero(rec.scanning & (rec.status == ACTIVE) & ~rec.docked)[0]
+        looking = np.nonzero(rec.scanning & airborne)[0]
         if not len(rec.intruder_id) or not len(looking):
             return
-        half = half_width_m(rec.agl_m[looking], self.fov_deg)
+        agl = rec.agl_m[looking]
+        half = half_width_m(agl, self.fov_deg)
         inside = (np.abs(rec.intruder_xy[:, None, :] - rec.pos_m[looking][None]) <= half[None, :, None]).all(-1)
         for j in np.nonzero(inside.any(1))[0]:
             v = self.views.setdefault(int(rec.intruder_id[j]), [0, math.inf])
             v[0] += 1
-            v[1] = min(v[1], float(rec.agl_m[looking][inside[j]].min()))
+            v[1] = min(v[1], float(agl[inside[j]].min()))
 
     def intrusion_views(self) -> dict[int, dict]:
         """Per intruder that entered: ``view_steps`` (steps inside a scanning drone's footprint), ``lowest_agl_m``
