@@ -449,7 +449,8 @@ class BorderEnv(ParallelEnv):
     def _rewards(self, out: WorldStep):
         r, w = self.scenario.reward, self.world
         alive0 = out.alive_before
-        lost_bad = out.lost & np.isin(w.status, (CRASHED, BATTERY_EMPTY, LANDED_OUT))
+        st = w.status
+        lost_bad = out.lost & ((st == CRASHED) | (st == BATTERY_EMPTY) | (st == LANDED_OUT))
         terms = {
             "coverage": r.w_coverage * r.coverage_scale * self._coverage_credit(out),
             "redundant": -r.w_redundant * r.coverage_scale * out.redundant_cells,
@@ -533,15 +534,18 @@ class BorderEnv(ParallelEnv):
     def state(self) -> np.ndarray:
         self._require_reset("state")
         w, sc = self.world, self.scenario
-        cov = w.coverage
-        stale = np.clip((w.t_s - cov.last_seen.ravel()) / cov.tau_s, 0.0, 1.0).astype(np.float32)
-        cmap = frac_to_unit(self._state_map(stale))
-        per = np.zeros((w.n, 7))
+        cov, smap = w.coverage, self._state_map
+        # staleness of only the cells the map averages (the corridor's)
+        stale = np.clip((w.t_s - cov.last_seen.ravel()[smap.order]) / cov.tau_s, 0.0, 1.0).astype(np.float32)
+        out = np.empty(self.state_dim)
+        n_map = smap.n_blocks
+        out[:n_map] = frac_to_unit(smap.of_ordered(stale.astype(np.float64)))
+        per = out[n_map:-2].reshape(w.n, 7)
         per[:, 0:6] = self.obs_codec.encode_kinematics(w.pos, w.vel, w.agl, w.battery_wh)
         per[:, 6] = flag(w.alive)
         per[~w.alive, :6] = 0.0
-        tail = [frac_to_unit(w.step_count / sc.episode.max_steps), frac_to_unit(np.count_nonzero(w.alive) / w.n)]
-        return np.clip(np.concatenate([cmap, per.ravel(), tail]), -1, 1).astype(np.float32)
+        out[-2:] = frac_to_unit(w.step_count / sc.episode.max_steps), frac_to_unit(np.count_nonzero(w.alive) / w.n)
+        return np.clip(out, -1, 1, out=out).astype(np.float32)
 
     def oracle(self) -> OracleView:
         self._require_reset("oracle")
