@@ -144,6 +144,7 @@ class EpisodeMetrics:
         end = h.max_steps * h.control_dt_s
         self.launch_t = np.arange(h.revisit_window_s, end - self.cross_s + 1e-9, self.crossing_every_s)
         self.looked = np.zeros((len(self.launch_t), n_seg), dtype=bool)
+        self.seg_col: np.ndarray | None = None
         self.have_grid = False
 
     def _observe_crossings(self, rec: StepRecord) -> None:
@@ -154,15 +155,17 @@ class EpisodeMetrics:
         t = rec.t_s
         # launch_t is sorted: the crossings under way at t are among those launched in (t - cross_s - 1 s, t)
         lo, hi = np.searchsorted(self.launch_t, (t - self.cross_s - 1.0, t))
-        cand = self.launch_t[lo:hi]
-        act = lo + np.nonzero((cand < t) & (t <= cand + self.cross_s + 1e-9))[0]
-        if len(act) == 0:
+        launch = self.launch_t[lo:hi]
+        under_way = (launch < t) & (t <= launch + self.cross_s + 1e-9)
+        if not under_way.any():
             return
-        y = self.seg_y0[None, :] + self.crossing_speed_mps * (t - self.launch_t[act, None])
+        y = self.seg_y0[None, :] + self.crossing_speed_mps * (t - launch[:, None])
         r = np.clip(np.floor((y - self.grid_y0) / self.cell_m).astype(np.int64), 0, grid.shape[0] - 1)
-        c = np.clip(np.floor((self.seg_x - self.grid_x0) / self.cell_m).astype(np.int64), 0, grid.shape[1] - 1)
-        seen = grid[r, c[None, :]] >= t - 0.5 * self.header.control_dt_s
-        self.looked[act] |= seen
+        if self.seg_col is None:  # the segments' grid columns, the same for every record of the episode
+            self.seg_col = np.clip(np.floor((self.seg_x - self.grid_x0) / self.cell_m).astype(np.int64), 0,
+                                   grid.shape[1] - 1)
+        seen = grid[r, self.seg_col[None, :]] >= t - 0.5 * self.header.control_dt_s
+        self.looked[lo:hi] |= seen & under_way[:, None]
 
     def on_step(self, rec: StepRecord) -> None:
         self.t_s = rec.t_s
