@@ -461,7 +461,8 @@ class BorderEnv(ParallelEnv):
             "no_fly": -r.w_no_fly * w.in_no_fly,
         }
         own = sum(terms.values())
-        team = own[alive0].mean() if alive0.any() else 0.0
+        flying = own[alive0]
+        team = flying.sum() / len(flying) if len(flying) else 0.0  # the mean, without np.mean's overhead
         rewards = np.where(alive0, (1 - r.team_share) * own + r.team_share * team, 0.0)
         return terms, rewards
 
