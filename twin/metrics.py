@@ -154,7 +154,7 @@ class EpisodeMetrics:
         self.have_grid = True
         t = rec.t_s
         # launch_t is sorted: the crossings under way at t are among those launched in (t - cross_s - 1 s, t)
-        lo, hi = np.searchsorted(self.launch_t, (t - self.cross_s - 1.0, t))
+        lo, hi = self.launch_t.searchsorted(t - self.cross_s - 1.0), self.launch_t.searchsorted(t)
         launch = self.launch_t[lo:hi]
         under_way = (launch < t) & (t <= launch + self.cross_s + 1e-9)
         if not under_way.any():
