@@ -252,6 +252,9 @@ def test_live_episode_matches_records(small_env):
     assert s["energy_wh_per_drone"] == pytest.approx(small_env.world.total_energy_wh.sum() / 4)
     assert s["duration_s"] == 100.0
     assert 0.0 < s["coverage_pct"] < 100.0
+    # every figure a plain Python float, as the results files and the CLI's JSON write them (numpy 2's
+    # count_nonzero gives np.int64, and a ratio of two of them an np.float64)
+    assert {k: type(v) for k, v in s.items() if type(v) is not float} == {}
 
 
 def test_no_fly_entries_count_enter_events():

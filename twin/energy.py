@@ -22,6 +22,7 @@ about 113 W and 77 Wh last about 41 min against the spec sheet's 42 min.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -81,8 +82,9 @@ class RotorPowerModel:
             + self.radio_w * np.asarray(radio, dtype=float)
         )
 
-    @property
+    @functools.cached_property
     def hover_power_w(self) -> float:
+        """Battery power in a hover (W), computed once per model (the env's energy term reads it every step)."""
         return float(self.battery_power_w(0.0))
 
     def endurance_s(self, capacity_wh: float, airspeed_mps: float = 0.0) -> float:
