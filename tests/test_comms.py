@@ -196,6 +196,28 @@ def test_same_seed_same_links_and_draws_independent_of_state():
     assert r3.random() == r1.random()
 
 
+def test_worlds_batched_get_the_links_and_orders_each_gets_alone():
+    """links_batch / commands over three worlds (rows world-major, each with its own stream, one with no
+    broadcaster and one with nobody alive) give each world exactly what links / command_link give it alone."""
+    c = make("adversarial")  # jamming zones: the jammers' paths are in the batched budget call too
+    worlds = [swarm(seed=s) for s in (1, 2, 3)]
+    alive = [np.ones(40, dtype=bool), np.ones(40, dtype=bool), np.zeros(40, dtype=bool)]
+    talking = [alive[0] & (np.arange(40) % 3 > 0), np.zeros(40, dtype=bool), alive[2]]
+    alive[0][::7] = False
+    cat = [np.concatenate(x) for x in ([w[0] for w in worlds], [w[1] for w in worlds], alive, talking)]
+    rngs = [np.random.default_rng(10 + k) for k in range(3)]
+    nbr, in_range, terms = c.links_batch(*cat, rngs)
+    ok = c.commands(cat[2], rngs, terms)
+    assert (nbr[:40] >= 0).sum() > 40 and (nbr[40:] == -1).all()  # world 0 hears plenty, the others nothing
+    for k, (xy, alt) in enumerate(worlds):
+        rng, r = np.random.default_rng(10 + k), slice(40 * k, 40 * (k + 1))
+        n1, i1 = c.links(xy, alt, alive[k], talking[k], rng)
+        np.testing.assert_array_equal(nbr[r], n1)
+        np.testing.assert_array_equal(in_range[r], i1)
+        np.testing.assert_array_equal(ok[r], c.command_link(xy, alt, alive[k], rng))
+        assert rng.random() == rngs[k].random()  # the same draws, in the same order
+
+
 def test_no_drone_hears_itself_at_most_k_nearest_first():
     c = make()
     xy, alt = swarm(60)
