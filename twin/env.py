@@ -114,7 +114,7 @@ from twin.observation import ObservationCodec, flag, frac_to_unit
 from twin.records import ACTIVE, BATTERY_EMPTY, CRASHED, LANDED_OUT, EpisodeHeader, StepRecord
 from twin.sensing import detectability, match_alerts
 from twin.terrain import BorderMap, Grid
-from twin.world import WorldBatch, WorldStep
+from twin.world import FAR_M, WorldBatch, WorldStep
 
 ACTION_DIM = 5
 REWARD_TERMS = ("coverage", "redundant", "energy", "detection", "false_alarm", "crash", "no_fly")
@@ -247,6 +247,28 @@ class BlockMean:
         return out
 
 
+class _ObsRows:
+    """The drones to observe in some worlds of a batch: env ``envs[j]``'s drones ``idxs[j]``
+    (sorted), stacked in that order. ``g``: their rows of the batch; ``world_k``: each one's world
+    index in the batch; ``ends``: where each env's rows end; ``t_s``, ``step``: per world of the
+    batch, its time and step count."""
+
+    def __init__(self, envs: list[BorderEnv], idxs: list[np.ndarray]):
+        batch = envs[0].world.batch
+        self.envs, self.idxs = envs, idxs
+        self.g = np.concatenate([env.world.rows.start + idx for env, idx in zip(envs, idxs, strict=True)])
+        self.world_k = self.g // batch.n
+        self.ends = np.cumsum([len(idx) for idx in idxs])
+        self.t_s = np.array([w.t_s for w in batch.worlds])
+        self.step = np.array([w.step_count for w in batch.worlds])
+
+    def worlds(self):
+        """(env, its drones, their slice of the stacked rows) for each env."""
+        starts = self.ends - [len(idx) for idx in self.idxs]
+        for env, idx, a, e in zip(self.envs, self.idxs, starts, self.ends, strict=True):
+            yield env, idx, slice(int(a), int(e))
+
+
 class BorderEnv(ParallelEnv):
     metadata = {"name": "bordertwin_v0", "render_modes": [], "is_parallelizable": True}
 
@@ -374,17 +396,18 @@ class BorderEnv(ParallelEnv):
             }
         return obs, rew, term, truncd, infos
 
-    def _step_arrays(self, out: WorldStep):
+    def _step_arrays(self, out: WorldStep, full: np.ndarray | None = None):
         """The step ``out``'s side effects (latest frames, ``agents``, listeners) and its results as
         arrays: (the drones that acted (A,), their observations (A, obs_dim), rewards (N,), reward
-        terms {name: (N,)}, whether the episode hit its time limit)."""
+        terms {name: (N,)}, whether the episode hit its time limit). ``full``: those observations,
+        where the caller encoded them (a batch does, for all its worlds at once)."""
         w, sc = self.world, self.scenario
         if self.pixels and w.sensor.frames is not None:
             self._latest_frames[w.sensor.frame_drones] = w.sensor.frames.images
         terms, rewards = self._rewards(out)
         trunc = w.step_count >= sc.episode.max_steps
         idx = np.nonzero(out.alive_before)[0]
-        full = self._obs_matrix(idx) if len(idx) else np.zeros((0, self.obs_dim), np.float32)
+        full = self._obs_matrix(idx) if full is None else full
         lost = out.lost
         self.agents = [] if trunc else [a for a in self.agents if not lost[self.agent_index[a]]]
         if self._listeners:
@@ -479,58 +502,95 @@ class BorderEnv(ParallelEnv):
         return {self.possible_agents[i]: full[k] for k, i in enumerate(idx)}
 
     def _obs_matrix(self, idx: np.ndarray) -> np.ndarray:
-        w, c = self.world, self.obs_codec
-        pos = w.pos[idx]
+        """The (len(idx), obs_dim) float32 observations of drones ``idx`` (sorted)."""
+        return self._obs_matrices([self], [idx])[0]
+
+    @staticmethod
+    def _obs_matrices(envs: list[BorderEnv], idxs: list[np.ndarray]) -> list[np.ndarray]:
+        """Each env's :meth:`_obs_matrix` of its drones ``idxs[j]``: one encoding for all the envs
+        that view worlds of one batch on one scenario and map (every row's features are its own,
+        so a world's rows come out as they do alone)."""
+        out = [np.zeros((0, env.obs_dim), np.float32) for env in envs]
+        groups: dict[tuple[int, int, int], list[int]] = {}
+        for j, (env, idx) in enumerate(zip(envs, idxs, strict=True)):
+            if len(idx):
+                groups.setdefault((id(env.world.batch), id(env.scenario), id(env.map)), []).append(j)
+        for js in groups.values():
+            rows = _ObsRows([envs[j] for j in js], [idxs[j] for j in js])
+            parts = np.split(envs[js[0]]._encode_rows(rows), rows.ends[:-1])
+            for j, part in zip(js, parts, strict=True):
+                out[j] = part
+        return out
+
+    def _encode_rows(self, rows: _ObsRows) -> np.ndarray:
+        """The observations of the drones ``rows`` of worlds on this env's scenario and map."""
+        b, c, g = self.world.batch, self.obs_codec, rows.g
+        pos = b.pos[g]
         rel = self.map.base_xy[None] - pos[:, None, :]
         bd = np.linalg.norm(rel, axis=2)
         nb = bd.argmin(1)
-        rows = np.arange(len(idx))
-        own = c.encode_own(pos, w.vel[idx], w.agl[idx], w.battery_wh[idx], rel[rows, nb], bd[rows, nb], w.jam[idx],
-                           w.in_no_fly[idx], w.docked[idx])
-        patch, summary = self._knowledge_obs(idx, pos)
-        meta = c.encode_meta(idx, w.n, np.count_nonzero(w.alive), w.step_count)
-        return c.assemble(own, patch, summary, self._neighbor_obs(idx, pos), self._threat_obs(idx, pos), meta)
+        r = np.arange(len(g))
+        own = c.encode_own(pos, b.vel[g], b.agl[g], b.battery_wh[g], rel[r, nb], bd[r, nb], b.jam[g], b.in_no_fly[g],
+                           b.docked[g])
+        patch, summary = self._knowledge_obs(rows, pos)
+        n_alive = np.count_nonzero(b.alive.reshape(b.k, b.n), axis=1)[rows.world_k]
+        meta = c.encode_meta(g - rows.world_k * b.n, b.n, n_alive, rows.step[rows.world_k])
+        return c.assemble(own, patch, summary, self._neighbor_obs(rows, pos), self._threat_obs(rows, pos), meta)
 
-    def _knowledge_obs(self, idx: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _knowledge_obs(self, rows: _ObsRows, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Staleness patch around each drone and block summary, from its own coverage knowledge. Both
         encode only the cells they read: the patch's, and the corridor cells the summary averages."""
-        cov, codec = self.world.coverage, self.obs_codec
-        kg, t = cov.kgrid, self.world.t_s
-        know = cov.knowledge if len(idx) == self.world.n else cov.knowledge[idx]  # idx: sorted drone indices
+        cov, codec = self.world.coverage, self.obs_codec  # its grid and corridor: the map's
+        kg, order = cov.kgrid, self._summary.order
         kr, kc = kg.index(pos)
         half = codec.patch_cells // 2
         off = np.arange(-half, half + 1)
         rr = kr[:, None, None] + off[None, :, None]
         cc = kc[:, None, None] + off[None, None, :]
         valid = (rr >= 0) & (rr < kg.n_rows) & (cc >= 0) & (cc < kg.n_cols)
-        flat = (np.clip(rr, 0, kg.n_rows - 1) * kg.n_cols + np.clip(cc, 0, kg.n_cols - 1)).reshape(len(idx), -1)
-        patch = codec.encode_staleness(t - np.take_along_axis(know, flat, axis=1))
-        patch = np.where(valid.reshape(len(idx), -1) & cov.k_corridor[flat], patch, -1.0)
-        seen = codec.encode_staleness(t - know[:, self._summary.order])
+        flat = (np.clip(rr, 0, kg.n_rows - 1) * kg.n_cols + np.clip(cc, 0, kg.n_cols - 1)).reshape(len(pos), -1)
+        seen_at, cells_at = np.empty(flat.shape), np.empty((len(pos), len(order)))
+        for env, idx, r in rows.worlds():
+            know = env.world.coverage.knowledge
+            know = know if len(idx) == env.world.n else know[idx]
+            seen_at[r] = np.take_along_axis(know, flat[r], axis=1)
+            np.take(know, order, axis=1, out=cells_at[r])
+        t = rows.t_s[rows.world_k][:, None]
+        patch = codec.encode_staleness(t - seen_at)
+        patch = np.where(valid.reshape(len(pos), -1) & cov.k_corridor[flat], patch, -1.0)
+        seen = codec.encode_staleness(t - cells_at)
         summary = frac_to_unit(self._summary.of_ordered((seen + 1) / 2))
         return patch, summary
 
-    def _neighbor_obs(self, idx: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    def _neighbor_obs(self, rows: _ObsRows, pos: np.ndarray) -> np.ndarray:
         """The peers each drone heard this step, nearest first."""
-        w = self.world
-        nbr = w.nbr[idx][:, : min(self.obs_codec.n_neighbors, w.nbr.shape[1])]
-        j = np.maximum(nbr, 0)
-        return self.obs_codec.encode_neighbors(w.pos[j] - pos[:, None, :], w.alt_msl[j] - w.alt_msl[idx][:, None],
-                                               w.battery_wh[j], nbr >= 0)
+        b, g = self.world.batch, rows.g
+        nbr = b.nbr[g][:, : min(self.obs_codec.n_neighbors, b.nbr.shape[1])]
+        j = np.maximum(nbr, 0) + (rows.world_k * b.n)[:, None]  # the peers' rows of the batch
+        return self.obs_codec.encode_neighbors(b.pos[j] - pos[:, None, :], b.alt_msl[j] - b.alt_msl[g][:, None],
+                                               b.battery_wh[j], nbr >= 0)
 
-    def _threat_obs(self, idx: np.ndarray, pos: np.ndarray) -> np.ndarray:
-        """The nearest fresh alerts each drone knows of."""
-        w, c = self.world, self.obs_codec
-        if not (c.n_threats and w.alerts_known.shape[1]):
-            return c.encode_threats(np.zeros((len(idx), 0, 2)), np.zeros((len(idx), 0)), np.zeros((len(idx), 0), bool))
-        fresh = w.alerts_t >= w.t_s - c.alert_ttl_s
-        known = w.alerts_known[idx] & fresh[None]
-        rel = w.alerts_xy[None] - pos[:, None, :]
+    def _threat_obs(self, rows: _ObsRows, pos: np.ndarray) -> np.ndarray:
+        """The nearest fresh alerts each drone knows of. Each row's alerts are its world's, padded
+        to the most any world holds with slots that sort last (unknown) and encode as the +0 of an
+        absent threat (at ``FAR_M``, long ago: positive offset and age times present 0)."""
+        c, n = self.obs_codec, len(pos)
+        m = max(env.world.alerts_known.shape[1] for env in rows.envs)
+        if not (c.n_threats and m):
+            return c.encode_threats(np.zeros((n, 0, 2)), np.zeros((n, 0)), np.zeros((n, 0), bool))
+        xy, t_alert, known = np.full((n, m, 2), FAR_M), np.full((n, m), -FAR_M), np.zeros((n, m), bool)
+        for env, idx, r in rows.worlds():
+            w = env.world
+            a = w.alerts_known.shape[1]
+            xy[r, :a], t_alert[r, :a] = w.alerts_xy, w.alerts_t
+            known[r, :a] = w.alerts_known[idx] & (w.alerts_t >= w.t_s - c.alert_ttl_s)
+        rel = xy - pos[:, None, :]
         dist = np.where(known, np.linalg.norm(rel, axis=2), np.inf)
-        order = np.argsort(dist, axis=1, kind="stable")[:, : min(c.n_threats, dist.shape[1])]
+        order = np.argsort(dist, axis=1, kind="stable")[:, : min(c.n_threats, m)]
         ok = np.isfinite(np.take_along_axis(dist, order, axis=1))
         relsel = np.take_along_axis(rel, order[..., None], axis=1)
-        return c.encode_threats(relsel, w.t_s - w.alerts_t[order], ok)
+        age = rows.t_s[rows.world_k][:, None] - np.take_along_axis(t_alert, order, axis=1)
+        return c.encode_threats(relsel, age, ok)
 
     def state(self) -> np.ndarray:
         self._require_reset("state")

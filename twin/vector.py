@@ -90,9 +90,10 @@ class BatchEnv:
         a = self.table[np.asarray(actions, dtype=np.intp)] if self.table is not None else np.asarray(actions)
         a = np.where((self.batch.status == ACTIVE).reshape(self.batch.k, self.n, 1), a, 0.0).astype(np.float64)
         outs = self.batch.step(a)
+        fulls = BorderEnv._obs_matrices(self.envs, [np.nonzero(out.alive_before)[0] for out in outs])
         cur, done = [], []
-        for k, (env, out) in enumerate(zip(self.envs, outs, strict=True)):
-            c, d = self._finish(k, env, out, *env._step_arrays(out))
+        for k, (env, out, full) in enumerate(zip(self.envs, outs, fulls, strict=True)):
+            c, d = self._finish(k, env, out, *env._step_arrays(out, full))
             cur.append(c)
             done.append(d)
         cur = tuple(np.stack(x) for x in zip(*cur, strict=True))
