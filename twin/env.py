@@ -539,9 +539,10 @@ class BorderEnv(ParallelEnv):
 
     def _knowledge_obs(self, rows: _ObsRows, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Staleness patch around each drone and block summary, from its own coverage knowledge. Both
-        encode only the cells they read: the patch's, and the corridor cells the summary averages."""
-        cov, codec = self.world.coverage, self.obs_codec  # its grid and corridor: the map's
-        kg, order = cov.kgrid, self._summary.order
+        encode only the cells they read: the patch's, and the corridor cells the summary averages
+        (world by world, a world's cells fit the cache where the batch's do not)."""
+        cov, codec, sm = self.world.coverage, self.obs_codec, self._summary  # grid and corridor: the map's
+        kg = cov.kgrid
         kr, kc = kg.index(pos)
         half = codec.patch_cells // 2
         off = np.arange(-half, half + 1)
@@ -549,18 +550,15 @@ class BorderEnv(ParallelEnv):
         cc = kc[:, None, None] + off[None, None, :]
         valid = (rr >= 0) & (rr < kg.n_rows) & (cc >= 0) & (cc < kg.n_cols)
         flat = (np.clip(rr, 0, kg.n_rows - 1) * kg.n_cols + np.clip(cc, 0, kg.n_cols - 1)).reshape(len(pos), -1)
-        seen_at, cells_at = np.empty(flat.shape), np.empty((len(pos), len(order)))
+        seen_at, seen_frac = np.empty(flat.shape), np.empty((len(pos), sm.n_blocks), np.float32)
         for env, idx, r in rows.worlds():
             know = env.world.coverage.knowledge
             know = know if len(idx) == env.world.n else know[idx]
             seen_at[r] = np.take_along_axis(know, flat[r], axis=1)
-            np.take(know, order, axis=1, out=cells_at[r])
-        t = rows.t_s[rows.world_k][:, None]
-        patch = codec.encode_staleness(t - seen_at)
+            seen_frac[r] = sm.of_ordered((codec.encode_staleness(env.world.t_s - know[:, sm.order]) + 1) / 2)
+        patch = codec.encode_staleness(rows.t_s[rows.world_k][:, None] - seen_at)
         patch = np.where(valid.reshape(len(pos), -1) & cov.k_corridor[flat], patch, -1.0)
-        seen = codec.encode_staleness(t - cells_at)
-        summary = frac_to_unit(self._summary.of_ordered((seen + 1) / 2))
-        return patch, summary
+        return patch, frac_to_unit(seen_frac)
 
     def _neighbor_obs(self, rows: _ObsRows, pos: np.ndarray) -> np.ndarray:
         """The peers each drone heard this step, nearest first."""
