@@ -114,8 +114,9 @@ class ObservationCodec:
         thr[:, :take] *= present[..., None]
         return thr.reshape(n, -1)
 
-    def encode_meta(self, index, n_drones: int, n_alive: int, step: int) -> np.ndarray:
-        """(N, 3): agent index, fraction of the swarm alive, episode time."""
+    def encode_meta(self, index, n_drones: int, n_alive, step) -> np.ndarray:
+        """(N, 3): agent index, fraction of the swarm alive, episode time (``n_alive``, ``step``: one
+        for all rows, or one per row, of its world)."""
         meta = np.empty((len(index), len(META_FIELDS)))
         meta[:, 0] = frac_to_unit(index / max(n_drones - 1, 1))
         meta[:, 1] = frac_to_unit(n_alive / n_drones)
