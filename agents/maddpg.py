@@ -120,19 +120,28 @@ class Replay:
         self.alive = np.zeros(shp, bool)
         self.rew = np.zeros(shp, np.float32)
         self.terminated = np.zeros(shp, np.float32)
+        # each step's n_live live (copy, drone) pairs, as flat indices copy * n + drone in ascending order
+        self.live, self.n_live = np.zeros((cap, n_envs * n), np.int64), np.zeros(cap, np.int64)
         self.cap, self.pos, self.full = cap, 0, False
 
     def add(self, **arrays) -> None:
         for k, v in arrays.items():
             getattr(self, k)[self.pos] = v
+        flat = np.flatnonzero(self.alive[self.pos])
+        self.live[self.pos, : len(flat)] = flat
+        self.n_live[self.pos] = len(flat)
         self.pos = (self.pos + 1) % self.cap
         self.full = self.full or self.pos == 0
 
     def sample(self, rng: np.random.Generator, batch: int):
+        """``batch`` (step, copy, drone) samples, uniform over the stored live pairs: the j-th pair in
+        (step, copy, drone) order, as ``np.argwhere(alive)`` lists them, located from the per-step counts."""
         size = self.cap if self.full else self.pos
-        live = np.argwhere(self.alive[:size])
-        pick = live[rng.integers(0, len(live), batch)]
-        return pick[:, 0], pick[:, 1], pick[:, 2]
+        ends = np.cumsum(self.n_live[:size])
+        j = rng.integers(0, int(ends[-1]), batch)
+        s = np.searchsorted(ends, j, side="right")
+        e, i = np.divmod(self.live[s, j - ends[s] + self.n_live[s]], self.alive.shape[2])
+        return s, e, i
 
     def neighbours(self, s, e, i, nbr, kin) -> tuple[torch.Tensor, ...]:
         """For samples (s, e, i): their neighbours' relative kinematics, index (-1 -> row 0) and present flag."""
