@@ -48,6 +48,7 @@ from twin.wind import WindField, gusts_at
 DRONE_CT, OBSTACLE_CT = 1, 2
 DOCK_AGL_M = 0.5
 WORLD_GAP_M = 1e9  # worlds of a batch sit this far apart in the contact search's third coordinate
+CONTACT_SLACK_M = 1e-3  # added to the contact search's radius, against rounding in its bound
 _PV_FIELDS = pb.BodyFields.POSITION | pb.BodyFields.VELOCITY
 _PV_LAYOUT = pb.get_body_layout(_PV_FIELDS)
 _AP_LAYOUT = pb.get_body_layout(pb.BodyFields.ANGLE | pb.BodyFields.POSITION)
@@ -799,7 +800,8 @@ class WorldBatch:
         return alive0, a, v_cmd, climb_cmd
 
     def _physics(self, alive0: np.ndarray, v_cmd: np.ndarray, climb_cmd: np.ndarray) -> np.ndarray:
-        """Run the physics substeps of one control step; return which drones end it over a base.
+        """Run the physics substeps of one control step, then the drone-drone contacts of all of them
+        (nothing in the substeps reads those); return which drones end it over a base.
 
         The drones' ``pos`` and ``vel`` mirror their bodies between steps (every write to a body
         writes them too), so the step starts from them."""
@@ -812,8 +814,12 @@ class WorldBatch:
         self.wind_now = self.wind_est + gust.reshape(-1, 2)
         for w in self.worlds:
             w.wind.step(self.dt_s, w.rng_wind)
+        path, alt_msl = [self.pos.copy()], []
         for _ in range(self.sub):
+            alt_msl.append(self.alt_msl.copy())
             over_base = self._substep(h, alive0, v_cmd, climb_cmd)
+            path.append(self.pos.copy())
+        self._swept_contacts(np.stack(path), np.stack(alt_msl), alive0)
         self.total_energy_wh += self.energy_used_wh
         return over_base
 
@@ -821,13 +827,11 @@ class WorldBatch:
         """One physics substep of ``h`` seconds; return which drones are over a base."""
         over_base, grounded = self._climb(h, alive0, climb_cmd)
         air_speed, force = self._forces(h, alive0, v_cmd, grounded)
-        p_prev = self.pos.copy()
         self._set_forces(force)
         for w in self.worlds:
             w.space.step(h)
         self._get_bodies()
         self._geofence()
-        self._swept_contacts(p_prev, alive0)
         self.alt_msl = self.alt_msl + self.vz * h
         self._draw_energy(h, alive0, grounded, air_speed)
         elev = self.maps.elevation_at(self.pos)
@@ -873,25 +877,30 @@ class WorldBatch:
                 r = kk * self.n
                 self.worlds[kk]._fence(out[k == kk] - r, lo[r], hi[r])
 
-    def _swept_contacts(self, p_prev: np.ndarray, alive: np.ndarray) -> None:
-        """Crashes between drones whose straight paths over the substep came within two radii at
-        overlapping altitude. Candidate pairs come from one k-d tree over every world, the world
-        index as a third coordinate 1e9 m apart (no pair joins two worlds; within a world the
-        distances are the 2D ones), searched within the largest move of any drone: a superset of
-        each world's own candidates, and the exact test below decides."""
+    def _swept_contacts(self, path: np.ndarray, alt_msl: np.ndarray, alive: np.ndarray) -> None:
+        """Crashes between drones whose straight paths over a substep came within two radii at
+        overlapping altitude (the altitude at the substep's start). ``path``: (S + 1, K N, 2) the
+        positions at the control step's start and after each of its S substeps; ``alt_msl``: (S, K N).
+
+        A pair that comes that close in substep s is within two radii plus twice the largest move of
+        any drone in s at the end of s, so within that plus twice the largest drift of any drone from
+        its end-of-step position now: one search (:meth:`pairs_within`) at that radius over the
+        end positions gives a superset of every substep's candidates, and the exact test decides."""
         idx = np.nonzero(alive & ~self.docked)[0]
         if len(idx) < 2:
             return
         r2 = 2 * self.sc.drone.radius_m
-        move = _norm(self.pos[idx] - p_prev[idx]).max()
-        a, b = self.pairs_within(idx, r2 + 2 * move)
+        p = path[:, idx]
+        move = _norm(p[1:] - p[:-1]).max()
+        drift = _norm(p - p[-1]).max()
+        a, b = self.pairs_within(idx, r2 + 2 * move + 2 * drift + CONTACT_SLACK_M)
         if len(a) == 0:
             return
-        d0 = p_prev[a] - p_prev[b]
-        dd = (self.pos[a] - self.pos[b]) - d0
-        t = np.clip(-(d0 * dd).sum(1) / np.maximum((dd * dd).sum(1), 1e-12), 0.0, 1.0)
-        closest = _norm(d0 + t[:, None] * dd)
-        hit = (closest < r2) & (np.abs(self.alt_msl[a] - self.alt_msl[b]) < r2)
+        d0 = path[:-1, a] - path[:-1, b]
+        dd = (path[1:, a] - path[1:, b]) - d0
+        t = np.clip(-(d0 * dd).sum(-1) / np.maximum((dd * dd).sum(-1), 1e-12), 0.0, 1.0)
+        closest = _norm(d0 + t[..., None] * dd)
+        hit = ((closest < r2) & (np.abs(alt_msl[:, a] - alt_msl[:, b]) < r2)).any(0)
         for i in (*a[hit].tolist(), *b[hit].tolist()):
             k, j = divmod(i, self.n)
             self.worlds[k]._crashed_now.add(j)
