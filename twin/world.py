@@ -719,8 +719,8 @@ class WorldBatch:
     def over_base(self) -> np.ndarray:
         """(K N,) bool: within a base of its world's map (horizontally)."""
         m = self.maps
-        db2 = ((self.pos[:, None, :] - m.base_xy) ** 2).sum(-1)
-        return (db2 <= m.base_radius_m**2).any(1)
+        dx, dy = self.pos[:, 0, None] - m.base_xy[..., 0], self.pos[:, 1, None] - m.base_xy[..., 1]
+        return (dx * dx + dy * dy <= m.base_radius_m**2).any(1)
 
     def on_pad(self) -> np.ndarray:
         """(K N,) bool: live and on a pad now (over a base and low enough to dock)."""
