@@ -612,7 +612,8 @@ class BorderEnv(ParallelEnv):
     def _record(self, out: WorldStep, rewards, terms) -> StepRecord:
         w = self.world
         act = np.nonzero(w.intruders.active)[0]
-        idle_mean, idle_max = w.coverage.idleness_s(w.t_s)
+        intruder_xy = w.intruders.xy[act]
+        covered, idle_mean, idle_max = w.coverage.summary(w.t_s)
         want_grid = any(getattr(lis, "wants_coverage_grid", False) for lis in self._listeners)
         events = tuple(self._pending_events) + tuple(out.events)
         self._pending_events = []
@@ -633,32 +634,31 @@ class BorderEnv(ParallelEnv):
             actions=out.actions.copy(),
             rewards=np.asarray(rewards, dtype=np.float64).copy(),
             reward_terms={k: np.asarray(v, dtype=np.float64).copy() for k, v in terms.items()},
-            intruder_id=act.copy(),
-            intruder_xy=w.intruders.xy[act].copy(),
-            intruder_kind=w.intruders.kind[act].copy(),
-            intruder_detected=w.intruders.detected[act].copy(),
+            intruder_id=act,
+            intruder_xy=intruder_xy,
+            intruder_kind=w.intruders.kind[act],
+            intruder_detected=w.intruders.detected[act],
             alert_xy=out.alert_xy_m.copy(),
             alert_drone=out.alert_drone.copy(),
             alert_intruder=out.alert_intruder.copy(),
             alert_first=out.alert_first.copy(),
-            coverage_frac=w.coverage.covered_fraction(w.t_s),
+            coverage_frac=covered,
             new_cells=int(out.new_cells.sum()),
             idleness_mean_s=idle_mean,
             idleness_max_s=idle_max,
             events=events,
             coverage_last_seen=w.coverage.last_seen.astype(np.float32) if want_grid else None,
             camera_frames=self._camera_frames(),
-            **self._track_fields(act),
+            **self._track_fields(act, intruder_xy),
         )
 
-    def _track_fields(self, act: np.ndarray) -> dict[str, np.ndarray]:
+    def _track_fields(self, act: np.ndarray, intruder_xy: np.ndarray) -> dict[str, np.ndarray]:
         """The step record's track arrays: the live tracks, each matched to the nearest intruder in
-        the corridor (``act``) within ``sensor.match_radius_m`` (ground truth, for analysis)."""
-        w = self.world
-        snap = w.tracks.snapshot()
-        match = match_alerts(snap.xy, w.intruders.xy[act], act, self.scenario.sensor.match_radius_m)
-        return {"track_id": snap.ids, "track_xy": snap.xy, "track_cov": snap.cov, "track_state": snap.state,
-                "track_intruder": match}
+        the corridor (ids ``act``, positions ``intruder_xy``) within ``sensor.match_radius_m`` (ground
+        truth, for analysis)."""
+        ids, xy, cov, state = self.world.tracks.live_estimates()
+        match = match_alerts(xy, intruder_xy, act, self.scenario.sensor.match_radius_m)
+        return {"track_id": ids, "track_xy": xy, "track_cov": cov, "track_state": state, "track_intruder": match}
 
     def _camera_frames(self) -> dict[int, np.ndarray] | None:
         """This step's frames by drone, when the camera sensor runs and a listener sets ``wants_camera_frames``."""

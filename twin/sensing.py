@@ -120,13 +120,13 @@ class Coverage:
             r, c = kg.index(xy[idx[empty]])
             self.knowledge[idx[empty], r * kg.n_cols + c] = t_s
 
-    def covered_fraction(self, t_s: float) -> float:
-        return float(np.count_nonzero(self.corridor & (self.last_seen >= t_s - self.tau_s))) / max(self.n_cells, 1)
-
-    def idleness_s(self, t_s: float) -> tuple[float, float]:
-        """Mean and max time since last seen over corridor cells (never seen: since t = 0)."""
-        idle = t_s - np.maximum(self.last_seen[self.corridor], 0.0)
-        return float(idle.mean()), float(idle.max())
+    def summary(self, t_s: float) -> tuple[float, float, float]:
+        """(fraction of corridor cells seen within the revisit window, mean and max time since last
+        seen over corridor cells (never seen: since t = 0)), from one read of the corridor's cells."""
+        last = self.last_seen[self.corridor]
+        covered = float(np.count_nonzero(last >= t_s - self.tau_s)) / max(self.n_cells, 1)
+        idle = np.subtract(t_s, np.maximum(last, 0.0, out=last), out=last)
+        return covered, float(idle.mean()), float(idle.max())
 
 
 def _first_visits(drone: np.ndarray, cell: np.ndarray, n_cells: int) -> np.ndarray:

@@ -399,8 +399,16 @@ class TrackBank:
     def snapshot(self) -> TrackSnapshot:
         """The live tracks' arrays (copies: boolean indexing copies)."""
         live = self.live
-        return TrackSnapshot(self.ids[live], self.x[live, :2], self.P[live, :2, :2], self.x[live, 2:],
-                             self.state[live], self.first_t_s[live], self.confirm_t_s[live], self._known[:, live])
+        ids, xy, cov, state = self._estimates(live)
+        return TrackSnapshot(ids, xy, cov, self.x[live, 2:], state, self.first_t_s[live], self.confirm_t_s[live],
+                             self._known[:, live])
+
+    def live_estimates(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(ids, xy, cov, state) of the live tracks, as in :meth:`snapshot`: what a step record holds."""
+        return self._estimates(self.live)
+
+    def _estimates(self, live: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        return self.ids[live], self.x[live, :2], self.P[live, :2, :2], self.state[live]
 
     def step(self, t_s: float, det_xy, det_cov, det_drone, det_visual, look_drone, look_xy,
              look_half_m) -> TrackEvents:
