@@ -253,13 +253,17 @@ class Comms:
         floor = self._floor_dbm(rx[k1:k2], n_a) if len(self.jam_xyz) else np.full(n_a, self.noise_dbm)
         return floor, base, rx[k2:]
 
-    def receiver_terms(self, xyz: np.ndarray, alive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(floor, best base's mean power) in dBm at each drone (M, 3) (see _receiver_terms); -inf where not alive."""
-        floor, base = np.full(len(xyz), -np.inf), np.full(len(xyz), -np.inf)
+    def receiver_terms(self, xyz: np.ndarray, alive: np.ndarray, a: np.ndarray | None = None,
+                       b: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(floor, best base's mean power) in dBm at each drone (M, 3), -inf where not alive, and the mean
+        power of the drone paths a -> b (P, 3) (none by default): :meth:`_receiver_terms` on the live rows."""
+        no_paths = np.zeros((0, 3))
+        floor, base, pair_dbm = np.full(len(xyz), -np.inf), np.full(len(xyz), -np.inf), np.zeros(0)
         idx = np.nonzero(alive)[0]
         if len(idx):
-            floor[idx], base[idx], _ = self._receiver_terms(xyz[idx], np.zeros((0, 3)), np.zeros((0, 3)))
-        return floor, base
+            floor[idx], base[idx], pair_dbm = self._receiver_terms(xyz[idx], no_paths if a is None else a,
+                                                                   no_paths if b is None else b)
+        return floor, base, pair_dbm
 
     def _success(self, sinr_db: np.ndarray) -> np.ndarray:
         return dbpsk_packet_success(sinr_db, self.packet_bits) * (1.0 - self.cfg.base_drop_prob)
@@ -344,16 +348,12 @@ class Comms:
         tx = cand[rx, slot]
         # the path terms are symmetric: one budget per unordered pair
         pair, inv = np.unique(np.minimum(rx, tx) * m + np.maximum(rx, tx), return_inverse=True)
-        floor_dbm, base_dbm = np.full(m, -np.inf), np.full(m, -np.inf)
-        live = np.nonzero(alive)[0]
-        if len(live) == 0:
-            return floor_dbm, base_dbm, np.zeros(0), rx, slot, tx
-        floor_dbm[live], base_dbm[live], pair_dbm = self._receiver_terms(xyz[live], xyz[pair // m], xyz[pair % m])
+        floor_dbm, base_dbm, pair_dbm = self.receiver_terms(xyz, alive, xyz[pair // m], xyz[pair % m])
         return floor_dbm, base_dbm, pair_dbm[inv] - floor_dbm[rx], rx, slot, tx
 
     def command_link(self, xy, alt_msl_m, alive, rng: np.random.Generator) -> np.ndarray:
         """Whether orders reach each drone this step, from the base with the best mean SINR (terrain counted)."""
-        return self.commands(alive, [rng], self.receiver_terms(np.column_stack([xy, alt_msl_m]), alive))
+        return self.commands(alive, [rng], self.receiver_terms(np.column_stack([xy, alt_msl_m]), alive)[:2])
 
     def commands(self, alive, rngs: list[np.random.Generator], terms: tuple[np.ndarray, np.ndarray]) -> np.ndarray:
         """:meth:`command_link` for W worlds (rows world-major, ``rngs`` one per world) from their receiver

@@ -251,7 +251,7 @@ class _Events:
 
     def result(self) -> TrackEvents:
         merged = np.array(self.merged, dtype=np.int64).reshape(-1, 2)
-        return TrackEvents(*(np.array(v, dtype=np.int64) for v in self.lists.values()), merged=merged,
+        return TrackEvents(**{k: np.array(v, dtype=np.int64) for k, v in self.lists.items()}, merged=merged,
                            det_track=self.det_track)
 
 
