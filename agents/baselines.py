@@ -107,6 +107,7 @@ class FlightParams:
     confirm_radius_m: float = 300.0  # a tentative track this close (that the drone knows) may be re-looked at
     confirm_agl_m: float = 50.0  # re-look height, near the detector's best AGL (56.9 m); higher near masts
     confirm_dwell_s: float = 30.0  # give a track up after this long over it (a decoy, or gone)
+    reach_mps: float = 0.0  # upwind leash (upwind_leash_mps): head home while the way home makes less; 0 off
 
 
 AGL_STEP_M = 10.0  # weather_agl moves the patrol height in steps of this
@@ -248,6 +249,26 @@ class Obstacles:
         if not len(self.top_m) or agl_m >= self.top_m.max() + OBSTACLE_CLEARANCE_M:
             return float(agl_m)
         return max(float(agl_m), self.floor_agl_m(p, q))
+
+
+def upwind_leash_mps(o, rows: np.ndarray, reach_mps: float, max_speed_mps: float) -> np.ndarray:
+    """The upwind leash: (R, 2) ground-velocity commands for the drones ``rows`` of the oracle view ``o``,
+    NaN where it leaves a drone be. An airborne drone whose way home (``o.home_ground_speed_mps``, the
+    cheapest return leg its own autopilot would fly, in its wind estimate) makes less than ``reach_mps``
+    flies toward that base at up to ``max_speed_mps`` (half its distance a second over the last metres)
+    until the way home makes that much again. A strong tailwind carries a drone where the headwind back
+    leaves it too little headway (in ``storm``, at 60-90 m, 21-23 m/s near the north-east corner against
+    a 21 m/s top airspeed): the leash keeps it where it can still get home."""
+    out = np.full((len(rows), 2), np.nan)
+    if reach_mps <= 0:
+        return out
+    held = o.alive[rows] & ~o.docked[rows] & (o.home_ground_speed_mps[rows] < reach_mps)
+    if held.any():
+        i = rows[held]
+        to = o.map.base_xy[o.home_base[i]] - o.pos_m[i]
+        dist = np.maximum(np.sqrt((to * to).sum(1)), 1e-9)
+        out[held] = to / dist[:, None] * np.minimum(max_speed_mps, 0.5 * dist)[:, None]
+    return out
 
 
 def way_ahead_m(pos: np.ndarray, aim: np.ndarray, speed_mps: float) -> np.ndarray:
@@ -423,12 +444,23 @@ class Pilot:
         return self._action(v, (want - o.agl_m[i]) / (2.0 * self.max_climb_mps), scan=True)
 
     def maybe_home(self, i: int, o, margin: float | None = None) -> np.ndarray | None:
-        """The home action if drone i must (or already does) go home, else None."""
+        """The home action if drone i must (or already does) go home, or the upwind leash's
+        (``FlightParams.reach_mps``) if it holds drone i; else None."""
         if self.mode[i] == PATROL and self.home_needed(i, o, self.p.return_margin if margin is None else margin):
             self.mode[i] = RETURN
         if self.mode[i] == PATROL:
-            return None
+            return self.leashed(i, o)
         return self.fly_home(i, o)
+
+    def leashed(self, i: int, o) -> np.ndarray | None:
+        """The upwind leash's action for drone i (:func:`upwind_leash_mps`; above the masts and ridges
+        near the way ahead, camera on), or None when it leaves the drone be."""
+        v = upwind_leash_mps(o, np.array([i]), self.p.reach_mps, self.max_speed_mps)[0]
+        if np.isnan(v[0]):
+            return None
+        base = self.map.base_xy[o.home_base[i]]
+        want = self.obstacles.clear_agl_m(self.agl_m[i], o.pos_m[i], way_ahead_m(o.pos_m[i], base, self.speed_mps))
+        return self._action(v, (want - o.agl_m[i]) / (2.0 * self.max_climb_mps), scan=True)
 
 
 class WaypointRoute:

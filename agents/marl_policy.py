@@ -23,7 +23,7 @@ import torch
 from torch import nn
 
 from agents import checkpoint
-from agents.baselines import OBSTACLE_LEAD_S, FlightParams, Obstacles, Pilot, patrol_height_m
+from agents.baselines import OBSTACLE_LEAD_S, FlightParams, Obstacles, Pilot, patrol_height_m, upwind_leash_mps
 from agents.experiment import MAX_HIDDEN
 from agents.policy import PolicyError
 from twin.wrappers import action_table
@@ -135,6 +135,11 @@ class MarlPolicy:
       (``env.oracle()``'s per-drone ``track_known`` and ``neighbors``). Docked drones are
       left to the actor.
 
+    * upwind leash (``reach_mps``; 0 turns it off): an airborne drone whose way home makes less
+      than ``reach_mps`` ground speed against the wind flies toward that base instead of its
+      command until it makes that much again (:func:`agents.baselines.upwind_leash_mps`, the
+      baselines' ``FlightParams.reach_mps``; the estimate is its own autopilot's, ``env.oracle()``'s
+      ``home_ground_speed_mps``). Applied after confirmation and before the other shields.
     * separation (``separation_m``; 0 turns it off): a drone with a peer it hears closer
       than ``separation_m`` horizontally and within ``SEPARATION_ALT_M`` vertically gets
       a velocity command away from it, scaled by how close it is, and a climb (peer
@@ -162,8 +167,9 @@ class MarlPolicy:
 
     def __init__(self, algo: str, actor: nn.Module, name: str = "marl", separation_m: float = 15.0,
                  geofence_m: float = 30.0, action: str = "discrete27", confirm: bool = True,
-                 obstacle_floor: bool = True, weather_ceiling: bool = True):
+                 obstacle_floor: bool = True, weather_ceiling: bool = True, reach_mps: float = 8.0):
         self.algo, self.actor, self.name = algo, actor.eval(), name
+        self.reach_mps = float(reach_mps)
         self.weather_ceiling = bool(weather_ceiling)
         self._ceiling_m = np.inf
         self.separation_m = float(separation_m)
@@ -203,6 +209,19 @@ class MarlPolicy:
             look = None if o.docked[i] else self._pilot.confirming(i, o)
             if look is not None:
                 out[row] = look
+        return out
+
+    def leash(self, names: list[str], act: np.ndarray) -> np.ndarray:
+        """The upwind leash: ``act`` (N, 5) with each drone it holds flying toward its way home's base."""
+        if self.reach_mps <= 0:
+            return act
+        rows = np.array([self._index[n] for n in names], dtype=np.int64)
+        v = upwind_leash_mps(self._env.oracle(), rows, self.reach_mps, self._max_speed)
+        held = ~np.isnan(v[:, 0])
+        if not held.any():
+            return act
+        out = act.copy()
+        out[held, 0:2] = v[held] / self._max_speed
         return out
 
     def geofence(self, obs: np.ndarray, act: np.ndarray) -> np.ndarray:
@@ -303,7 +322,7 @@ class MarlPolicy:
         if not np.isfinite(raw).all():
             self._non_finite(names, x, raw)
         self._step += 1
-        a = self.shield(x, self.confirming(names, raw))
+        a = self.shield(x, self.leash(names, self.confirming(names, raw)))
         return {k: a[i] for i, k in enumerate(names)}
 
     def _non_finite(self, names: list[str], x: np.ndarray, raw: np.ndarray) -> None:

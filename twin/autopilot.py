@@ -68,6 +68,15 @@ def best_range_airspeed_mps(power: RotorPowerModel, top_mps: float) -> float:
     return float(v[np.argmin(power.battery_power_w(v) / v)])
 
 
+def cheapest_legs(energy_wh: np.ndarray, ground_mps: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(base, energy_wh, ground_speed_mps), each (N,): of the (N, B) return legs, each drone's cheapest
+    (ground speed 0 where no base can be reached)."""
+    best = np.argmin(energy_wh, axis=1)
+    r = np.arange(len(best))
+    wh = energy_wh[r, best]
+    return best, wh, np.where(np.isfinite(wh), ground_mps[r, best], 0.0)
+
+
 class Autopilot:
     def __init__(self, sc: Scenario, maps, power: RotorPowerModel):
         """``maps``: the batch's :class:`twin.world.RowMaps` (bases and bounds per drone row)."""
@@ -99,12 +108,15 @@ class Autopilot:
             getattr(self, name)[rows] = 0
         self.hold_xy[rows] = np.nan
 
-    def return_legs(self, xy: np.ndarray, agl_m: np.ndarray, wind_mps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def return_legs(self, xy: np.ndarray, agl_m: np.ndarray, wind_mps: np.ndarray,
+                    rows: slice = slice(None)) -> tuple[np.ndarray, np.ndarray]:
         """(energy_wh, ground_speed_mps), each (N, B): the battery energy to fly straight to each
         base in the wind ``wind_mps`` (N, 2) and descend onto it, at the airspeed (from the
         best-range one up to the top) that costs the least energy per ground metre, and the
-        ground speed it makes; inf energy where no airspeed makes headway."""
-        d = self.maps.base_xy - xy[:, None]  # (N, B, 2)
+        ground speed it makes; inf energy where no airspeed makes headway. ``rows``: the batch's
+        rows the drones are (default all)."""
+        base_xy, base_ok = self.maps.base_xy[rows], self.maps.base_ok[rows]
+        d = base_xy - xy[:, None]  # (N, B, 2)
         dist = np.sqrt((d * d).sum(-1))
         u = d / np.maximum(dist, 1e-9)[..., None]
         w_along = (wind_mps[:, None] * u).sum(-1)[..., None]  # (N, B, 1)
@@ -114,9 +126,15 @@ class Autopilot:
         ok = (w_cross2 < va2) & (ground > MIN_GROUND_SPEED_MPS)
         per_m = np.where(ok, self.leg_power_w / np.maximum(ground, MIN_GROUND_SPEED_MPS), np.inf)
         best = np.argmin(per_m, axis=-1)[..., None]
-        cruise_wh = np.where(self.maps.base_ok, dist * np.take_along_axis(per_m, best, -1)[..., 0] / 3600.0, np.inf)
+        cruise_wh = np.where(base_ok, dist * np.take_along_axis(per_m, best, -1)[..., 0] / 3600.0, np.inf)
         descend_wh = self.hover_power_w * np.maximum(agl_m, 0.0) / self.sc.drone.max_climb_mps / 3600.0
         return cruise_wh + descend_wh[:, None], np.take_along_axis(ground, best, -1)[..., 0]
+
+    def home_legs(self, xy: np.ndarray, agl_m: np.ndarray, wind_mps: np.ndarray,
+                  rows: slice = slice(None)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(base, energy_wh, ground_speed_mps), each (N,): each drone's cheapest return leg of
+        :meth:`return_legs`, the one the low-battery return flies."""
+        return cheapest_legs(*self.return_legs(xy, agl_m, wind_mps, rows))
 
     def command(self, t: float, w, wind: np.ndarray, v_cmd: np.ndarray, climb_cmd: np.ndarray,
                 events: list[Event]) -> np.ndarray:
@@ -158,8 +176,8 @@ class Autopilot:
         crit = airborne & (w.battery_wh <= floor_wh)
         if cfg.critical_action == "land":
             self._enter(t, np.nonzero(crit & (self.mode != LAND))[0], LAND, "critical battery", events, w)
-        best = np.argmin(e_base, axis=1)
-        need = e_base[np.arange(len(best)), best] * (1.0 + cfg.return_margin) + floor_wh
+        best, home_wh, _ = cheapest_legs(e_base, self._ground_mps)
+        need = home_wh * (1.0 + cfg.return_margin) + floor_wh
         # no base reachable against the wind: nothing to return to (the critical level lands it)
         flying_itself = (self.mode == POLICY) | (self.mode == HOLD)
         low = airborne & ~crit & np.isfinite(need) & (w.battery_wh <= need) & flying_itself

@@ -191,6 +191,10 @@ class OracleView:
     track_xy: np.ndarray  # (T, 2) their estimated positions
     track_state: np.ndarray  # (T,) int8 index into twin.records.TRACK_STATES
     track_known: np.ndarray  # (N, T) bool: which drones know each (a decentralized baseline reads row i)
+    # each drone's own return-to-home estimate (twin.world.World.home_legs), as its autopilot makes it:
+    home_base: np.ndarray  # (N,) the base it costs the least energy to reach (index into map.base_xy)
+    home_energy_wh: np.ndarray  # (N,) battery energy to get there; inf where no base can be reached
+    home_ground_speed_mps: np.ndarray  # (N,) ground speed the way there makes against the wind estimate
 
 
 def make_env(scenario: str | Scenario = "normal", *, seed: int | None = None, **overrides) -> BorderEnv:
@@ -611,6 +615,7 @@ class BorderEnv(ParallelEnv):
         w, sc = self.world, self.scenario
         cov = w.coverage
         snap = w.tracks.snapshot()
+        home_base, home_wh, home_mps = w.home_legs()
         return OracleView(
             t_s=w.t_s,
             alive=w.alive.copy(),
@@ -636,6 +641,9 @@ class BorderEnv(ParallelEnv):
             track_xy=snap.xy,
             track_state=snap.state,
             track_known=snap.known,
+            home_base=home_base,
+            home_energy_wh=home_wh,
+            home_ground_speed_mps=home_mps,
         )
 
     def episode_header(self) -> EpisodeHeader:

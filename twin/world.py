@@ -409,6 +409,12 @@ class World:
         self.alt_msl[i] = self.map.elevation_at(np.asarray(xy, dtype=float)[None])[0] + agl_m
         self.agl[i] = agl_m
 
+    def home_legs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(base, energy_wh, ground_speed_mps), each (N,): the return leg the autopilot's low-battery
+        failsafe would fly from where each drone is now, in its wind estimate (:meth:`Autopilot.home_legs`)."""
+        wind = self.wind.mean_at(self.pos, self.agl)
+        return self.autopilot.home_legs(self.pos, self.agl, wind, self.rows)
+
     def step(self, actions: np.ndarray) -> WorldStep:
         """Advance this world one control step (it must be its batch's only world): see :meth:`WorldBatch.step`."""
         if self.batch.k != 1:
