@@ -246,3 +246,27 @@ def test_a_drone_flying_home_passes_under_a_hovering_one_in_its_way(radius_m):
     assert passing and all(r.alt_msl_m[1] - r.alt_msl_m[0] >= env.scenario.failsafe.traffic_separation_m - 1e-6
                            for r in passing)
     assert max(abs(r.alt_msl_m[1] - recs[0].alt_msl_m[1]) for r in recs) < 1e-6
+
+
+def test_the_oracle_carries_each_drones_own_return_estimate():
+    """``env.oracle()``'s home_* fields are the return leg the low-battery failsafe flies from where the drone
+    is: in still air one of its leg airspeeds to the nearest base, faster with a tailwind home, slower into a
+    headwind, and no base at all (inf energy, 0 m/s) into a headwind beyond the top airspeed."""
+    over = {"wind.spatial_variation": 0.0, "wind.shear_exponent": 0.0, "wind.gust_std_mps": 0.0}
+    seen = {}
+    for name, wind in (("still", (0.0, 270.0)), ("tail", (6.0, 90.0)), ("head", (6.0, 270.0)),
+                       ("beyond", (25.0, 270.0))):
+        env = make(**over, **{"wind.mean_speed_mps": wind[0], "wind.direction_deg": wind[1]})
+        w, ap = env.world, env.world.autopilot
+        base = w.map.base_xy[-1]
+        place(env, 0, (base[0] + 1000.0, base[1]), 80.0)  # east of the easternmost base: home is west
+        o = env.oracle()
+        seen[name] = (int(o.home_base[0]), float(o.home_energy_wh[0]), float(o.home_ground_speed_mps[0]))
+        e, g = ap.return_legs(w.pos, w.agl, w.wind.mean_at(w.pos, w.agl))
+        if name != "beyond":
+            assert seen[name][1] == e[0].min() and seen[name][2] == g[0, np.argmin(e[0])]
+    last = len(env.world.map.base_xy) - 1
+    assert seen["still"][0] == last and seen["still"][2] in env.world.autopilot.leg_airspeed_mps  # its airspeed
+    assert seen["tail"][2] > seen["still"][2] > seen["head"][2] > 0.0
+    assert seen["tail"][1] < seen["still"][1] < seen["head"][1] < np.inf
+    assert seen["beyond"][1:] == (np.inf, 0.0)

@@ -357,3 +357,52 @@ def test_patrol_height_comes_down_in_fog():
     storm.reset(seed=0)
     pilot = Pilot(storm, fp)
     assert pilot.patrol_agl_m == 60.0 and pilot.agl_m.min() == 60.0
+
+
+def _leash_view(ground_mps, docked=(False, False, False, False), alive=(True, True, True, True)):
+    from types import SimpleNamespace
+    env = twin.make_env("normal", n_drones=4, **{"sensor.kind": "analytic"})
+    base = env.map.base_xy[0]
+    pos = base + np.array([[1000.0, 0.0], [0.0, 600.0], [4.0, 0.0], [-800.0, 0.0]])
+    return SimpleNamespace(map=env.map, pos_m=pos, alive=np.array(alive), docked=np.array(docked),
+                           home_base=np.zeros(4, dtype=np.int64), home_ground_speed_mps=np.array(ground_mps)), base
+
+
+def test_upwind_leash_heads_drones_home_while_their_way_home_makes_too_little_headway():
+    """Held: airborne drones whose way home makes less than reach_mps, flown toward that base at full speed,
+    slowing to half the distance a second over the last metres; free: the others, the docked, the lost,
+    and everyone at reach_mps 0."""
+    from agents.baselines import upwind_leash_mps
+    o, base = _leash_view([3.0, 3.0, 3.0, 9.0])
+    v = upwind_leash_mps(o, np.arange(4), 8.0, 21.0)
+    np.testing.assert_allclose(v[0], [-21.0, 0.0])
+    np.testing.assert_allclose(v[1], [0.0, -21.0])
+    np.testing.assert_allclose(v[2], [-2.0, 0.0])  # 4 m from the base
+    assert np.isnan(v[3]).all()
+    np.testing.assert_allclose(upwind_leash_mps(o, np.array([1]), 8.0, 21.0), v[1:2])
+    assert np.isnan(upwind_leash_mps(o, np.arange(4), 0.0, 21.0)).all()
+    o, _ = _leash_view([3.0] * 4, docked=(True, False, False, False), alive=(True, False, True, True))
+    v = upwind_leash_mps(o, np.arange(4), 8.0, 21.0)
+    assert np.isnan(v[:2]).all() and not np.isnan(v[2:]).any()
+
+
+def test_a_baseline_with_the_leash_turns_upwind_and_without_it_patrols_on():
+    """FlightParams.reach_mps (off by default): in a 20 m/s wind beyond what the way home can beat, a patrolling
+    drone east of the bases flies west to them, above the masts, camera on; with 0 its pilot leaves it be."""
+    over = {"wind.mean_speed_mps": 20.0, "wind.direction_deg": 270.0, "wind.spatial_variation": 0.0,
+            "wind.shear_exponent": 0.0, "sensor.kind": "analytic"}
+    env = twin.make_env("normal", n_drones=2, **over)
+    env.reset(seed=0)
+    base = env.map.base_xy[-1]
+    place(env, 0, (base[0] + 600.0, base[1]), 80.0)
+    for reach, held in ((8.0, True), (0.0, False)):
+        pol = IdlenessPatroller()
+        pol.params.flight = dataclasses.replace(pol.params.flight, reach_mps=reach)
+        pol.reset(env, seed=0)
+        o = env.oracle()
+        assert o.home_ground_speed_mps[0] < 8.0
+        a = pol.pilot.maybe_home(0, o)
+        if held:
+            assert a[0] == pytest.approx(-1.0) and abs(a[1]) < 1e-6 and a[3] == 1.0
+        else:
+            assert a is None

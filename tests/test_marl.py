@@ -524,3 +524,25 @@ def test_bc_with_an_unknown_teacher_exits_2_and_writes_nothing(tmp_path, capsys)
     assert main(["train", "--algo", "bc", "--teacher", "nope", "--drones", "3", "--episode-steps", "20",
                  "--steps", "100", "--no-subprocess", "--no-progress", "--out", str(out)]) == 2
     assert "unknown policy 'nope'" in capsys.readouterr().err and not out.exists()
+
+
+def test_upwind_leash_overrides_the_actor_for_drones_short_of_headway_home():
+    """marl's reach_mps shield (8 m/s by default): a drone east of the bases in a 20 m/s westerly flies west to
+    its base whatever the actor says, keeping its climb, camera and radio; a drone the leash leaves free keeps
+    the actor's command, and reach_mps 0 leaves every command as it was."""
+    over = {"wind.mean_speed_mps": 20.0, "wind.direction_deg": 270.0, "wind.spatial_variation": 0.0,
+            "wind.shear_exponent": 0.0, "sensor.kind": "analytic"}
+    env = twin.make_env("normal", n_drones=2, **over)
+    env.reset(seed=0)
+    base = env.map.base_xy[-1]
+    env.world.place(0, (base[0] + 600.0, base[1]), 80.0)
+    env.world.place(1, (base[0] - 600.0, base[1]), 80.0)  # upwind of it: home is downwind
+    pol = MarlPolicy("mappo", build_actor("mappo", env.obs_dim, 32))
+    pol.reset(env, seed=0)
+    assert pol.reach_mps == 8.0
+    act = np.array([[1.0, 0.5, 0.3, 1, -1], [1.0, 0.5, 0.3, 1, 1]], np.float32)
+    out = pol.leash(["drone_0", "drone_1"], act)
+    np.testing.assert_allclose(out[0], [-1.0, 0.0, 0.3, 1, -1], atol=1e-6)
+    np.testing.assert_array_equal(out[1], act[1])
+    pol.reach_mps = 0.0
+    np.testing.assert_array_equal(pol.leash(["drone_0", "drone_1"], act), act)
