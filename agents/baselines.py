@@ -251,23 +251,26 @@ class Obstacles:
         return max(float(agl_m), self.floor_agl_m(p, q))
 
 
-def upwind_leash_mps(o, rows: np.ndarray, reach_mps: float, max_speed_mps: float) -> np.ndarray:
+def upwind_leash_mps(o, rows: np.ndarray, reach_mps: float, max_speed_mps: float,
+                     boxes: tuple[np.ndarray, ...] = ()) -> np.ndarray:
     """The upwind leash: (R, 2) ground-velocity commands for the drones ``rows`` of the oracle view ``o``,
     NaN where it leaves a drone be. An airborne drone whose way home (``o.home_ground_speed_mps``, the
     cheapest return leg its own autopilot would fly, in its wind estimate) makes less than ``reach_mps``
-    flies toward that base at up to ``max_speed_mps`` (half its distance a second over the last metres)
-    until the way home makes that much again. A strong tailwind carries a drone where the headwind back
+    flies toward that base at up to ``max_speed_mps`` (half its distance a second over the last metres),
+    around the no-fly ``boxes`` (:func:`detour`'s, outer margin first), until the way home makes that
+    much again. A strong tailwind carries a drone where the headwind back
     leaves it too little headway (in ``storm``, at 60-90 m, 21-23 m/s near the north-east corner against
     a 21 m/s top airspeed): the leash keeps it where it can still get home."""
     out = np.full((len(rows), 2), np.nan)
     if reach_mps <= 0:
         return out
     held = o.alive[rows] & ~o.docked[rows] & (o.home_ground_speed_mps[rows] < reach_mps)
-    if held.any():
-        i = rows[held]
-        to = o.map.base_xy[o.home_base[i]] - o.pos_m[i]
-        dist = np.maximum(np.sqrt((to * to).sum(1)), 1e-9)
-        out[held] = to / dist[:, None] * np.minimum(max_speed_mps, 0.5 * dist)[:, None]
+    for r in np.nonzero(held)[0]:
+        pos, base = o.pos_m[rows[r]], o.map.base_xy[o.home_base[rows[r]]]
+        aim = detour(pos, base, *boxes) if len(boxes) else base
+        to = aim - pos
+        way = max(float(np.sqrt(to @ to)), 1e-9)
+        out[r] = to / way * min(max_speed_mps, 0.5 * float(np.linalg.norm(base - pos)))
     return out
 
 
@@ -455,11 +458,11 @@ class Pilot:
     def leashed(self, i: int, o) -> np.ndarray | None:
         """The upwind leash's action for drone i (:func:`upwind_leash_mps`; above the masts and ridges
         near the way ahead, camera on), or None when it leaves the drone be."""
-        v = upwind_leash_mps(o, np.array([i]), self.p.reach_mps, self.max_speed_mps)[0]
+        v = upwind_leash_mps(o, np.array([i]), self.p.reach_mps, self.max_speed_mps, (self.boxes, *self.inner_boxes))[0]
         if np.isnan(v[0]):
             return None
-        base = self.map.base_xy[o.home_base[i]]
-        want = self.obstacles.clear_agl_m(self.agl_m[i], o.pos_m[i], way_ahead_m(o.pos_m[i], base, self.speed_mps))
+        ahead = way_ahead_m(o.pos_m[i], o.pos_m[i] + v * OBSTACLE_LEAD_S, self.speed_mps)
+        want = self.obstacles.clear_agl_m(self.agl_m[i], o.pos_m[i], ahead)
         return self._action(v, (want - o.agl_m[i]) / (2.0 * self.max_climb_mps), scan=True)
 
 

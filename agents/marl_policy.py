@@ -23,7 +23,15 @@ import torch
 from torch import nn
 
 from agents import checkpoint
-from agents.baselines import OBSTACLE_LEAD_S, FlightParams, Obstacles, Pilot, patrol_height_m, upwind_leash_mps
+from agents.baselines import (
+    OBSTACLE_LEAD_S,
+    FlightParams,
+    Obstacles,
+    Pilot,
+    no_fly_boxes,
+    patrol_height_m,
+    upwind_leash_mps,
+)
 from agents.experiment import MAX_HIDDEN
 from agents.policy import PolicyError
 from twin.wrappers import action_table
@@ -139,7 +147,8 @@ class MarlPolicy:
       than ``reach_mps`` ground speed against the wind flies toward that base instead of its
       command until it makes that much again (:func:`agents.baselines.upwind_leash_mps`, the
       baselines' ``FlightParams.reach_mps``; the estimate is its own autopilot's, ``env.oracle()``'s
-      ``home_ground_speed_mps``). Applied after confirmation and before the other shields.
+      ``home_ground_speed_mps``), around the geofence's boxes. Applied after confirmation and before
+      the other shields.
     * separation (``separation_m``; 0 turns it off): a drone with a peer it hears closer
       than ``separation_m`` horizontally and within ``SEPARATION_ALT_M`` vertically gets
       a velocity command away from it, scaled by how close it is, and a climb (peer
@@ -180,7 +189,7 @@ class MarlPolicy:
         self.flight = FlightParams()  # how a confirming drone flies; its own confirm is not read (``confirm`` is)
         self._pilot, self._env, self._index = None, None, {}
         self.table = torch.from_numpy(action_table()[discrete_rows(action)]) if algo == "qmix" else None
-        self._codec, self._polygons, self._max_speed = None, (), 0.0
+        self._codec, self._polygons, self._max_speed, self._leash_boxes = None, (), 0.0, ()
         self._step = 0  # control steps acted since reset (named when the actor's output is not finite)
 
     def reset(self, env, seed: int | None = None) -> None:
@@ -190,6 +199,8 @@ class MarlPolicy:
         self._max_speed = base.scenario.drone.max_speed_mps
         self._polygons = tuple(base.oracle().map.no_fly_polygons)
         self._obstacles = Obstacles.of(base.oracle().map)
+        m = base.oracle().map  # the leash flies around the geofence's boxes, then the bare zones
+        self._leash_boxes = (no_fly_boxes(m, self.geofence_m), no_fly_boxes(m, 0.0)) if self.geofence_m > 0 else ()
         self._max_climb = base.scenario.drone.max_climb_mps
         self._ceiling_m = self.ceiling_m(base.scenario)
         self._env, self._index = base, {a: i for i, a in enumerate(base.possible_agents)}
@@ -216,7 +227,7 @@ class MarlPolicy:
         if self.reach_mps <= 0:
             return act
         rows = np.array([self._index[n] for n in names], dtype=np.int64)
-        v = upwind_leash_mps(self._env.oracle(), rows, self.reach_mps, self._max_speed)
+        v = upwind_leash_mps(self._env.oracle(), rows, self.reach_mps, self._max_speed, self._leash_boxes)
         held = ~np.isnan(v[:, 0])
         if not held.any():
             return act

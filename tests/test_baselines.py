@@ -364,7 +364,8 @@ def _leash_view(ground_mps, docked=(False, False, False, False), alive=(True, Tr
     env = twin.make_env("normal", n_drones=4, **{"sensor.kind": "analytic"})
     base = env.map.base_xy[0]
     pos = base + np.array([[1000.0, 0.0], [0.0, 600.0], [4.0, 0.0], [-800.0, 0.0]])
-    return SimpleNamespace(map=env.map, pos_m=pos, alive=np.array(alive), docked=np.array(docked),
+    return SimpleNamespace(map=SimpleNamespace(base_xy=env.map.base_xy.copy(), no_fly_polygons=env.map.no_fly_polygons),
+                           pos_m=pos, alive=np.array(alive), docked=np.array(docked),
                            home_base=np.zeros(4, dtype=np.int64), home_ground_speed_mps=np.array(ground_mps)), base
 
 
@@ -384,6 +385,20 @@ def test_upwind_leash_heads_drones_home_while_their_way_home_makes_too_little_he
     o, _ = _leash_view([3.0] * 4, docked=(True, False, False, False), alive=(True, False, True, True))
     v = upwind_leash_mps(o, np.arange(4), 8.0, 21.0)
     assert np.isnan(v[:2]).all() and not np.isnan(v[2:]).any()
+
+
+def test_upwind_leash_flies_around_no_fly_zones_in_the_way():
+    """With no-fly boxes, a held drone whose straight way home crosses one heads for a corner of it (still at
+    full speed); without them it flies straight."""
+    from agents.baselines import upwind_leash_mps
+    o, _ = _leash_view([3.0] * 4)
+    box = no_fly_boxes(o.map, 0.0)[0]  # normal's zone
+    o.pos_m[0] = (box[0] - 200.0, 0.5 * (box[1] + box[3]))  # west of it, its base due east beyond it
+    o.map.base_xy[0] = (box[2] + 800.0, o.pos_m[0][1])
+    straight = upwind_leash_mps(o, np.array([0]), 8.0, 21.0)[0]
+    around = upwind_leash_mps(o, np.array([0]), 8.0, 21.0, (no_fly_boxes(o.map, 30.0), no_fly_boxes(o.map, 0.0)))[0]
+    np.testing.assert_allclose(straight, [21.0, 0.0])
+    assert np.hypot(*around) == pytest.approx(21.0) and abs(around[1]) > 5.0  # toward a corner, north or south
 
 
 def test_a_baseline_with_the_leash_turns_upwind_and_without_it_patrols_on():
