@@ -108,6 +108,7 @@ class FlightParams:
     confirm_agl_m: float = 50.0  # re-look height, near the detector's best AGL (56.9 m); higher near masts
     confirm_dwell_s: float = 30.0  # give a track up after this long over it (a decoy, or gone)
     reach_mps: float = 0.0  # upwind leash (upwind_leash_mps): head home while the way home makes less; 0 off
+    reach_share: float = 0.5  # ... and would use more than this share of the charge above the autopilot's floor
 
 
 AGL_STEP_M = 10.0  # weather_agl moves the patrol height in steps of this
@@ -252,19 +253,24 @@ class Obstacles:
 
 
 def upwind_leash_mps(o, rows: np.ndarray, reach_mps: float, max_speed_mps: float,
-                     boxes: tuple[np.ndarray, ...] = ()) -> np.ndarray:
+                     boxes: tuple[np.ndarray, ...] = (), share: float = 0.5) -> np.ndarray:
     """The upwind leash: (R, 2) ground-velocity commands for the drones ``rows`` of the oracle view ``o``,
-    NaN where it leaves a drone be. An airborne drone whose way home (``o.home_ground_speed_mps``, the
-    cheapest return leg its own autopilot would fly, in its wind estimate) makes less than ``reach_mps``
-    flies toward that base at up to ``max_speed_mps`` (half its distance a second over the last metres),
-    around the no-fly ``boxes`` (:func:`detour`'s, outer margin first), until the way home makes that
-    much again. A strong tailwind carries a drone where the headwind back
-    leaves it too little headway (in ``storm``, at 60-90 m, 21-23 m/s near the north-east corner against
-    a 21 m/s top airspeed): the leash keeps it where it can still get home."""
+    NaN where it leaves a drone be. It holds an airborne drone whose way home (the cheapest return leg
+    its own autopilot would fly, in its wind estimate: ``o.home_*``) both makes less than ``reach_mps``
+    ground speed and would use more than ``share`` of its charge above the autopilot's critical floor
+    (no base reachable: both). A held drone flies toward that base at up to ``max_speed_mps`` (half its
+    distance a second over the last metres), around the no-fly ``boxes`` (:func:`detour`'s, outer margin
+    first). A strong tailwind carries a drone where the headwind back leaves it too little headway (in
+    ``storm``, at 60-90 m, 21-23 m/s near the north-east corner against a 21 m/s top airspeed), and near
+    zero headway the autopilot's estimate of the way home is too hopeful for its return to make it: the
+    leash keeps a drone where it can still get home. A slow way home that is short (near a base in a
+    strong wind) does not hold it."""
     out = np.full((len(rows), 2), np.nan)
     if reach_mps <= 0:
         return out
-    held = o.alive[rows] & ~o.docked[rows] & (o.home_ground_speed_mps[rows] < reach_mps)
+    spare_wh = o.battery_wh[rows] - o.battery_floor_wh
+    slow = o.home_ground_speed_mps[rows] < reach_mps
+    held = o.alive[rows] & ~o.docked[rows] & slow & (o.home_energy_wh[rows] > share * spare_wh)
     for r in np.nonzero(held)[0]:
         pos, base = o.pos_m[rows[r]], o.map.base_xy[o.home_base[rows[r]]]
         aim = detour(pos, base, *boxes) if len(boxes) else base
@@ -458,7 +464,8 @@ class Pilot:
     def leashed(self, i: int, o) -> np.ndarray | None:
         """The upwind leash's action for drone i (:func:`upwind_leash_mps`; above the masts and ridges
         near the way ahead, camera on), or None when it leaves the drone be."""
-        v = upwind_leash_mps(o, np.array([i]), self.p.reach_mps, self.max_speed_mps, (self.boxes, *self.inner_boxes))[0]
+        v = upwind_leash_mps(o, np.array([i]), self.p.reach_mps, self.max_speed_mps, (self.boxes, *self.inner_boxes),
+                             self.p.reach_share)[0]
         if np.isnan(v[0]):
             return None
         ahead = way_ahead_m(o.pos_m[i], o.pos_m[i] + v * OBSTACLE_LEAD_S, self.speed_mps)

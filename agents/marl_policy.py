@@ -144,8 +144,9 @@ class MarlPolicy:
       left to the actor.
 
     * upwind leash (``reach_mps``; 0 turns it off): an airborne drone whose way home makes less
-      than ``reach_mps`` ground speed against the wind flies toward that base instead of its
-      command until it makes that much again (:func:`agents.baselines.upwind_leash_mps`, the
+      than ``reach_mps`` ground speed against the wind and would use more than ``reach_share`` of
+      its charge above the autopilot's floor flies toward that base instead of its command until
+      one of the two no longer holds (:func:`agents.baselines.upwind_leash_mps`, the
       baselines' ``FlightParams.reach_mps``; the estimate is its own autopilot's, ``env.oracle()``'s
       ``home_ground_speed_mps``), around the geofence's boxes. Applied after confirmation and before
       the other shields.
@@ -176,9 +177,10 @@ class MarlPolicy:
 
     def __init__(self, algo: str, actor: nn.Module, name: str = "marl", separation_m: float = 15.0,
                  geofence_m: float = 30.0, action: str = "discrete27", confirm: bool = True,
-                 obstacle_floor: bool = True, weather_ceiling: bool = True, reach_mps: float = 8.0):
+                 obstacle_floor: bool = True, weather_ceiling: bool = True, reach_mps: float = 8.0,
+                 reach_share: float = 0.5):
         self.algo, self.actor, self.name = algo, actor.eval(), name
-        self.reach_mps = float(reach_mps)
+        self.reach_mps, self.reach_share = float(reach_mps), float(reach_share)
         self.weather_ceiling = bool(weather_ceiling)
         self._ceiling_m = np.inf
         self.separation_m = float(separation_m)
@@ -227,7 +229,8 @@ class MarlPolicy:
         if self.reach_mps <= 0:
             return act
         rows = np.array([self._index[n] for n in names], dtype=np.int64)
-        v = upwind_leash_mps(self._env.oracle(), rows, self.reach_mps, self._max_speed, self._leash_boxes)
+        v = upwind_leash_mps(self._env.oracle(), rows, self.reach_mps, self._max_speed, self._leash_boxes,
+                             self.reach_share)
         held = ~np.isnan(v[:, 0])
         if not held.any():
             return act

@@ -91,6 +91,12 @@ class Autopilot:
         self.hover_power_w = power.hover_power_w
         self.mode = np.zeros(0, dtype=np.int8)
 
+    @property
+    def floor_wh(self) -> float:
+        """The charge at which the critical failsafe acts: the unusable share plus the critical reserve."""
+        cap = self.sc.battery.capacity_wh
+        return (1.0 - self.sc.battery.usable_fraction) * cap + self.cfg.critical_fraction * cap
+
     def reset(self, n: int) -> None:
         """State for ``n`` drones (all the drones of a batch of worlds), every one in policy mode."""
         self.mode = np.zeros(n, dtype=np.int8)
@@ -171,8 +177,7 @@ class Autopilot:
         self.warned = over
 
     def _battery(self, t: float, w, airborne: np.ndarray, e_base: np.ndarray, events: list[Event]) -> None:
-        cfg, cap = self.cfg, self.sc.battery.capacity_wh
-        floor_wh = (1.0 - self.sc.battery.usable_fraction) * cap + cfg.critical_fraction * cap
+        cfg, floor_wh = self.cfg, self.floor_wh
         crit = airborne & (w.battery_wh <= floor_wh)
         if cfg.critical_action == "land":
             self._enter(t, np.nonzero(crit & (self.mode != LAND))[0], LAND, "critical battery", events, w)

@@ -195,6 +195,7 @@ class OracleView:
     home_base: np.ndarray  # (N,) the base it costs the least energy to reach (index into map.base_xy)
     home_energy_wh: np.ndarray  # (N,) battery energy to get there; inf where no base can be reached
     home_ground_speed_mps: np.ndarray  # (N,) ground speed the way there makes against the wind estimate
+    battery_floor_wh: float  # the charge at which the autopilot lands a drone where it is (critical failsafe)
 
 
 def make_env(scenario: str | Scenario = "normal", *, seed: int | None = None, **overrides) -> BorderEnv:
@@ -644,6 +645,7 @@ class BorderEnv(ParallelEnv):
             home_base=home_base,
             home_energy_wh=home_wh,
             home_ground_speed_mps=home_mps,
+            battery_floor_wh=w.autopilot.floor_wh,
         )
 
     def episode_header(self) -> EpisodeHeader:
