@@ -359,20 +359,22 @@ def test_patrol_height_comes_down_in_fog():
     assert pilot.patrol_agl_m == 60.0 and pilot.agl_m.min() == 60.0
 
 
-def _leash_view(ground_mps, docked=(False, False, False, False), alive=(True, True, True, True)):
+def _leash_view(ground_mps, docked=(False, False, False, False), alive=(True, True, True, True),
+                home_wh=(40.0, 40.0, 40.0, 40.0)):
     from types import SimpleNamespace
     env = twin.make_env("normal", n_drones=4, **{"sensor.kind": "analytic"})
     base = env.map.base_xy[0]
     pos = base + np.array([[1000.0, 0.0], [0.0, 600.0], [4.0, 0.0], [-800.0, 0.0]])
     return SimpleNamespace(map=SimpleNamespace(base_xy=env.map.base_xy.copy(), no_fly_polygons=env.map.no_fly_polygons),
                            pos_m=pos, alive=np.array(alive), docked=np.array(docked),
-                           home_base=np.zeros(4, dtype=np.int64), home_ground_speed_mps=np.array(ground_mps)), base
+                           home_base=np.zeros(4, dtype=np.int64), home_ground_speed_mps=np.array(ground_mps),
+                           home_energy_wh=np.array(home_wh), battery_wh=np.full(4, 70.0), battery_floor_wh=10.0), base
 
 
 def test_upwind_leash_heads_drones_home_while_their_way_home_makes_too_little_headway():
-    """Held: airborne drones whose way home makes less than reach_mps, flown toward that base at full speed,
-    slowing to half the distance a second over the last metres; free: the others, the docked, the lost,
-    and everyone at reach_mps 0."""
+    """Held: airborne drones whose way home makes less than reach_mps and needs more than half their 60 Wh above
+    the floor, flown toward that base at full speed, slowing to half the distance a second over the last
+    metres; free: the others, a slow but short way home, the docked, the lost, and everyone at reach_mps 0."""
     from agents.baselines import upwind_leash_mps
     o, base = _leash_view([3.0, 3.0, 3.0, 9.0])
     v = upwind_leash_mps(o, np.arange(4), 8.0, 21.0)
@@ -382,6 +384,11 @@ def test_upwind_leash_heads_drones_home_while_their_way_home_makes_too_little_he
     assert np.isnan(v[3]).all()
     np.testing.assert_allclose(upwind_leash_mps(o, np.array([1]), 8.0, 21.0), v[1:2])
     assert np.isnan(upwind_leash_mps(o, np.arange(4), 0.0, 21.0)).all()
+    o, _ = _leash_view([3.0] * 4, home_wh=(31.0, 29.0, np.inf, 31.0))
+    held = ~np.isnan(upwind_leash_mps(o, np.arange(4), 8.0, 21.0)[:, 0])
+    np.testing.assert_array_equal(held, [True, False, True, True])
+    held = ~np.isnan(upwind_leash_mps(o, np.arange(4), 8.0, 21.0, share=0.6)[:, 0])
+    np.testing.assert_array_equal(held, [False, False, True, False])
     o, _ = _leash_view([3.0] * 4, docked=(True, False, False, False), alive=(True, False, True, True))
     v = upwind_leash_mps(o, np.arange(4), 8.0, 21.0)
     assert np.isnan(v[:2]).all() and not np.isnan(v[2:]).any()
