@@ -108,7 +108,7 @@ class FlightParams:
     confirm_agl_m: float = 50.0  # re-look height, near the detector's best AGL (56.9 m); higher near masts
     confirm_dwell_s: float = 30.0  # give a track up after this long over it (a decoy, or gone)
     reach_mps: float = 0.0  # upwind leash (upwind_leash_mps): head home while the way home makes less; 0 off
-    reach_share: float = 0.5  # ... and would use more than this share of the charge above the autopilot's floor
+    reach_share: float = 0.25  # ... and would use more than this share of the charge above the autopilot's floor
 
 
 AGL_STEP_M = 10.0  # weather_agl moves the patrol height in steps of this
@@ -253,7 +253,7 @@ class Obstacles:
 
 
 def upwind_leash_mps(o, rows: np.ndarray, reach_mps: float, max_speed_mps: float,
-                     boxes: tuple[np.ndarray, ...] = (), share: float = 0.5) -> np.ndarray:
+                     boxes: tuple[np.ndarray, ...] = (), share: float = 0.25) -> np.ndarray:
     """The upwind leash: (R, 2) ground-velocity commands for the drones ``rows`` of the oracle view ``o``,
     NaN where it leaves a drone be. It holds an airborne drone whose way home (the cheapest return leg
     its own autopilot would fly, in its wind estimate: ``o.home_*``) both makes less than ``reach_mps``

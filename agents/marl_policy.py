@@ -178,7 +178,7 @@ class MarlPolicy:
     def __init__(self, algo: str, actor: nn.Module, name: str = "marl", separation_m: float = 15.0,
                  geofence_m: float = 30.0, action: str = "discrete27", confirm: bool = True,
                  obstacle_floor: bool = True, weather_ceiling: bool = True, reach_mps: float = 8.0,
-                 reach_share: float = 0.5):
+                 reach_share: float = 0.25):
         self.algo, self.actor, self.name = algo, actor.eval(), name
         self.reach_mps, self.reach_share = float(reach_mps), float(reach_share)
         self.weather_ceiling = bool(weather_ceiling)

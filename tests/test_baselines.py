@@ -372,8 +372,8 @@ def _leash_view(ground_mps, docked=(False, False, False, False), alive=(True, Tr
 
 
 def test_upwind_leash_heads_drones_home_while_their_way_home_makes_too_little_headway():
-    """Held: airborne drones whose way home makes less than reach_mps and needs more than half their 60 Wh above
-    the floor, flown toward that base at full speed, slowing to half the distance a second over the last
+    """Held: airborne drones whose way home makes less than reach_mps and needs more than a quarter of their 60 Wh
+    above the floor, flown toward that base at full speed, slowing to half the distance a second over the last
     metres; free: the others, a slow but short way home, the docked, the lost, and everyone at reach_mps 0."""
     from agents.baselines import upwind_leash_mps
     o, base = _leash_view([3.0, 3.0, 3.0, 9.0])
@@ -384,11 +384,11 @@ def test_upwind_leash_heads_drones_home_while_their_way_home_makes_too_little_he
     assert np.isnan(v[3]).all()
     np.testing.assert_allclose(upwind_leash_mps(o, np.array([1]), 8.0, 21.0), v[1:2])
     assert np.isnan(upwind_leash_mps(o, np.arange(4), 0.0, 21.0)).all()
-    o, _ = _leash_view([3.0] * 4, home_wh=(31.0, 29.0, np.inf, 31.0))
+    o, _ = _leash_view([3.0] * 4, home_wh=(16.0, 14.0, np.inf, 31.0))  # the default share: a quarter of 60 Wh
     held = ~np.isnan(upwind_leash_mps(o, np.arange(4), 8.0, 21.0)[:, 0])
     np.testing.assert_array_equal(held, [True, False, True, True])
-    held = ~np.isnan(upwind_leash_mps(o, np.arange(4), 8.0, 21.0, share=0.6)[:, 0])
-    np.testing.assert_array_equal(held, [False, False, True, False])
+    held = ~np.isnan(upwind_leash_mps(o, np.arange(4), 8.0, 21.0, share=0.5)[:, 0])
+    np.testing.assert_array_equal(held, [False, False, True, True])
     o, _ = _leash_view([3.0] * 4, docked=(True, False, False, False), alive=(True, False, True, True))
     v = upwind_leash_mps(o, np.arange(4), 8.0, 21.0)
     assert np.isnan(v[:2]).all() and not np.isnan(v[2:]).any()
