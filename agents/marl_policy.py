@@ -225,8 +225,9 @@ class MarlPolicy:
         return out
 
     def leash(self, names: list[str], act: np.ndarray) -> np.ndarray:
-        """The upwind leash: ``act`` (N, 5) with each drone it holds flying toward its way home's base."""
-        if self.reach_mps <= 0:
+        """The upwind leash: ``act`` (N, 5) with each drone it holds flying toward its way home's base
+        (unchanged before :meth:`reset`, which gives it the env to read)."""
+        if self.reach_mps <= 0 or self._env is None:
             return act
         rows = np.array([self._index[n] for n in names], dtype=np.int64)
         v = upwind_leash_mps(self._env.oracle(), rows, self.reach_mps, self._max_speed, self._leash_boxes,
