@@ -275,8 +275,7 @@ def upwind_leash_mps(o, rows: np.ndarray, reach_mps: float, max_speed_mps: float
         pos, base = o.pos_m[rows[r]], o.map.base_xy[o.home_base[rows[r]]]
         aim = detour(pos, base, *boxes) if len(boxes) else base
         to = aim - pos
-        way = max(float(np.sqrt(to @ to)), 1e-9)
-        out[r] = to / way * min(max_speed_mps, 0.5 * float(np.linalg.norm(base - pos)))
+        out[r] = to / max(float(np.linalg.norm(to)), 1e-9) * min(max_speed_mps, 0.5 * float(np.linalg.norm(base - pos)))
     return out
 
 

@@ -199,9 +199,10 @@ class MarlPolicy:
         base = getattr(env, "unwrapped", env)
         self._codec = base.obs_codec  # decodes the own position and the neighbours from an observation
         self._max_speed = base.scenario.drone.max_speed_mps
-        self._polygons = tuple(base.oracle().map.no_fly_polygons)
-        self._obstacles = Obstacles.of(base.oracle().map)
-        m = base.oracle().map  # the leash flies around the geofence's boxes, then the bare zones
+        m = base.oracle().map
+        self._polygons = tuple(m.no_fly_polygons)
+        self._obstacles = Obstacles.of(m)
+        # the leash flies around the geofence's boxes, then the bare zones
         self._leash_boxes = (no_fly_boxes(m, self.geofence_m), no_fly_boxes(m, 0.0)) if self.geofence_m > 0 else ()
         self._max_climb = base.scenario.drone.max_climb_mps
         self._ceiling_m = self.ceiling_m(base.scenario)

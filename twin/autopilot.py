@@ -115,7 +115,7 @@ class Autopilot:
         self.hold_xy[rows] = np.nan
 
     def return_legs(self, xy: np.ndarray, agl_m: np.ndarray, wind_mps: np.ndarray,
-                    rows: slice = slice(None)) -> tuple[np.ndarray, np.ndarray]:
+                    rows: slice | np.ndarray = slice(None)) -> tuple[np.ndarray, np.ndarray]:
         """(energy_wh, ground_speed_mps), each (N, B): the battery energy to fly straight to each
         base in the wind ``wind_mps`` (N, 2) and descend onto it, at the airspeed (from the
         best-range one up to the top) that costs the least energy per ground metre, and the
@@ -137,7 +137,7 @@ class Autopilot:
         return cruise_wh + descend_wh[:, None], np.take_along_axis(ground, best, -1)[..., 0]
 
     def home_legs(self, xy: np.ndarray, agl_m: np.ndarray, wind_mps: np.ndarray,
-                  rows: slice = slice(None)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                  rows: slice | np.ndarray = slice(None)) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(base, energy_wh, ground_speed_mps), each (N,): each drone's cheapest return leg of
         :meth:`return_legs`, the one the low-battery return flies."""
         return cheapest_legs(*self.return_legs(xy, agl_m, wind_mps, rows))
