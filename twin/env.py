@@ -101,9 +101,10 @@ decentralized may read only their own row of it.
 
 from __future__ import annotations
 
+import functools
 import numbers
-from collections.abc import Mapping
-from dataclasses import dataclass
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
 
 import numpy as np
 from gymnasium import spaces
@@ -191,11 +192,28 @@ class OracleView:
     track_xy: np.ndarray  # (T, 2) their estimated positions
     track_state: np.ndarray  # (T,) int8 index into twin.records.TRACK_STATES
     track_known: np.ndarray  # (N, T) bool: which drones know each (a decentralized baseline reads row i)
-    # each drone's own return-to-home estimate (twin.world.World.home_legs), as its autopilot makes it:
-    home_base: np.ndarray  # (N,) the base it costs the least energy to reach (index into map.base_xy)
-    home_energy_wh: np.ndarray  # (N,) battery energy to get there; inf where no base can be reached
-    home_ground_speed_mps: np.ndarray  # (N,) ground speed the way there makes against the wind estimate
     battery_floor_wh: float  # the charge at which the autopilot lands a drone where it is (critical failsafe)
+    _home_legs: Callable = field(repr=False, compare=False)  # twin.world.World.home_legs, computed when read
+
+    @functools.cached_property
+    def home_legs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Each drone's own return-to-home estimate, as its autopilot makes it (twin.world.World.home_legs):
+        (N,) each, the base it costs the least energy to reach (index into ``map.base_xy``), the battery
+        energy to get there (inf where no base can be reached) and the ground speed the way there makes
+        against the wind estimate. Computed on first read (about 0.1 ms at 20 drones)."""
+        return self._home_legs()
+
+    @property
+    def home_base(self) -> np.ndarray:
+        return self.home_legs[0]
+
+    @property
+    def home_energy_wh(self) -> np.ndarray:
+        return self.home_legs[1]
+
+    @property
+    def home_ground_speed_mps(self) -> np.ndarray:
+        return self.home_legs[2]
 
 
 def make_env(scenario: str | Scenario = "normal", *, seed: int | None = None, **overrides) -> BorderEnv:
@@ -616,7 +634,6 @@ class BorderEnv(ParallelEnv):
         w, sc = self.world, self.scenario
         cov = w.coverage
         snap = w.tracks.snapshot()
-        home_base, home_wh, home_mps = w.home_legs()
         return OracleView(
             t_s=w.t_s,
             alive=w.alive.copy(),
@@ -642,10 +659,8 @@ class BorderEnv(ParallelEnv):
             track_xy=snap.xy,
             track_state=snap.state,
             track_known=snap.known,
-            home_base=home_base,
-            home_energy_wh=home_wh,
-            home_ground_speed_mps=home_mps,
             battery_floor_wh=w.autopilot.floor_wh,
+            _home_legs=w.home_legs(),
         )
 
     def episode_header(self) -> EpisodeHeader:

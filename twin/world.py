@@ -26,7 +26,9 @@ Time is simulation time; everything random comes from the generator handed to
 
 from __future__ import annotations
 
+import functools
 import numbers
+from collections.abc import Callable
 from dataclasses import dataclass, fields, is_dataclass, replace
 
 import numpy as np
@@ -409,11 +411,15 @@ class World:
         self.alt_msl[i] = self.map.elevation_at(np.asarray(xy, dtype=float)[None])[0] + agl_m
         self.agl[i] = agl_m
 
-    def home_legs(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(base, energy_wh, ground_speed_mps), each (N,): the return leg the autopilot's low-battery
-        failsafe would fly from where each drone is now, in its wind estimate (:meth:`Autopilot.home_legs`)."""
-        wind = self.wind.mean_at(self.pos, self.agl)
-        return self.autopilot.home_legs(self.pos, self.agl, wind, self.rows)
+    def home_legs(self) -> Callable[[], tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        """A call giving (base, energy_wh, ground_speed_mps), each (N,): the return leg the autopilot's
+        low-battery failsafe would fly from where each drone is now, in its wind estimate
+        (:meth:`Autopilot.home_legs`). It holds copies of the positions now (the mean wind field and the
+        bases are fixed), so calling it later gives the same."""
+        return functools.partial(self._home_legs_at, self.pos.copy(), self.agl.copy())
+
+    def _home_legs_at(self, pos: np.ndarray, agl_m: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return self.autopilot.home_legs(pos, agl_m, self.wind.mean_at(pos, agl_m), self.rows)
 
     def step(self, actions: np.ndarray) -> WorldStep:
         """Advance this world one control step (it must be its batch's only world): see :meth:`WorldBatch.step`."""
