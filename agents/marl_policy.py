@@ -15,6 +15,8 @@ the 9 that hold altitude: :func:`discrete_rows`).
 from __future__ import annotations
 
 import dataclasses
+import functools
+from collections.abc import Callable
 from importlib import resources
 from pathlib import Path
 
@@ -209,12 +211,13 @@ class MarlPolicy:
         self._env, self._index = base, {a: i for i, a in enumerate(base.possible_agents)}
         self._pilot = Pilot(base, dataclasses.replace(self.flight, confirm=True)) if self.confirm else None
 
-    def confirming(self, names: list[str], act: np.ndarray) -> np.ndarray:
+    def confirming(self, names: list[str], act: np.ndarray, view: Callable | None = None) -> np.ndarray:
         """Active confirmation: ``act`` (N, 5) with each drone that takes a tentative track flying
-        over it instead (see the class docstring); unchanged when ``confirm`` is off."""
+        over it instead (see the class docstring); unchanged when ``confirm`` is off. ``view``: gives
+        the env's oracle view (default ``env.oracle``; :meth:`act` shares one between the two users)."""
         if self._pilot is None:
             return act
-        o = self._env.oracle()
+        o = (view or self._env.oracle)()
         if not len(o.track_id):
             return act
         out = act.copy()
@@ -225,13 +228,13 @@ class MarlPolicy:
                 out[row] = look
         return out
 
-    def leash(self, names: list[str], act: np.ndarray) -> np.ndarray:
+    def leash(self, names: list[str], act: np.ndarray, view: Callable | None = None) -> np.ndarray:
         """The upwind leash: ``act`` (N, 5) with each drone it holds flying toward its way home's base
-        (unchanged before :meth:`reset`, which gives it the env to read)."""
+        (unchanged before :meth:`reset`, which gives it the env to read); ``view`` as for :meth:`confirming`."""
         if self.reach_mps <= 0 or self._env is None:
             return act
         rows = np.array([self._index[n] for n in names], dtype=np.int64)
-        v = upwind_leash_mps(self._env.oracle(), rows, self.reach_mps, self._max_speed, self._leash_boxes,
+        v = upwind_leash_mps((view or self._env.oracle)(), rows, self.reach_mps, self._max_speed, self._leash_boxes,
                              self.reach_share)
         held = ~np.isnan(v[:, 0])
         if not held.any():
@@ -338,7 +341,8 @@ class MarlPolicy:
         if not np.isfinite(raw).all():
             self._non_finite(names, x, raw)
         self._step += 1
-        a = self.shield(x, self.leash(names, self.confirming(names, raw)))
+        view = functools.cache(self._env.oracle) if self._env is not None else None  # one view a step, if read
+        a = self.shield(x, self.leash(names, self.confirming(names, raw, view), view))
         return {k: a[i] for i, k in enumerate(names)}
 
     def _non_finite(self, names: list[str], x: np.ndarray, raw: np.ndarray) -> None:
