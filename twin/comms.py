@@ -373,16 +373,13 @@ class Comms:
 
     def merge(self, values: np.ndarray, nbr: np.ndarray, op=np.maximum) -> np.ndarray:
         """One value row per drone merged with what its links carried, ``relay_hops`` times
-        (each hop merges what the senders held before it; one link slot at a time, so no
-        (N, K, C) temporary)."""
+        (each hop merges what the senders held before it). ``op`` is an exact, order-free
+        reduction (maximum, logical or): an empty link slot reads the receiver's own row, which
+        changes nothing, so every slot is one gather of all rows and one reduction over the slots."""
         out = values
         if not (nbr >= 0).any():
             return out
+        src = np.where(nbr >= 0, nbr, np.arange(len(nbr))[:, None]).T  # (K, N)
         for _ in range(self.cfg.relay_hops):
-            prev, out = out, out.copy()
-            for j in range(nbr.shape[1]):
-                src = nbr[:, j]
-                heard = src >= 0
-                if heard.any():  # a masked ufunc over all rows: 10x faster than scattering into the heard rows
-                    op(out, prev[np.maximum(src, 0)], out=out, where=heard[:, None])
+            out = op(out, op.reduce(out[src], axis=0))
         return out
