@@ -107,28 +107,37 @@ class Intruders:
         if ev.any() and len(drone_xy):
             d2 = ((self.xy[act][ev][:, None, :] - drone_xy[None]) ** 2).sum(-1).min(1)
             move[np.nonzero(ev)[0][d2 < self.cfg.evasive_freeze_m**2]] = False
-        exited = []
-        for idx, i in enumerate(act):  # few intruders at a time; routes are short
-            if not move[idx]:
-                continue
-            budget = self.speed[i] * dt_s
-            while budget > 0:
-                target = self.route[i, self.leg[i]]
-                d = target - self.xy[i]
-                dist = float(np.hypot(d[0], d[1]))
-                if dist <= budget:
-                    self.xy[i] = target
-                    budget -= dist
-                    if self.leg[i] == self._n_wp - 1:
-                        self.active[i] = False
-                        self.exit_t[i] = t_s
-                        exited.append(int(i))
-                        break
-                    self.leg[i] += 1
-                else:
-                    self.xy[i] = self.xy[i] + d / dist * budget
-                    budget = 0.0
-        return spawned, exited
+        return spawned, self._walk(act[move], t_s, dt_s)
+
+    def _walk(self, moving: np.ndarray, t_s: float, dt_s: float) -> list[int]:
+        """Move the intruders ``moving`` by their speed times dt along their routes; returns the ids that
+        reached the route's end. Those that stay on their leg move in one array operation, the others
+        (a waypoint reached within the step) leg by leg."""
+        budget = self.speed[moving] * dt_s
+        d = self.route[moving, self.leg[moving]] - self.xy[moving]
+        dist = np.hypot(d[:, 0], d[:, 1])
+        on_leg = (budget > 0) & ~(dist <= budget)
+        i = moving[on_leg]
+        self.xy[i] = self.xy[i] + d[on_leg] / dist[on_leg, None] * budget[on_leg, None]
+        return [int(i) for i in moving[~on_leg] if self._walk_legs(i, t_s, dt_s)]
+
+    def _walk_legs(self, i: int, t_s: float, dt_s: float) -> bool:
+        """Move intruder ``i`` by its speed times dt, waypoint by waypoint; True if it reached the route's end."""
+        budget = self.speed[i] * dt_s
+        while budget > 0:
+            d = self.route[i, self.leg[i]] - self.xy[i]
+            dist = float(np.hypot(d[0], d[1]))
+            if not dist <= budget:
+                self.xy[i] = self.xy[i] + d / dist * budget
+                return False
+            self.xy[i] = self.route[i, self.leg[i]]
+            budget -= dist
+            if self.leg[i] == self._n_wp - 1:
+                self.active[i] = False
+                self.exit_t[i] = t_s
+                return True
+            self.leg[i] += 1
+        return False
 
 
 class Decoys:
