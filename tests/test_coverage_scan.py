@@ -4,18 +4,18 @@ import numpy as np
 import pytest
 
 import twin
-from twin.sensing import Coverage, _windows
+from twin.sensing import PAIRWISE_BLOCK, Coverage, segment_sums
 
 
 def sequential_scan(cov: Coverage, t_s, xy, agl_m, scanning):
     """The definition: drones in index order, each seeing what the earlier ones left."""
     n = len(xy)
     new, red, refresh = np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64), np.zeros(n)
-    g, kg = cov.map.grid, cov.kgrid
+    kg = cov.kgrid
     half = cov.half_width_m(agl_m)
     idx = np.nonzero(scanning)[0]
-    for i, (c0, c1, r0, r1), (kc0, kc1, kr0, kr1) in zip(idx, _windows(g, xy[idx], half[idx]),
-                                                          _windows(kg, xy[idx], half[idx]), strict=True):
+    win, kwin = cov.windows(xy[idx], half[idx])
+    for i, (c0, c1, r0, r1), (kc0, kc1, kr0, kr1) in zip(idx, win, kwin, strict=True):
         if c1 > c0 and r1 > r0:
             ls, inside = cov.last_seen[r0:r1, c0:c1], cov.corridor[r0:r1, c0:c1]
             new[i] = np.count_nonzero(inside & (ls < t_s - cov.tau_s))
@@ -52,3 +52,19 @@ def test_scan_equals_drones_marking_one_after_another(spread_m):
         np.testing.assert_array_equal(fast.knowledge, ref.knowledge)
         overlaps += int(want[1].sum())
     assert overlaps > 50  # footprints overlapped within steps: the order mattered
+
+
+@pytest.mark.parametrize("longest", [7, 20, PAIRWISE_BLOCK - 1, 300])
+def test_segment_sums_are_numpys_sums_bit_for_bit(longest):
+    """Segments of every length up to ``longest`` (past numpy's pairwise block: the per-segment path),
+    empty ones and zeros included, at several scales."""
+    rng = np.random.default_rng(longest)
+    for _ in range(200):
+        counts = rng.integers(0, longest + 1, int(rng.integers(1, 40)))
+        counts[rng.random(len(counts)) < 0.1] = 0
+        values = rng.random(counts.sum()) * 10.0 ** rng.integers(-300, 300)
+        values[rng.random(len(values)) < 0.2] = 0.0
+        ends = np.cumsum(counts)
+        want = np.array([np.add.reduce(values[e - n:e]) for e, n in zip(ends, counts, strict=True)])
+        got = segment_sums(values, np.repeat(np.arange(len(counts)), counts), len(counts))
+        assert got.tobytes() == want.tobytes()

@@ -46,6 +46,7 @@ from twin.records import NEVER_S
 from twin.terrain import FOREST, SETTLEMENT, BorderMap, Grid
 from twin.tracking import analytic_position_std_m
 
+PAIRWISE_BLOCK = 128  # numpy's pairwise summation splits a run longer than this in two
 EMITTER_SPREAD_M = 30.0  # std of a false emitter's alert positions about the emitter, each axis
 
 
@@ -62,6 +63,7 @@ class Coverage:
         kc = scenario.comms.knowledge_cell_m
         y1 = g.y0_m + g.n_rows * g.cell_m
         self.kgrid = Grid(g.x0_m, g.y0_m, kc, int(np.ceil((y1 - g.y0_m) / kc)), int(np.ceil(g.n_cols * g.cell_m / kc)))
+        self.windows = Windows((g, self.kgrid))
         kx, ky = self.kgrid.centers()
         self.k_corridor = border_map.in_corridor(np.stack([kx, ky], -1)).ravel()
         self.last_seen = np.full((g.n_rows, g.n_cols), NEVER_S)
@@ -85,40 +87,35 @@ class Coverage:
         new = np.zeros(n, dtype=np.int64)
         red = np.zeros(n, dtype=np.int64)
         refresh = np.zeros(n)
-        g = self.map.grid
         idx = np.nonzero(scanning)[0]
-        half = self.half_width_m(agl_m[idx])
-        drone, cell = _footprint_cells(_windows(g, xy[idx], half), g.n_cols)
+        if not len(idx):
+            return new, red, refresh
+        win, kwin = self.windows(xy[idx], self.half_width_m(agl_m[idx]))
+        self._mark_knowledge(t_s, xy[idx], idx, kwin)
+        g = self.map.grid
+        drone, cell = _footprint_cells(win, g.n_cols)
         inside = self.corridor.ravel()[cell]
         drone, cell = drone[inside], cell[inside]
         if len(cell):
             seen = self.last_seen.ravel()
-            first = _first_visits(drone, cell, seen.size)
-            ls = np.where(first, seen[cell], t_s)
+            ls = np.where(_first_visits(drone, cell, seen.size), seen[cell], t_s)
             fresh, prev_step = t_s - self.redundant_s, t_s - self.dt_s
-            counts = np.bincount(drone, minlength=len(idx))
             new[idx] = np.bincount(drone, ls < t_s - self.tau_s, minlength=len(idx)).astype(np.int64)
             red[idx] = np.bincount(drone, (ls >= fresh) & ((ls < prev_step - 1e-9) | (ls >= t_s)),
                                    minlength=len(idx)).astype(np.int64)
-            gain = np.minimum((t_s - ls) / self.tau_s, 1.0)
-            ends = np.cumsum(counts).tolist()
-            # each drone's own sum (numpy's pairwise one, as over its footprint alone: reduceat rounds differently)
-            refresh[idx] = [np.add.reduce(gain[a:b]) for a, b in zip([0, *ends[:-1]], ends, strict=True)]
+            # each drone's own sum, as numpy sums its footprint alone (reduceat rounds differently)
+            refresh[idx] = segment_sums(np.minimum((t_s - ls) / self.tau_s, 1.0), drone, len(idx))
             seen[cell] = t_s
-        self._mark_knowledge(t_s, xy, idx, half)
         return new, red, refresh
 
-    def _mark_knowledge(self, t_s: float, xy: np.ndarray, idx: np.ndarray, half: np.ndarray) -> None:
-        """Each scanning drone knows its footprint (on the knowledge grid) is seen now; one whose
-        footprint holds no knowledge cell centre marks the cell under it."""
-        kg = self.kgrid
-        win = _windows(kg, xy[idx], half)
+    def _mark_knowledge(self, t_s: float, xy: np.ndarray, idx: np.ndarray, win: np.ndarray) -> None:
+        """Scanning drones ``idx`` at ``xy`` know the cells of their footprints' windows ``win`` on the
+        knowledge grid are seen now; one whose window is empty (holds no cell centre) marks the cell under it."""
+        r, c = self.kgrid.index(xy)
         empty = (win[:, 1] <= win[:, 0]) | (win[:, 3] <= win[:, 2])
-        drone, cell = _footprint_cells(win, kg.n_cols)
+        win = np.where(empty[:, None], np.stack([c, c + 1, r, r + 1], 1), win)
+        drone, cell = _footprint_cells(win, self.kgrid.n_cols)
         self.knowledge[idx[drone], cell] = t_s
-        if empty.any():
-            r, c = kg.index(xy[idx[empty]])
-            self.knowledge[idx[empty], r * kg.n_cols + c] = t_s
 
     def summary(self, t_s: float) -> tuple[float, float, float]:
         """(fraction of corridor cells seen within the revisit window, mean and max time since last
@@ -129,6 +126,26 @@ class Coverage:
         return covered, float(idle.mean()), float(idle.max())
 
 
+class Windows:
+    """The cells of square footprints on grids that share one origin, for all the grids at once."""
+
+    SIDES = np.array([-1.0, 1.0])  # a footprint's low and high edge, each axis
+
+    def __init__(self, grids: tuple[Grid, ...]):
+        self.grids = grids
+        self.origin_m = np.array([[grids[0].x0_m], [grids[0].y0_m]])
+        self.cell_m = np.array([g.cell_m for g in grids])[:, None, None, None]
+        self.lo = np.array([0.0, -np.inf])  # windows start on the grid and end before its far edge
+        self.hi = np.array([[[np.inf, g.n_cols], [np.inf, g.n_rows]] for g in grids])[:, None]
+
+    def __call__(self, xy: np.ndarray, half_m: np.ndarray) -> np.ndarray:
+        """(len(grids), K, 4) int [c0, c1, r0, r1): the cells of each grid whose centres lie in each
+        square footprint of half-side ``half_m`` (K,) about ``xy`` (K, 2)."""
+        f = (xy[:, :, None] + half_m[:, None, None] * self.SIDES - self.origin_m) / self.cell_m - 0.5
+        edge = np.where(self.SIDES < 0, np.ceil(f), np.floor(f) + 1)
+        return np.minimum(np.maximum(edge, self.lo), self.hi).astype(np.int64).reshape(len(self.grids), -1, 4)
+
+
 def _first_visits(drone: np.ndarray, cell: np.ndarray, n_cells: int) -> np.ndarray:
     """Which (drone, cell) pairs, drone-major with each drone's cells distinct, are their cell's first visit:
     the one by the lowest drone that visits it."""
@@ -136,14 +153,6 @@ def _first_visits(drone: np.ndarray, cell: np.ndarray, n_cells: int) -> np.ndarr
     owner[cell] = np.iinfo(owner.dtype).max
     np.minimum.at(owner, cell, drone)
     return owner[cell] == drone
-
-
-def _windows(g: Grid, xy: np.ndarray, half: np.ndarray) -> np.ndarray:
-    """(K, 4) int [c0, c1, r0, r1): the cells of ``g`` whose centres lie in each square footprint."""
-    origin, size = np.array([g.x0_m, g.y0_m]), np.array([g.n_cols, g.n_rows])
-    lo = np.maximum(0, np.ceil((xy - half[:, None] - origin) / g.cell_m - 0.5))
-    hi = np.minimum(size, np.floor((xy + half[:, None] - origin) / g.cell_m - 0.5) + 1)
-    return np.stack([lo, hi], 2).reshape(-1, 4).astype(np.int64)
 
 
 def _footprint_cells(win: np.ndarray, n_cols: int) -> tuple[np.ndarray, np.ndarray]:
@@ -156,6 +165,29 @@ def _footprint_cells(win: np.ndarray, n_cols: int) -> tuple[np.ndarray, np.ndarr
     off = np.arange(len(drone)) - np.repeat(np.cumsum(sizes) - sizes, sizes)
     row, col = np.divmod(off, np.maximum(w, 1)[drone])
     return drone, (r0 * n_cols + c0)[drone] + row * n_cols + col
+
+
+def segment_sums(values: np.ndarray, seg: np.ndarray, n_seg: int) -> np.ndarray:
+    """``np.add.reduce(values[seg == s])`` for each s < ``n_seg``, bit for bit, for ``values`` grouped
+    by segment (``seg`` ascending).
+
+    numpy sums a run of up to ``PAIRWISE_BLOCK`` values (pairwise summation's base case) as 8
+    interleaved partial sums over its whole blocks of 8, added pairwise, then its remaining 0-7 values
+    one by one (a run under 8 is all remainder). Each segment goes in a row of one matrix: its whole
+    blocks first, its remainder in the last 7 columns, -0.0 between (x + -0.0 == x for any x), so that
+    numpy's row sums add the same values in the same order. Longer segments are summed one by one."""
+    counts = np.bincount(seg, minlength=n_seg)
+    width = int(counts.max()) // 8 * 8 + 7
+    start = np.cumsum(counts) - counts
+    if width > PAIRWISE_BLOCK:
+        return np.array([np.add.reduce(values[a:a + n]) for a, n in zip(start.tolist(), counts.tolist(), strict=True)])
+    rank = np.arange(len(seg)) - start[seg]
+    whole = (counts // 8 * 8)[seg]
+    rows = np.full((n_seg, width), -0.0)
+    rows[seg, np.where(rank < whole, rank, rank + (width - 7) - whole)] = values
+    sums = np.add.reduce(rows, axis=1)
+    sums[counts == 0] = 0.0
+    return sums
 
 
 def altitude_curve(agl_m: np.ndarray, best_agl_m: float, agl_scale_m: float) -> np.ndarray:
