@@ -270,6 +270,51 @@ class BlockMean:
         return out
 
 
+def _groups(envs: list[BorderEnv], key) -> list[list[int]]:
+    """The indices of ``envs`` grouped by ``key(env)``, in order."""
+    out: dict = {}
+    for j, env in enumerate(envs):
+        out.setdefault(key(env), []).append(j)
+    return list(out.values())
+
+
+def _view_key(env: BorderEnv) -> tuple[int, int, int]:
+    """What the envs whose observations and states are encoded together share: batch, scenario and map."""
+    return id(env.world.batch), id(env.scenario), id(env.map)
+
+
+def _batch_rows(envs: list[BorderEnv]) -> slice | np.ndarray:
+    """The rows of their batch's per-drone arrays that the envs' worlds hold, env by env: a slice
+    where the worlds are consecutive (a batch's worlds in order, or one world), else an index array."""
+    n, start = envs[0].world.n, envs[0].world.rows.start
+    if all(env.world.rows.start == start + j * n for j, env in enumerate(envs)):
+        return slice(start, start + len(envs) * n)
+    return np.concatenate([np.arange(env.world.rows.start, env.world.rows.stop) for env in envs])
+
+
+def _team_means(own: np.ndarray, alive0: np.ndarray) -> np.ndarray:
+    """(E, 1): each row's mean of ``own`` (E, N) over its drones ``alive0``, 0 where none, each summed as
+    its own array (numpy's pairwise sum: a row with the others masked to 0 would round differently)."""
+    flying, counts = own[alive0], np.count_nonzero(alive0, axis=1).tolist()
+    ends = np.cumsum(counts).tolist()
+    return np.array([[np.add.reduce(flying[e - c:e]) / c if c else 0.0] for c, e in zip(counts, ends, strict=True)])
+
+
+# the step record's per-drone arrays: (record field, the batch's per-drone array)
+_RECORD_DRONE_FIELDS = (
+    ("pos_m", "pos"), ("vel_mps", "vel"), ("alt_msl_m", "alt_msl"), ("agl_m", "agl"), ("battery_wh", "battery_wh"),
+    ("energy_used_wh", "energy_used_wh"), ("status", "status"), ("scanning", "scanning"),
+    ("broadcasting", "broadcasting"), ("docked", "docked"), ("jammed", "jam"),
+)
+
+
+def _drone_records(envs: list[BorderEnv]) -> list[dict[str, np.ndarray]]:
+    """Each env's per-drone step-record arrays, its rows of one copy of the batch's arrays for all the envs."""
+    b, rows, n = envs[0].world.batch, _batch_rows(envs), envs[0].world.n
+    copies = {f: getattr(b, name)[rows].copy() for f, name in _RECORD_DRONE_FIELDS}
+    return [{f: v[j * n:(j + 1) * n] for f, v in copies.items()} for j in range(len(envs))]
+
+
 class _ObsRows:
     """The drones to observe in some worlds of a batch: env ``envs[j]``'s drones ``idxs[j]``
     (sorted), stacked in that order. ``g``: their rows of the batch; ``world_k``: each one's world
@@ -419,25 +464,42 @@ class BorderEnv(ParallelEnv):
             }
         return obs, rew, term, truncd, infos
 
-    def _step_arrays(self, out: WorldStep, full: np.ndarray | None = None):
+    def _step_arrays(self, out: WorldStep):
         """The step ``out``'s side effects (latest frames, ``agents``, listeners) and its results as
         arrays: (the drones that acted (A,), their observations (A, obs_dim), rewards (N,), reward
-        terms {name: (N,)}, whether the episode hit its time limit). ``full``: those observations,
-        where the caller encoded them (a batch does, for all its worlds at once)."""
-        w, sc = self.world, self.scenario
+        terms {name: (N,)}, whether the episode hit its time limit)."""
+        rewards, terms, trunc = self._step_all([self], [out])
+        idx = np.nonzero(out.alive_before)[0]
+        return idx, self._obs_matrix(idx), rewards[0], {k: v[0] for k, v in terms.items()}, bool(trunc[0])
+
+    @staticmethod
+    def _step_all(envs: list[BorderEnv], outs: list[WorldStep]):
+        """The steps ``outs`` that the worlds of ``envs`` (of one batch) just took: their side effects
+        (latest frames, ``agents``, listeners) and their results, row j env j's: rewards (E, N) and
+        reward terms {name: (E, N)} float64, whether each episode hit its time limit (E,) bool."""
+        terms, rewards = BorderEnv._rewards(envs, outs)
+        trunc = np.array([env.world.step_count >= env.scenario.episode.max_steps for env in envs])
+        drones = _drone_records(envs) if any(env._listeners for env in envs) else None
+        for j, (env, out) in enumerate(zip(envs, outs, strict=True)):
+            env._publish(out, bool(trunc[j]), rewards[j], {k: v[j] for k, v in terms.items()},
+                         drones[j] if drones else None)
+        return rewards, terms, trunc
+
+    def _publish(self, out: WorldStep, trunc: bool, rewards: np.ndarray, terms: dict[str, np.ndarray],
+                 drones: dict[str, np.ndarray] | None) -> None:
+        """The step ``out``'s side effects: latest frames, ``agents``, and its record to the listeners
+        (``drones``: the record's per-drone arrays, :func:`_drone_records`)."""
+        w, lost = self.world, out.lost
         if self.pixels and w.sensor.frames is not None:
             self._latest_frames[w.sensor.frame_drones] = w.sensor.frames.images
-        terms, rewards = self._rewards(out)
-        trunc = w.step_count >= sc.episode.max_steps
-        idx = np.nonzero(out.alive_before)[0]
-        full = self._obs_matrix(idx) if full is None else full
-        lost = out.lost
-        self.agents = [] if trunc else [a for a in self.agents if not lost[self.agent_index[a]]]
+        if trunc:
+            self.agents = []
+        else:
+            self.agents = [a for a in self.agents if not lost[self.agent_index[a]]] if lost.any() else list(self.agents)
         if self._listeners:
-            rec = self._record(out, rewards, terms)
+            rec = self._record(out, rewards, terms, drones)
             for lis in self._listeners:
                 lis.on_step(rec)
-        return idx, full, rewards, terms, trunc
 
     def _require_reset(self, call: str) -> None:
         if self.rng is None:
@@ -475,42 +537,57 @@ class BorderEnv(ParallelEnv):
         act[idx[live]] = arr[live]
         return act
 
-    def _coverage_credit(self, out: WorldStep) -> np.ndarray:
+    def _coverage_credit(self, outs: list[WorldStep], agl_m: np.ndarray) -> np.ndarray:
+        """(E, N) coverage credit of the steps ``outs`` (``agl_m``: the AGL each drone scanned at)."""
         kind = self.scenario.reward.coverage_credit
         if kind == "new":
-            return out.new_cells
-        if kind == "refresh":
-            return out.refresh_cells
-        return out.refresh_cells * detectability(self.scenario, self.world.agl)  # the AGL it scanned at
+            return np.stack([out.new_cells for out in outs])
+        refresh = np.stack([out.refresh_cells for out in outs])
+        return refresh if kind == "refresh" else refresh * detectability(self.scenario, agl_m)
 
-    def _energy_term(self, alive0: np.ndarray) -> np.ndarray:
+    def _energy_term(self, alive0: np.ndarray, energy_used_wh: np.ndarray, docked: np.ndarray) -> np.ndarray:
         """-w_energy x the step's energy in hover-steps (``reward.energy_form``, module docstring)."""
         r, w = self.scenario.reward, self.world
-        hover_steps = w.energy_used_wh / (w.power.hover_power_w * w.dt_s / 3600.0)
+        hover_steps = energy_used_wh / (w.power.hover_power_w * w.dt_s / 3600.0)
         if r.energy_form == "above_hover":
             return -r.w_energy * np.maximum(0.0, hover_steps - 1.0) * alive0
         paid = hover_steps - 1.0 if r.energy_form == "hover_relative" else hover_steps
-        return -r.w_energy * paid * (alive0 & ~w.docked)
+        return -r.w_energy * paid * (alive0 & ~docked)
 
-    def _rewards(self, out: WorldStep):
-        r, w = self.scenario.reward, self.world
-        alive0 = out.alive_before
-        st = w.status
-        lost_bad = out.lost & ((st == CRASHED) | (st == BATTERY_EMPTY) | (st == LANDED_OUT))
+    @staticmethod
+    def _rewards(envs: list[BorderEnv], outs: list[WorldStep]) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """Reward terms {name: (E, N)} and rewards (E, N), float64, of the steps ``outs`` of the envs'
+        worlds (row j env j's), computed together for the envs on one scenario."""
+        groups = _groups(envs, lambda env: id(env.scenario))
+        if len(groups) == 1:
+            return envs[0]._group_rewards(envs, outs)
+        terms = {k: np.empty((len(envs), envs[0].world.n)) for k in REWARD_TERMS}
+        rewards = np.empty((len(envs), envs[0].world.n))
+        for js in groups:
+            t, rewards[js] = envs[js[0]]._group_rewards([envs[j] for j in js], [outs[j] for j in js])
+            for k, v in t.items():
+                terms[k][js] = v
+        return terms, rewards
+
+    def _group_rewards(self, envs: list[BorderEnv], outs: list[WorldStep]) -> tuple[dict[str, np.ndarray], np.ndarray]:
+        """:meth:`_rewards` of envs on this env's scenario."""
+        r, b, rows = self.scenario.reward, self.world.batch, _batch_rows(envs)
+        shape = (len(envs), self.world.n)
+        alive0, lost = np.stack([out.alive_before for out in outs]), np.stack([out.lost for out in outs])
+        st = b.status[rows].reshape(shape)
+        lost_bad = lost & ((st == CRASHED) | (st == BATTERY_EMPTY) | (st == LANDED_OUT))
         terms = {
-            "coverage": r.w_coverage * r.coverage_scale * self._coverage_credit(out),
-            "redundant": -r.w_redundant * r.coverage_scale * out.redundant_cells,
-            "energy": self._energy_term(alive0),
-            "detection": r.w_detection * out.detections,
-            "false_alarm": -r.w_false_alarm * out.false_alarms,
+            "coverage": r.w_coverage * r.coverage_scale * self._coverage_credit(outs, b.agl[rows].reshape(shape)),
+            "redundant": -r.w_redundant * r.coverage_scale * np.stack([out.redundant_cells for out in outs]),
+            "energy": self._energy_term(alive0, b.energy_used_wh[rows].reshape(shape), b.docked[rows].reshape(shape)),
+            "detection": r.w_detection * np.stack([out.detections for out in outs]),
+            "false_alarm": -r.w_false_alarm * np.stack([out.false_alarms for out in outs]),
             "crash": -r.w_crash * lost_bad,
-            "no_fly": -r.w_no_fly * w.in_no_fly,
+            "no_fly": -r.w_no_fly * b.in_no_fly[rows].reshape(shape),
         }
         own = sum(terms.values())
-        flying = own[alive0]
-        team = flying.sum() / len(flying) if len(flying) else 0.0  # the mean, without np.mean's overhead
-        rewards = np.where(alive0, (1 - r.team_share) * own + r.team_share * team, 0.0)
-        return terms, rewards
+        rewards = np.where(alive0, (1 - r.team_share) * own + r.team_share * _team_means(own, alive0), 0.0)
+        return {k: np.asarray(v, dtype=np.float64) for k, v in terms.items()}, rewards
 
     def _observations(self, include=None) -> dict:
         w = self.world
@@ -534,11 +611,9 @@ class BorderEnv(ParallelEnv):
         that view worlds of one batch on one scenario and map (every row's features are its own,
         so a world's rows come out as they do alone)."""
         out = [np.zeros((0, env.obs_dim), np.float32) for env in envs]
-        groups: dict[tuple[int, int, int], list[int]] = {}
-        for j, (env, idx) in enumerate(zip(envs, idxs, strict=True)):
-            if len(idx):
-                groups.setdefault((id(env.world.batch), id(env.scenario), id(env.map)), []).append(j)
-        for js in groups.values():
+        live = [j for j, idx in enumerate(idxs) if len(idx)]
+        for group in _groups([envs[j] for j in live], _view_key):
+            js = [live[i] for i in group]
             rows = _ObsRows([envs[j] for j in js], [idxs[j] for j in js])
             parts = np.split(envs[js[0]]._encode_rows(rows), rows.ends[:-1])
             for j, part in zip(js, parts, strict=True):
@@ -615,19 +690,37 @@ class BorderEnv(ParallelEnv):
 
     def state(self) -> np.ndarray:
         self._require_reset("state")
-        w, sc = self.world, self.scenario
-        cov, smap = w.coverage, self._state_map
-        # staleness of only the cells the map averages (the corridor's)
-        stale = np.clip((w.t_s - cov.last_seen.ravel()[smap.order]) / cov.tau_s, 0.0, 1.0).astype(np.float32)
-        out = np.empty(self.state_dim)
-        n_map = smap.n_blocks
-        out[:n_map] = frac_to_unit(smap.of_ordered(stale.astype(np.float64)))
-        per = out[n_map:-2].reshape(w.n, 7)
-        per[:, 0:6] = self.obs_codec.encode_kinematics(w.pos, w.vel, w.agl, w.battery_wh)
-        per[:, 6] = flag(w.alive)
-        per[~w.alive, :6] = 0.0
-        out[-2:] = frac_to_unit(w.step_count / sc.episode.max_steps), frac_to_unit(np.count_nonzero(w.alive) / w.n)
+        return self._states([self])[0]
+
+    @staticmethod
+    def _states(envs: list[BorderEnv]) -> np.ndarray:
+        """(E, state_dim) float32: each env's :meth:`state`, encoded together for the envs that view
+        worlds of one batch on one scenario and map."""
+        out = np.empty((len(envs), envs[0].state_dim))
+        for js in _groups(envs, _view_key):
+            out[js] = envs[js[0]]._encode_states([envs[j] for j in js])
         return np.clip(out, -1, 1, out=out).astype(np.float32)
+
+    def _encode_states(self, envs: list[BorderEnv]) -> np.ndarray:
+        """The (E, state_dim) states of envs on this env's scenario and map, before clipping."""
+        smap, b, n, e = self._state_map, self.world.batch, self.world.n, len(envs)
+        rows = _batch_rows(envs)
+        stale = np.empty((e, len(smap.order)))
+        for j, env in enumerate(envs):  # staleness of only the cells the map averages (the corridor's)
+            np.take(env.world.coverage.last_seen.ravel(), smap.order, out=stale[j], mode="clip")
+        np.subtract(np.array([[env.world.t_s] for env in envs]), stale, out=stale)
+        stale = np.clip(stale / self.world.coverage.tau_s, 0.0, 1.0, out=stale).astype(np.float32)
+        out = np.empty((e, self.state_dim))
+        out[:, :smap.n_blocks] = frac_to_unit(smap.of_ordered(stale.astype(np.float64)))
+        per = out[:, smap.n_blocks:-2].reshape(e, n, 7)
+        alive = b.alive[rows].reshape(e, n)
+        per[..., 0:6] = self.obs_codec.encode_kinematics(b.pos[rows], b.vel[rows], b.agl[rows],
+                                                         b.battery_wh[rows]).reshape(e, n, 6)
+        per[..., 6] = flag(alive)
+        per[~alive, :6] = 0.0
+        out[:, -2] = frac_to_unit(np.array([env.world.step_count for env in envs]) / self.scenario.episode.max_steps)
+        out[:, -1] = frac_to_unit(np.count_nonzero(alive, axis=1) / n)
+        return out
 
     def oracle(self) -> OracleView:
         self._require_reset("oracle")
@@ -692,7 +785,10 @@ class BorderEnv(ParallelEnv):
             fov_deg=sc.sensor.fov_deg,
         )
 
-    def _record(self, out: WorldStep, rewards, terms) -> StepRecord:
+    def _record(self, out: WorldStep, rewards: np.ndarray, terms: dict[str, np.ndarray],
+                drones: dict[str, np.ndarray]) -> StepRecord:
+        """The step record of ``out``; ``rewards`` (N,), ``terms`` {name: (N,)} (float64) and ``drones``
+        (the per-drone arrays, :func:`_drone_records`) become its own."""
         w = self.world
         act = np.nonzero(w.intruders.active)[0]
         intruder_xy = w.intruders.xy[act]
@@ -703,20 +799,10 @@ class BorderEnv(ParallelEnv):
         return StepRecord(
             step=w.step_count,
             t_s=w.t_s,
-            pos_m=w.pos.copy(),
-            vel_mps=w.vel.copy(),
-            alt_msl_m=w.alt_msl.copy(),
-            agl_m=w.agl.copy(),
-            battery_wh=w.battery_wh.copy(),
-            energy_used_wh=w.energy_used_wh.copy(),
-            status=w.status.copy(),
-            scanning=w.scanning.copy(),
-            broadcasting=w.broadcasting.copy(),
-            docked=w.docked.copy(),
-            jammed=w.jam.copy(),
+            **drones,
             actions=out.actions.copy(),
-            rewards=np.asarray(rewards, dtype=np.float64).copy(),
-            reward_terms={k: np.asarray(v, dtype=np.float64).copy() for k, v in terms.items()},
+            rewards=rewards,
+            reward_terms=terms,
             intruder_id=act,
             intruder_xy=intruder_xy,
             intruder_kind=w.intruders.kind[act],

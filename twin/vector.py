@@ -63,8 +63,8 @@ class BatchEnv:
                                     f"{self.obs_dim} and {self.state_dim}: they cannot share a batch")
         self.table = action_table() if discrete else None
         self.alive = np.zeros((self.batch.k, self.n), dtype=bool)
-        self._ep_reward = [0.0] * self.batch.k
-        self._ep_terms = [dict.fromkeys(REWARD_TERMS, 0.0) for _ in self.envs]
+        self._ep_reward = np.zeros(self.batch.k)  # each copy's episode so far: the team's summed reward
+        self._ep_terms = np.zeros((self.batch.k, len(REWARD_TERMS)))  # and each term's sum, REWARD_TERMS order
 
     def reset(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Start a new episode in every copy: (obs, alive, state)."""
@@ -74,7 +74,7 @@ class BatchEnv:
     def _reset_copy(self, k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         env = self.envs[k]
         self._ep_reward[k] = 0.0
-        self._ep_terms[k] = dict.fromkeys(REWARD_TERMS, 0.0)
+        self._ep_terms[k] = 0.0
         obs, _ = env.reset(seed=int(self.rngs[k].integers(0, 2**31 - 1)))
         self.alive[k] = env.world.alive
         return self._dense(env, obs), self.alive[k].copy(), env.state()
@@ -90,37 +90,34 @@ class BatchEnv:
         a = self.table[np.asarray(actions, dtype=np.intp)] if self.table is not None else np.asarray(actions)
         a = np.where((self.batch.status == ACTIVE).reshape(self.batch.k, self.n, 1), a, 0.0).astype(np.float64)
         outs = self.batch.step(a)
+        acted = self.alive.copy()
         fulls = BorderEnv._obs_matrices(self.envs, [np.nonzero(out.alive_before)[0] for out in outs])
-        cur, done = [], []
-        for k, (env, out, full) in enumerate(zip(self.envs, outs, fulls, strict=True)):
-            c, d = self._finish(k, env, out, *env._step_arrays(out, full))
-            cur.append(c)
-            done.append(d)
-        cur = tuple(np.stack(x) for x in zip(*cur, strict=True))
-        acted, rew, term, trunc, nobs, nstate, infos = zip(*done, strict=True)
-        return cur, (np.stack(acted), np.stack(rew), np.stack(term), np.stack(trunc), np.stack(nobs),
-                     np.stack(nstate), list(infos))
+        rewards, terms, trunc = BorderEnv._step_all(self.envs, outs)
+        next_state = BorderEnv._states(self.envs)
+        next_obs = np.zeros((self.batch.k, self.n, self.obs_dim), dtype=np.float32)
+        next_obs[acted] = np.concatenate(fulls)
+        r = np.where(acted, rewards, 0.0).astype(np.float32)
+        lost = np.stack([out.lost for out in outs])
+        self._ep_reward += r.sum(axis=1)
+        self._ep_terms += self._term_sums(terms, acted)
+        self.alive[:] = self.batch.alive.reshape(self.batch.k, self.n)
+        cur_obs, cur_state, infos = next_obs.copy(), next_state.copy(), [{} for _ in self.envs]
+        for k, env in enumerate(self.envs):
+            if not env.agents:
+                infos[k] = self._episode_info(k)
+                cur_obs[k], _, cur_state[k] = self._reset_copy(k)
+        return (cur_obs, self.alive.copy(), cur_state), (acted, r, lost & acted, acted & ~lost & trunc[:, None],
+                                                          next_obs, next_state, infos)
 
-    def _finish(self, k: int, env: BorderEnv, out, idx, full, rewards, terms, trunc: bool):
-        """Copy k's dense results of the step ``out`` (and its reset, if its episode ended)."""
-        acted = self.alive[k].copy()
-        r = np.zeros(self.n, dtype=np.float32)
-        r[idx] = rewards[idx]
-        terminated = out.lost & acted
-        truncated = acted & ~out.lost & trunc
-        sums = self._ep_terms[k]
-        for name, v in terms.items():
-            sums[name] += float(np.asarray(v, dtype=float)[idx].sum())
-        self._ep_reward[k] += float(r.sum())
-        next_obs = np.zeros((self.n, self.obs_dim), dtype=np.float32)
-        next_obs[idx] = full
-        next_state = env.state()
-        info = {}
-        if env.agents:
-            self.alive[k] = env.world.alive
-            cur = (next_obs, self.alive[k].copy(), next_state)
-        else:
-            info = {"episode": {**self.metrics[k].summary(), "episode_reward": self._ep_reward[k]},
-                    "reward_terms": dict(sums)}
-            cur = self._reset_copy(k)
-        return cur, (acted, r, terminated, truncated, next_obs, next_state, info)
+    @staticmethod
+    def _term_sums(terms: dict[str, np.ndarray], acted: np.ndarray) -> np.ndarray:
+        """(K, len(REWARD_TERMS)): each copy's reward terms (K, N) summed over the drones that acted,
+        each sum over those drones' values alone (np.compress keeps each term's row contiguous, which numpy
+        sums as it sums the row alone; a strided row would round differently)."""
+        stacked = np.stack([terms[name] for name in REWARD_TERMS], axis=1)
+        return np.stack([np.compress(row, stacked[k], axis=1).sum(axis=1) for k, row in enumerate(acted)])
+
+    def _episode_info(self, k: int) -> dict:
+        """Copy k's info at the end of its episode (module docstring)."""
+        return {"episode": {**self.metrics[k].summary(), "episode_reward": float(self._ep_reward[k])},
+                "reward_terms": dict(zip(REWARD_TERMS, self._ep_terms[k].tolist(), strict=True))}
