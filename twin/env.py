@@ -295,7 +295,7 @@ def _batch_rows(envs: list[BorderEnv]) -> slice | np.ndarray:
 def _team_means(own: np.ndarray, alive0: np.ndarray) -> np.ndarray:
     """(E, 1): each row's mean of ``own`` (E, N) over its drones ``alive0``, 0 where none, each summed as
     its own array (numpy's pairwise sum: a row with the others masked to 0 would round differently)."""
-    flying, counts = own[alive0], np.count_nonzero(alive0, axis=1).tolist()
+    flying, counts = own[alive0], alive0.sum(axis=1).tolist()
     ends = np.cumsum(counts).tolist()
     return np.array([[np.add.reduce(flying[e - c:e]) / c if c else 0.0] for c, e in zip(counts, ends, strict=True)])
 
@@ -631,7 +631,7 @@ class BorderEnv(ParallelEnv):
         own = c.encode_own(pos, b.vel[g], b.agl[g], b.battery_wh[g], rel[r, nb], bd[r, nb], b.jam[g], b.in_no_fly[g],
                            b.docked[g])
         patch, summary = self._knowledge_obs(rows, pos)
-        n_alive = np.count_nonzero(b.alive.reshape(b.k, b.n), axis=1)[rows.world_k]
+        n_alive = b.alive.reshape(b.k, b.n).sum(axis=1)[rows.world_k]
         meta = c.encode_meta(g - rows.world_k * b.n, b.n, n_alive, rows.step[rows.world_k])
         return c.assemble(own, patch, summary, self._neighbor_obs(rows, pos), self._threat_obs(rows, pos), meta)
 
@@ -704,14 +704,12 @@ class BorderEnv(ParallelEnv):
     def _encode_states(self, envs: list[BorderEnv]) -> np.ndarray:
         """The (E, state_dim) states of envs on this env's scenario and map, before clipping."""
         smap, b, n, e = self._state_map, self.world.batch, self.world.n, len(envs)
-        rows = _batch_rows(envs)
-        stale = np.empty((e, len(smap.order)))
-        for j, env in enumerate(envs):  # staleness of only the cells the map averages (the corridor's)
-            np.take(env.world.coverage.last_seen.ravel(), smap.order, out=stale[j], mode="clip")
-        np.subtract(np.array([[env.world.t_s] for env in envs]), stale, out=stale)
-        stale = np.clip(stale / self.world.coverage.tau_s, 0.0, 1.0, out=stale).astype(np.float32)
+        rows, tau_s = _batch_rows(envs), self.world.coverage.tau_s
         out = np.empty((e, self.state_dim))
-        out[:, :smap.n_blocks] = frac_to_unit(smap.of_ordered(stale.astype(np.float64)))
+        for j, env in enumerate(envs):  # world by world: a world's cells fit the cache, the batch's do not
+            w = env.world  # staleness of only the cells the map averages (the corridor's)
+            stale = np.clip((w.t_s - w.coverage.last_seen.ravel()[smap.order]) / tau_s, 0.0, 1.0).astype(np.float32)
+            out[j, :smap.n_blocks] = frac_to_unit(smap.of_ordered(stale.astype(np.float64)))
         per = out[:, smap.n_blocks:-2].reshape(e, n, 7)
         alive = b.alive[rows].reshape(e, n)
         per[..., 0:6] = self.obs_codec.encode_kinematics(b.pos[rows], b.vel[rows], b.agl[rows],
@@ -719,7 +717,7 @@ class BorderEnv(ParallelEnv):
         per[..., 6] = flag(alive)
         per[~alive, :6] = 0.0
         out[:, -2] = frac_to_unit(np.array([env.world.step_count for env in envs]) / self.scenario.episode.max_steps)
-        out[:, -1] = frac_to_unit(np.count_nonzero(alive, axis=1) / n)
+        out[:, -1] = frac_to_unit(alive.sum(axis=1) / n)  # count_nonzero over an axis costs 2x more
         return out
 
     def oracle(self) -> OracleView:
