@@ -190,9 +190,10 @@ class EpisodeMetrics:
                 self.failsafes += 1
         self.lost_per_step.append(lost_now)
         self.inside_ids = rec.intruder_id
-        n_true = int(np.count_nonzero(rec.alert_intruder >= 0))
-        self.alerts_true += n_true
-        self.alerts_false += len(rec.alert_intruder) - n_true
+        if len(rec.alert_intruder):  # most steps raise no alert
+            n_true = int(np.count_nonzero(rec.alert_intruder >= 0))
+            self.alerts_true += n_true
+            self.alerts_false += len(rec.alert_intruder) - n_true
         airborne = (rec.status == ACTIVE) & ~rec.docked
         self.agl_sum += float(rec.agl_m[airborne].sum())
         self.agl_count += int(np.count_nonzero(airborne))
@@ -202,7 +203,8 @@ class EpisodeMetrics:
 
     def _observe_views(self, rec: StepRecord, airborne: np.ndarray) -> None:
         """Which intruders are inside a scanning ``airborne`` drone's footprint, and which a track matches."""
-        self.tracked.update(rec.track_intruder[rec.track_intruder >= 0].tolist())
+        if len(rec.track_intruder):
+            self.tracked.update(rec.track_intruder[rec.track_intruder >= 0].tolist())
         looking = np.nonzero(rec.scanning & airborne)[0]
         if not len(rec.intruder_id) or not len(looking):
             return
