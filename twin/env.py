@@ -651,8 +651,8 @@ class BorderEnv(ParallelEnv):
         seen_at, seen_frac = np.empty(flat.shape), np.empty((len(pos), sm.n_blocks), np.float32)
         for env, idx, r in rows.worlds():
             know = env.world.coverage.knowledge
-            seen_at[r] = know.ravel()[flat[r] + (idx * know.shape[1])[:, None]]  # take_along_axis costs 2x
-            seen = know[:, sm.order] if len(idx) == env.world.n else know[idx[:, None], sm.order]
+            seen_at[r] = know.ravel()[flat[r] + (idx * know.shape[1])[:, None]]  # take_along_axis costs 3x
+            seen = (know if len(idx) == env.world.n else know[idx])[:, sm.order]  # know[idx[:, None], order] costs 3x
             seen_frac[r] = sm.of_ordered((codec.encode_staleness(env.world.t_s - seen) + 1) / 2)
         patch = codec.encode_staleness(rows.t_s[rows.world_k][:, None] - seen_at)
         patch = np.where(valid.reshape(len(pos), -1) & cov.k_corridor[flat], patch, -1.0)
