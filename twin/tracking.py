@@ -150,6 +150,7 @@ The tracker draws no random numbers: the same inputs give the same tracks.
 from __future__ import annotations
 
 import functools
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -228,7 +229,8 @@ def cv_model(dt_s: float, q: float) -> tuple[np.ndarray, np.ndarray]:
 
 @dataclass(frozen=True)
 class TrackEvents:
-    """What one :meth:`TrackBank.step` (or :meth:`TrackBank.fuse_duplicates`) changed, as track ids."""
+    """What one :meth:`TrackBank.step` (or :meth:`TrackBank.fuse_duplicates`) changed, as track ids. An empty
+    field may be a shared read-only array."""
 
     created: np.ndarray  # (C,) new tentative tracks
     confirmed: np.ndarray  # tentative -> confirmed (a new alert)
@@ -240,19 +242,28 @@ class TrackEvents:
     det_track: np.ndarray  # (D,) id of the track each detection updated or started
 
 
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
+
+
+_NO_IDS = _read_only(np.zeros(0, dtype=np.int64))
+_NO_MERGES = _read_only(np.zeros((0, 2), dtype=np.int64))
+
+
 class _Events:
     def __init__(self, n_det: int = 0):
         self.lists = {k: [] for k in ("created", "confirmed", "lost", "reacquired", "rejected", "dropped")}
         self.merged: list[tuple[int, int]] = []
-        self.det_track = np.full(n_det, -1, dtype=np.int64)
+        self.det_track = np.full(n_det, -1, dtype=np.int64) if n_det else _NO_IDS
 
     def add(self, kind: str, ids: np.ndarray) -> None:
         self.lists[kind] += ids.tolist()
 
     def result(self) -> TrackEvents:
-        merged = np.array(self.merged, dtype=np.int64).reshape(-1, 2)
-        return TrackEvents(**{k: np.array(v, dtype=np.int64) for k, v in self.lists.items()}, merged=merged,
-                           det_track=self.det_track)
+        merged = np.array(self.merged, dtype=np.int64) if self.merged else _NO_MERGES
+        return TrackEvents(**{k: np.array(v, dtype=np.int64) if v else _NO_IDS for k, v in self.lists.items()},
+                           merged=merged, det_track=self.det_track)
 
 
 @dataclass(frozen=True)
@@ -429,9 +440,7 @@ class TrackBank:
         self._record_looks(hits, n_old, *looks)
         self._birth(det, births, ev)
         self._mark_apart(det.drone, ev.det_track)
-        hit_now = np.zeros(len(self), dtype=bool)
-        hit_now[[k for k, _ in hits]] = True
-        self._advance(hit_now, ev)
+        self._advance(np.array(sorted({k for k, _ in hits}), dtype=np.int64), ev)
         if len(det.xy):  # without detections no track gains evidence: the last judgement stands
             self._judge(ev)
         return ev.result()
@@ -447,11 +456,14 @@ class TrackBank:
     def _predict(self, t_s: float) -> None:
         dt = t_s - self.t_s
         self.t_s = t_s
+        if dt <= 0 or len(self) == 0:
+            return
         cv = self.state != REJECTED
-        if dt <= 0 or not cv.any():
+        n_cv = np.count_nonzero(cv)
+        if n_cv == 0:
             return
         f, q = cv_model(dt, self.cfg.accel_psd_m2ps3)
-        if cv.all():
+        if n_cv == len(cv):
             cv = slice(None)  # views, not copies
         self.x[cv] = self.x[cv] @ f.T
         p = f @ self.P[cv] @ f.T + q
@@ -538,20 +550,26 @@ class TrackBank:
 
     def _record_looks(self, hits: set[tuple[int, int]], n_old: int, drone: np.ndarray, xy: np.ndarray,
                       half: np.ndarray) -> None:
-        """One look per (track, drone) pair: the drone's footprint holds the track, or its detection hit it."""
-        pos = self.x[None, :n_old, :2]
-        inside = self._known[drone, :n_old] & (self.state[:n_old] != LOST)
-        inside &= (np.abs(pos - xy[:, None, :]) <= half[:, None, None]).all(-1)
-        li, k = np.nonzero(inside)
-        entries = hits | set(zip(k.tolist(), drone[li].tolist(), strict=True))
-        mask = (1 << self.cfg.confirm_n) - 1
-        for k, d in sorted(entries):
-            hit = (k, d) in hits
-            older = int(self.hist[k]) if self.t_s - self.look_t_s[k] <= self.cfg.confirm_gap_s else 0
-            self.hist[k] = ((older << 1) | hit) & mask
-            self.look_t_s[k] = self.t_s
-            self.n_looks[k] += 1
-            self.miss_run[k] = 0 if hit else self.miss_run[k] + 1
+        """One look per (track, drone) pair: the drone's footprint holds the track, or its detection hit it
+        (a track's looks of one step in drone order)."""
+        entries = set(hits)
+        if n_old and len(drone):
+            pos = self.x[None, :n_old, :2]
+            inside = self._known[drone, :n_old] & (self.state[:n_old] != LOST)
+            inside &= (np.abs(pos - xy[:, None, :]) <= half[:, None, None]).all(-1)
+            li, k = np.nonzero(inside)
+            entries.update(zip(k.tolist(), drone[li].tolist(), strict=True))
+        mask, t = (1 << self.cfg.confirm_n) - 1, self.t_s
+        for k, looks in itertools.groupby(sorted(entries), key=lambda e: e[0]):
+            hist = int(self.hist[k]) if t - self.look_t_s[k] <= self.cfg.confirm_gap_s else 0
+            miss_run, n = int(self.miss_run[k]), 0
+            for look in looks:
+                hit = look in hits
+                hist = ((hist << 1) | hit) & mask
+                miss_run = 0 if hit else miss_run + 1
+                n += 1
+            self.hist[k], self.look_t_s[k], self.miss_run[k] = hist, t, miss_run
+            self.n_looks[k] += n
 
     def _birth(self, det: _Detections, births: list[int], ev: _Events) -> None:
         """Tentative tracks from unassigned detections, known only to the drone that made each."""
@@ -566,12 +584,12 @@ class TrackBank:
         p[:, 2:, 2:] = self.cfg.init_speed_std_mps**2 * np.eye(2)
         a = np.zeros((n, 4, 4))
         a[:, :2, :2] = det.info[j]
-        now, nan = np.full(n, self.t_s), np.full(n, np.nan)
-        cols = dict(ids=ids, x=np.hstack([det.xy[j], np.zeros((n, 2))]), P=p, state=np.full(n, TENTATIVE),
-                    first_t_s=now, confirm_t_s=nan, last_hit_t_s=now, end_t_s=nan, hist=np.ones(n), look_t_s=now,
-                    n_looks=np.ones(n), n_hits=np.ones(n), miss_run=np.zeros(n), visual=det.visual[j],
-                    moving=np.zeros(n, dtype=bool), t_ref_s=now, z_ref=det.xy[j], info_a=a, info_b=np.zeros((n, 4)))
-        cols = {k: np.asarray(v, dtype=_COLUMNS[k][1]) for k, v in cols.items()}
+        now, nan = self.t_s, np.nan
+        scalars = dict(state=TENTATIVE, first_t_s=now, confirm_t_s=nan, last_hit_t_s=now, end_t_s=nan, hist=1,
+                       look_t_s=now, n_looks=1, n_hits=1, miss_run=0, moving=False, t_ref_s=now)
+        cols = {k: np.full(n, v, dtype=_COLUMNS[k][1]) for k, v in scalars.items()}
+        cols.update(ids=ids, x=np.hstack([det.xy[j], np.zeros((n, 2))]), P=p, visual=det.visual[j], z_ref=det.xy[j],
+                    info_a=a, info_b=np.zeros((n, 4)))
         known = np.zeros((self.n_drones, n), dtype=bool)
         known[det.drone[j], np.arange(n)] = True
         self._append(cols, known)
@@ -579,25 +597,29 @@ class TrackBank:
         ev.det_track[j] = ids
         ev.add("created", ids)
 
-    def _advance(self, hit_now: np.ndarray, ev: _Events) -> None:
-        """Reacquire, lose and drop by hits, misses and time."""
+    def _advance(self, hit: np.ndarray, ev: _Events) -> None:
+        """Reacquire (tracks ``hit`` now, bank order), lose and drop by hits, misses and time."""
         c, t, st = self.cfg, self.t_s, self.state
-        back = (st == LOST) & hit_now
-        if back.any():
+        if len(st) == 0:
+            return
+        back = hit[st[hit] == LOST]
+        if len(back):
             st[back] = CONFIRMED
             self.end_t_s[back] = np.nan
             ev.add("reacquired", self.ids[back])
         missed = self.miss_run >= c.lost_misses
-        stale = missed | (t - self.last_hit_t_s > c.lost_after_s)
+        unseen_s = t - self.last_hit_t_s
+        stale = missed | (unseen_s > c.lost_after_s)
         lose = (st == CONFIRMED) & stale
         if lose.any():
             st[lose] = LOST
             self.end_t_s[lose] = t
             ev.add("lost", self.ids[lose])
         since = t - np.fmax(self.last_hit_t_s, self.end_t_s)  # fmax skips the NaN of tracks not ended
-        weak = (self.n_hits < c.confirm_m) & (t - self.last_hit_t_s > c.tentative_coast_s)
-        drop = ((st == TENTATIVE) & (stale | weak)) | ((st == REJECTED) & missed)
-        drop |= ((st == LOST) | (st == REJECTED)) & (since > c.retain_s)
+        weak = (self.n_hits < c.confirm_m) & (unseen_s > c.tentative_coast_s)
+        rejected = st == REJECTED
+        drop = ((st == TENTATIVE) & (stale | weak)) | (rejected & missed)
+        drop |= ((st == LOST) | rejected) & (since > c.retain_s)
         if drop.any():
             ev.add("dropped", self.ids[drop])
             self._keep(~drop)
@@ -693,32 +715,31 @@ class TrackBank:
         return ev.result()
 
     def _duplicate_pair(self) -> tuple[int, int] | None:
-        """(older, newer) bank indices of the closest fusable pair within the gate, or None."""
+        """(older, newer) bank indices of the closest fusable pair within the gate, or None. The cheap
+        tests come first; the frame test (``_apart``) is left to the pairs within the gate."""
         st = self.state
         idx = np.nonzero((st != LOST) & ~self._astray())[0]
         if len(idx) < 2:
             return None
         k = self._known[:, idx]
-        i, j = np.nonzero(k.T @ k)  # a drone knows both (bool matmul), row by row
+        rejected = st[idx] == REJECTED
+        i, j = np.nonzero((k.T @ k) & (rejected[:, None] == rejected))  # a drone knows both, of one kind
         upper = i < j
         a, b = idx[i[upper]], idx[j[upper]]
-        ok = (st[a] == REJECTED) == (st[b] == REJECTED)
-        ok &= np.array([pair not in self._apart for pair in zip(self.ids[a].tolist(), self.ids[b].tolist(),
-                                                                 strict=True)], dtype=bool)
-        a, b = a[ok], b[ok]
         if len(a) == 0:
             return None
         dx, s = self.x[a] - self.x[b], self.P[a] + self.P[b]
         d2_pos = (dx[:, :2] * np.linalg.solve(s[:, :2, :2], dx[:, :2, None])[..., 0]).sum(1)
-        likely = d2_pos + np.linalg.slogdet(2.0 * np.pi * s[:, :2, :2])[1] <= self._new_cost()
-        if not likely.any():
+        likely = np.nonzero(d2_pos + np.linalg.slogdet(2.0 * np.pi * s[:, :2, :2])[1] <= self._new_cost())[0]
+        if len(likely) == 0:
             return None
         a, b, dx, s = a[likely], b[likely], dx[likely], s[likely]
         d2 = (dx * np.linalg.solve(s, dx[..., None])[..., 0]).sum(1)
-        best = int(np.argmin(d2))
-        if d2[best] > self.cfg.fuse_gate_chi2:
-            return None
-        return int(a[best]), int(b[best])  # a < b in bank order: a is the older id
+        near = np.nonzero(d2 <= self.cfg.fuse_gate_chi2)[0]
+        for n in near[np.argsort(d2[near], kind="stable")].tolist():  # closest first
+            if (int(self.ids[a[n]]), int(self.ids[b[n]])) not in self._apart:
+                return int(a[n]), int(b[n])  # a < b in bank order: a is the older id
+        return None
 
     def _fuse(self, a: int, b: int) -> None:
         """Track b into track a (see :meth:`fuse_duplicates`)."""
