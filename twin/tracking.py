@@ -227,6 +227,11 @@ def cv_model(dt_s: float, q: float) -> tuple[np.ndarray, np.ndarray]:
     return f, qm
 
 
+@functools.lru_cache(maxsize=8)
+def _new_track_cost(density_per_km2: float) -> float:
+    return -2.0 * np.log(density_per_km2 * 1e-6)
+
+
 @dataclass(frozen=True)
 class TrackEvents:
     """What one :meth:`TrackBank.step` (or :meth:`TrackBank.fuse_duplicates`) changed, as track ids. An empty
@@ -395,9 +400,10 @@ class TrackBank:
         self._known = np.concatenate([self._known, known_cols], axis=1)
 
     def _keep(self, keep: np.ndarray) -> None:
+        keep = np.flatnonzero(keep)  # take by index: cheaper than a mask per column
         for name in _COLUMNS:
-            setattr(self, name, getattr(self, name)[keep])
-        self._known = self._known[:, keep]
+            setattr(self, name, getattr(self, name).take(keep, axis=0))
+        self._known = self._known.take(keep, axis=1)
         ids = set(self.ids.tolist())
         self._apart = {pair for pair in self._apart if pair[0] in ids and pair[1] in ids}
         self._hits = {i: h for i, h in self._hits.items() if i in ids}
@@ -490,30 +496,30 @@ class TrackBank:
 
     def _new_cost(self) -> float:
         """-2 ln(beta): the cost of a detection being a new object rather than a known track."""
-        return -2.0 * np.log(self.cfg.new_track_density_per_km2 * 1e-6)
+        return _new_track_cost(self.cfg.new_track_density_per_km2)
 
-    def _associate(self, det: _Detections, ev: _Events) -> tuple[set[tuple[int, int]], list[int]]:
+    def _associate(self, det: _Detections, ev: _Events) -> tuple[set[tuple[int, int]], np.ndarray]:
         """Global nearest neighbour per drone over the tracks it knows, all gated against the prediction;
         updates the hit tracks and returns the (track, drone) hits and the detections that start new tracks."""
-        births: list[int] = []
         pairs: list[tuple[int, int]] = []  # (track, detection), in drone order
         if len(det.xy) == 0:
-            return set(), births
+            return set(), np.zeros(0, dtype=np.int64)
         cost = self._costs(det) if len(self) else np.zeros((len(det.xy), 0))
+        reach = cost < FORBIDDEN
         new_cost = self._new_cost()
-        for i in np.unique(det.drone):
+        joined = np.zeros(len(det.xy), dtype=bool)
+        for i in np.unique(det.drone[reach.any(1)]).tolist():  # the drones with a track in reach
             rows = np.nonzero(det.drone == i)[0]
-            cand = np.nonzero((cost[rows] < FORBIDDEN).any(0))[0]
-            if len(cand) == 0:  # no track in reach: every detection starts one
-                births += rows.tolist()
-                continue
+            cand = np.nonzero(reach[rows].any(0))[0]
             m = np.full((len(rows), len(cand) + len(rows)), FORBIDDEN)
             m[:, : len(cand)] = cost[np.ix_(rows, cand)]
             m[np.arange(len(rows)), len(cand) + np.arange(len(rows))] = new_cost
             r, c = linear_sum_assignment(m)
-            joined = c < len(cand)
-            births += rows[r[~joined]].tolist()
-            pairs += zip(cand[c[joined]].tolist(), rows[r[joined]].tolist(), strict=True)
+            took = c < len(cand)
+            joined[rows[r[took]]] = True
+            pairs += zip(cand[c[took]].tolist(), rows[r[took]].tolist(), strict=True)
+        by_drone = np.argsort(det.drone, kind="stable")
+        births = by_drone[~joined[by_drone]]  # in drone order, then detection order
         k, j = np.asarray(pairs, dtype=np.int64).reshape(-1, 2).T
         ev.det_track[j] = self.ids[k]
         hits = set(zip(k.tolist(), det.drone[j].tolist(), strict=True))
@@ -571,7 +577,7 @@ class TrackBank:
             self.hist[k], self.look_t_s[k], self.miss_run[k] = hist, t, miss_run
             self.n_looks[k] += n
 
-    def _birth(self, det: _Detections, births: list[int], ev: _Events) -> None:
+    def _birth(self, det: _Detections, births: np.ndarray, ev: _Events) -> None:
         """Tentative tracks from unassigned detections, known only to the drone that made each."""
         j = np.asarray(births, dtype=np.int64)
         n = len(j)
@@ -581,7 +587,7 @@ class TrackBank:
         self._next_id += n
         p = np.zeros((n, 4, 4))
         p[:, :2, :2] = det.cov[j]
-        p[:, 2:, 2:] = self.cfg.init_speed_std_mps**2 * np.eye(2)
+        p[:, 2, 2] = p[:, 3, 3] = self.cfg.init_speed_std_mps**2
         a = np.zeros((n, 4, 4))
         a[:, :2, :2] = det.info[j]
         now, nan = self.t_s, np.nan
@@ -663,7 +669,8 @@ class TrackBank:
         c, st = self.cfg, self.state
         tent = (st == TENTATIVE) & (self.last_hit_t_s > self.first_t_s)  # hits at two or more times
         fresh = [k for k in np.nonzero(tent)[0].tolist() if int(self.ids[k]) in self._dirty and not self.moving[k]]
-        self.moving[fresh] = [self.robust_motion(int(self.ids[k])) >= c.motion_gate_chi2 for k in fresh]
+        if fresh:
+            self.moving[fresh] = [self.robust_motion(int(self.ids[k])) >= c.motion_gate_chi2 for k in fresh]
         ok = (self._recent_hits() >= c.confirm_m) & self.visual & (self.moving | (not c.reject_static))
         confirm = (st == TENTATIVE) & ok
         if confirm.any():
