@@ -150,7 +150,7 @@ The tracker draws no random numbers: the same inputs give the same tracks.
 from __future__ import annotations
 
 import functools
-import itertools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -254,6 +254,7 @@ def _read_only(a: np.ndarray) -> np.ndarray:
 
 _NO_IDS = _read_only(np.zeros(0, dtype=np.int64))
 _NO_MERGES = _read_only(np.zeros((0, 2), dtype=np.int64))
+_NO_EVENTS = TrackEvents(*[_NO_IDS] * 6, merged=_NO_MERGES, det_track=_NO_IDS)
 
 
 class _Events:
@@ -266,6 +267,8 @@ class _Events:
         self.lists[kind] += ids.tolist()
 
     def result(self) -> TrackEvents:
+        if not (self.merged or len(self.det_track) or any(self.lists.values())):
+            return _NO_EVENTS
         merged = np.array(self.merged, dtype=np.int64) if self.merged else _NO_MERGES
         return TrackEvents(**{k: np.array(v, dtype=np.int64) if v else _NO_IDS for k, v in self.lists.items()},
                            merged=merged, det_track=self.det_track)
@@ -303,7 +306,7 @@ class _Detections:
         if len(drone) != d or len(visual) != d:
             raise ValueError(f"detections: {d} positions but {len(drone)} drones and {len(visual)} visual flags")
         if d == 0:
-            return _Detections(xy, cov, drone.astype(np.int64), visual, cov)
+            return _NO_DETECTIONS
         if not np.issubdtype(drone.dtype, np.integer):
             raise ValueError("detections: drone indices must be integers")
         drone = drone.astype(np.int64)
@@ -317,6 +320,11 @@ class _Detections:
         if skew.any() or (cov[:, 0, 0] <= 0).any() or (det2 <= 0).any():
             raise ValueError("detections: covariances must be symmetric positive definite")
         return _Detections(xy, cov, drone, visual, np.linalg.inv(cov))
+
+
+_NO_DETECTIONS = _Detections(*(_read_only(np.zeros((0, *shape), dtype=dtype)) for shape, dtype in
+                               (((2,), np.float64), ((2, 2), np.float64), ((), np.int64), ((), bool),
+                                ((2, 2), np.float64))))
 
 
 def _check_looks(n_drones: int, drone, xy, half_m) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -433,7 +441,7 @@ class TrackBank:
         drone indices, (D,) visual flags: False for a radio emitter's alert) and looks ((L,) drone indices,
         (L, 2) footprint centres, (L,) half-widths)."""
         t_s = float(t_s)
-        if not np.isfinite(t_s) or t_s < self.t_s:
+        if not math.isfinite(t_s) or t_s < self.t_s:
             raise ValueError(f"step at t = {t_s} s after t = {self.t_s} s: time must not go back (reset first)")
         det = _Detections.check(self.n_drones, det_xy, det_cov, det_drone, det_visual)
         looks = _check_looks(self.n_drones, look_drone, look_xy, look_half_m)
@@ -556,26 +564,22 @@ class TrackBank:
 
     def _record_looks(self, hits: set[tuple[int, int]], n_old: int, drone: np.ndarray, xy: np.ndarray,
                       half: np.ndarray) -> None:
-        """One look per (track, drone) pair: the drone's footprint holds the track, or its detection hit it
-        (a track's looks of one step in drone order)."""
-        entries = set(hits)
+        """One look per (track, drone) pair: the drone's footprint holds the track, or its detection hit it."""
+        entries = hits
         if n_old and len(drone):
             pos = self.x[None, :n_old, :2]
             inside = self._known[drone, :n_old] & (self.state[:n_old] != LOST)
             inside &= (np.abs(pos - xy[:, None, :]) <= half[:, None, None]).all(-1)
             li, k = np.nonzero(inside)
-            entries.update(zip(k.tolist(), drone[li].tolist(), strict=True))
-        mask, t = (1 << self.cfg.confirm_n) - 1, self.t_s
-        for k, looks in itertools.groupby(sorted(entries), key=lambda e: e[0]):
-            hist = int(self.hist[k]) if t - self.look_t_s[k] <= self.cfg.confirm_gap_s else 0
-            miss_run, n = int(self.miss_run[k]), 0
-            for look in looks:
-                hit = look in hits
-                hist = ((hist << 1) | hit) & mask
-                miss_run = 0 if hit else miss_run + 1
-                n += 1
-            self.hist[k], self.look_t_s[k], self.miss_run[k] = hist, t, miss_run
-            self.n_looks[k] += n
+            entries = hits | set(zip(k.tolist(), drone[li].tolist(), strict=True))
+        mask = (1 << self.cfg.confirm_n) - 1
+        for k, d in sorted(entries):
+            hit = (k, d) in hits
+            older = int(self.hist[k]) if self.t_s - self.look_t_s[k] <= self.cfg.confirm_gap_s else 0
+            self.hist[k] = ((older << 1) | hit) & mask
+            self.look_t_s[k] = self.t_s
+            self.n_looks[k] += 1
+            self.miss_run[k] = 0 if hit else self.miss_run[k] + 1
 
     def _birth(self, det: _Detections, births: np.ndarray, ev: _Events) -> None:
         """Tentative tracks from unassigned detections, known only to the drone that made each."""
