@@ -594,16 +594,18 @@ class TrackBank:
         p[:, 2, 2] = p[:, 3, 3] = self.cfg.init_speed_std_mps**2
         a = np.zeros((n, 4, 4))
         a[:, :2, :2] = det.info[j]
-        now, nan = self.t_s, np.nan
-        scalars = dict(state=TENTATIVE, first_t_s=now, confirm_t_s=nan, last_hit_t_s=now, end_t_s=nan, hist=1,
-                       look_t_s=now, n_looks=1, n_hits=1, miss_run=0, moving=False, t_ref_s=now)
-        cols = {k: np.full(n, v, dtype=_COLUMNS[k][1]) for k, v in scalars.items()}
-        cols.update(ids=ids, x=np.hstack([det.xy[j], np.zeros((n, 2))]), P=p, visual=det.visual[j], z_ref=det.xy[j],
-                    info_a=a, info_b=np.zeros((n, 4)))
+        now, nan = np.full(n, self.t_s), np.full(n, np.nan)
+        one, zero = np.ones(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
+        cols = dict(ids=ids, x=np.hstack([det.xy[j], np.zeros((n, 2))]), P=p,
+                    state=np.full(n, TENTATIVE, dtype=np.int8), first_t_s=now, confirm_t_s=nan, last_hit_t_s=now,
+                    end_t_s=nan, hist=one, look_t_s=now, n_looks=one, n_hits=one, miss_run=zero,
+                    visual=det.visual[j], moving=np.zeros(n, dtype=bool), t_ref_s=now, z_ref=det.xy[j], info_a=a,
+                    info_b=np.zeros((n, 4)))  # each in its dtype of _COLUMNS
         known = np.zeros((self.n_drones, n), dtype=bool)
         known[det.drone[j], np.arange(n)] = True
         self._append(cols, known)
-        self._hits.update({int(i): [(self.t_s, det.xy[jj], det.info[jj])] for i, jj in zip(ids, j, strict=True)})
+        new = zip(ids.tolist(), j.tolist(), strict=True)
+        self._hits.update({i: [(self.t_s, det.xy[k], det.info[k])] for i, k in new})
         ev.det_track[j] = ids
         ev.add("created", ids)
 
