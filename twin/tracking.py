@@ -728,8 +728,10 @@ class TrackBank:
         return ev.result()
 
     def _duplicate_pair(self) -> tuple[int, int] | None:
-        """(older, newer) bank indices of the closest fusable pair within the gate, or None. The cheap
-        tests come first; the frame test (``_apart``) is left to the pairs within the gate."""
+        """(older, newer) bank indices of the closest fusable pair within the gate, or None. The gate comes
+        before the density test and the frame test (``_apart``): few pairs pass it. Each pair's numbers are
+        those of the full set's (batched linalg works matrix by matrix), so the order of the tests does not
+        change the pair."""
         st = self.state
         idx = np.nonzero((st != LOST) & ~self._astray())[0]
         if len(idx) < 2:
@@ -742,14 +744,14 @@ class TrackBank:
         if len(a) == 0:
             return None
         dx, s = self.x[a] - self.x[b], self.P[a] + self.P[b]
+        d2 = (dx * np.linalg.solve(s, dx[..., None])[..., 0]).sum(1)
+        near = np.nonzero(d2 <= self.cfg.fuse_gate_chi2)[0]  # seldom any: the density test only for these
+        if len(near) == 0:
+            return None
+        a, b, dx, s, d2 = a[near], b[near], dx[near], s[near], d2[near]
         d2_pos = (dx[:, :2] * np.linalg.solve(s[:, :2, :2], dx[:, :2, None])[..., 0]).sum(1)
         likely = np.nonzero(d2_pos + np.linalg.slogdet(2.0 * np.pi * s[:, :2, :2])[1] <= self._new_cost())[0]
-        if len(likely) == 0:
-            return None
-        a, b, dx, s = a[likely], b[likely], dx[likely], s[likely]
-        d2 = (dx * np.linalg.solve(s, dx[..., None])[..., 0]).sum(1)
-        near = np.nonzero(d2 <= self.cfg.fuse_gate_chi2)[0]
-        for n in near[np.argsort(d2[near], kind="stable")].tolist():  # closest first
+        for n in likely[np.argsort(d2[likely], kind="stable")].tolist():  # closest first
             if (int(self.ids[a[n]]), int(self.ids[b[n]])) not in self._apart:
                 return int(a[n]), int(b[n])  # a < b in bank order: a is the older id
         return None
