@@ -489,9 +489,11 @@ class TrackBank:
         s = self.P[None, :, :2, :2] + det.cov[:, None]
         nu = det.xy[:, None, :] - self.x[None, :, :2]
         d2 = (nu * np.linalg.solve(s, nu[..., None])[..., 0]).sum(-1)
-        cost = d2 + np.linalg.slogdet(2.0 * np.pi * s)[1]
         ok = (d2 <= self.cfg.gate_chi2) & self._known[det.drone] & ~self._astray()[None, :]
-        return np.where(ok, cost, FORBIDDEN)
+        cost = np.full(d2.shape, FORBIDDEN)
+        if ok.any():  # the determinants only where they count (batched slogdet works matrix by matrix)
+            cost[ok] = d2[ok] + np.linalg.slogdet(2.0 * np.pi * s[ok])[1]
+        return cost
 
     def _astray(self) -> np.ndarray:
         """(T,) alerted (confirmed or lost) tracks whose predicted position is less certain than
