@@ -150,6 +150,7 @@ The tracker draws no random numbers: the same inputs give the same tracks.
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -226,9 +227,15 @@ def cv_model(dt_s: float, q: float) -> tuple[np.ndarray, np.ndarray]:
     return f, qm
 
 
+@functools.lru_cache(maxsize=8)
+def _new_track_cost(density_per_km2: float) -> float:
+    return -2.0 * np.log(density_per_km2 * 1e-6)
+
+
 @dataclass(frozen=True)
 class TrackEvents:
-    """What one :meth:`TrackBank.step` (or :meth:`TrackBank.fuse_duplicates`) changed, as track ids."""
+    """What one :meth:`TrackBank.step` (or :meth:`TrackBank.fuse_duplicates`) changed, as track ids. An empty
+    field may be a shared read-only array."""
 
     created: np.ndarray  # (C,) new tentative tracks
     confirmed: np.ndarray  # tentative -> confirmed (a new alert)
@@ -240,19 +247,31 @@ class TrackEvents:
     det_track: np.ndarray  # (D,) id of the track each detection updated or started
 
 
+def _read_only(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
+
+
+_NO_IDS = _read_only(np.zeros(0, dtype=np.int64))
+_NO_MERGES = _read_only(np.zeros((0, 2), dtype=np.int64))
+_NO_EVENTS = TrackEvents(*[_NO_IDS] * 6, merged=_NO_MERGES, det_track=_NO_IDS)
+
+
 class _Events:
     def __init__(self, n_det: int = 0):
         self.lists = {k: [] for k in ("created", "confirmed", "lost", "reacquired", "rejected", "dropped")}
         self.merged: list[tuple[int, int]] = []
-        self.det_track = np.full(n_det, -1, dtype=np.int64)
+        self.det_track = np.full(n_det, -1, dtype=np.int64) if n_det else _NO_IDS
 
     def add(self, kind: str, ids: np.ndarray) -> None:
         self.lists[kind] += ids.tolist()
 
     def result(self) -> TrackEvents:
-        merged = np.array(self.merged, dtype=np.int64).reshape(-1, 2)
-        return TrackEvents(**{k: np.array(v, dtype=np.int64) for k, v in self.lists.items()}, merged=merged,
-                           det_track=self.det_track)
+        if not (self.merged or len(self.det_track) or any(self.lists.values())):
+            return _NO_EVENTS
+        merged = np.array(self.merged, dtype=np.int64) if self.merged else _NO_MERGES
+        return TrackEvents(**{k: np.array(v, dtype=np.int64) if v else _NO_IDS for k, v in self.lists.items()},
+                           merged=merged, det_track=self.det_track)
 
 
 @dataclass(frozen=True)
@@ -287,7 +306,7 @@ class _Detections:
         if len(drone) != d or len(visual) != d:
             raise ValueError(f"detections: {d} positions but {len(drone)} drones and {len(visual)} visual flags")
         if d == 0:
-            return _Detections(xy, cov, drone.astype(np.int64), visual, cov)
+            return _NO_DETECTIONS
         if not np.issubdtype(drone.dtype, np.integer):
             raise ValueError("detections: drone indices must be integers")
         drone = drone.astype(np.int64)
@@ -301,6 +320,11 @@ class _Detections:
         if skew.any() or (cov[:, 0, 0] <= 0).any() or (det2 <= 0).any():
             raise ValueError("detections: covariances must be symmetric positive definite")
         return _Detections(xy, cov, drone, visual, np.linalg.inv(cov))
+
+
+_NO_DETECTIONS = _Detections(*(_read_only(np.zeros((0, *shape), dtype=dtype)) for shape, dtype in
+                               (((2,), np.float64), ((2, 2), np.float64), ((), np.int64), ((), bool),
+                                ((2, 2), np.float64))))
 
 
 def _check_looks(n_drones: int, drone, xy, half_m) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -384,9 +408,10 @@ class TrackBank:
         self._known = np.concatenate([self._known, known_cols], axis=1)
 
     def _keep(self, keep: np.ndarray) -> None:
+        keep = np.flatnonzero(keep)  # take by index: cheaper than a mask per column
         for name in _COLUMNS:
-            setattr(self, name, getattr(self, name)[keep])
-        self._known = self._known[:, keep]
+            setattr(self, name, getattr(self, name).take(keep, axis=0))
+        self._known = self._known.take(keep, axis=1)
         ids = set(self.ids.tolist())
         self._apart = {pair for pair in self._apart if pair[0] in ids and pair[1] in ids}
         self._hits = {i: h for i, h in self._hits.items() if i in ids}
@@ -416,7 +441,7 @@ class TrackBank:
         drone indices, (D,) visual flags: False for a radio emitter's alert) and looks ((L,) drone indices,
         (L, 2) footprint centres, (L,) half-widths)."""
         t_s = float(t_s)
-        if not np.isfinite(t_s) or t_s < self.t_s:
+        if not math.isfinite(t_s) or t_s < self.t_s:
             raise ValueError(f"step at t = {t_s} s after t = {self.t_s} s: time must not go back (reset first)")
         det = _Detections.check(self.n_drones, det_xy, det_cov, det_drone, det_visual)
         looks = _check_looks(self.n_drones, look_drone, look_xy, look_half_m)
@@ -429,9 +454,7 @@ class TrackBank:
         self._record_looks(hits, n_old, *looks)
         self._birth(det, births, ev)
         self._mark_apart(det.drone, ev.det_track)
-        hit_now = np.zeros(len(self), dtype=bool)
-        hit_now[[k for k, _ in hits]] = True
-        self._advance(hit_now, ev)
+        self._advance(np.array(sorted({k for k, _ in hits}), dtype=np.int64), ev)
         if len(det.xy):  # without detections no track gains evidence: the last judgement stands
             self._judge(ev)
         return ev.result()
@@ -447,11 +470,14 @@ class TrackBank:
     def _predict(self, t_s: float) -> None:
         dt = t_s - self.t_s
         self.t_s = t_s
+        if dt <= 0 or len(self) == 0:
+            return
         cv = self.state != REJECTED
-        if dt <= 0 or not cv.any():
+        n_cv = np.count_nonzero(cv)
+        if n_cv == 0:
             return
         f, q = cv_model(dt, self.cfg.accel_psd_m2ps3)
-        if cv.all():
+        if n_cv == len(cv):
             cv = slice(None)  # views, not copies
         self.x[cv] = self.x[cv] @ f.T
         p = f @ self.P[cv] @ f.T + q
@@ -463,9 +489,11 @@ class TrackBank:
         s = self.P[None, :, :2, :2] + det.cov[:, None]
         nu = det.xy[:, None, :] - self.x[None, :, :2]
         d2 = (nu * np.linalg.solve(s, nu[..., None])[..., 0]).sum(-1)
-        cost = d2 + np.linalg.slogdet(2.0 * np.pi * s)[1]
         ok = (d2 <= self.cfg.gate_chi2) & self._known[det.drone] & ~self._astray()[None, :]
-        return np.where(ok, cost, FORBIDDEN)
+        cost = np.full(d2.shape, FORBIDDEN)
+        if ok.any():  # the determinants only where they count (batched slogdet works matrix by matrix)
+            cost[ok] = d2[ok] + np.linalg.slogdet(2.0 * np.pi * s[ok])[1]
+        return cost
 
     def _astray(self) -> np.ndarray:
         """(T,) alerted (confirmed or lost) tracks whose predicted position is less certain than
@@ -478,30 +506,30 @@ class TrackBank:
 
     def _new_cost(self) -> float:
         """-2 ln(beta): the cost of a detection being a new object rather than a known track."""
-        return -2.0 * np.log(self.cfg.new_track_density_per_km2 * 1e-6)
+        return _new_track_cost(self.cfg.new_track_density_per_km2)
 
-    def _associate(self, det: _Detections, ev: _Events) -> tuple[set[tuple[int, int]], list[int]]:
+    def _associate(self, det: _Detections, ev: _Events) -> tuple[set[tuple[int, int]], np.ndarray]:
         """Global nearest neighbour per drone over the tracks it knows, all gated against the prediction;
         updates the hit tracks and returns the (track, drone) hits and the detections that start new tracks."""
-        births: list[int] = []
         pairs: list[tuple[int, int]] = []  # (track, detection), in drone order
         if len(det.xy) == 0:
-            return set(), births
+            return set(), np.zeros(0, dtype=np.int64)
         cost = self._costs(det) if len(self) else np.zeros((len(det.xy), 0))
+        reach = cost < FORBIDDEN
         new_cost = self._new_cost()
-        for i in np.unique(det.drone):
+        joined = np.zeros(len(det.xy), dtype=bool)
+        for i in np.unique(det.drone[reach.any(1)]).tolist():  # the drones with a track in reach
             rows = np.nonzero(det.drone == i)[0]
-            cand = np.nonzero((cost[rows] < FORBIDDEN).any(0))[0]
-            if len(cand) == 0:  # no track in reach: every detection starts one
-                births += rows.tolist()
-                continue
+            cand = np.nonzero(reach[rows].any(0))[0]
             m = np.full((len(rows), len(cand) + len(rows)), FORBIDDEN)
             m[:, : len(cand)] = cost[np.ix_(rows, cand)]
             m[np.arange(len(rows)), len(cand) + np.arange(len(rows))] = new_cost
             r, c = linear_sum_assignment(m)
-            joined = c < len(cand)
-            births += rows[r[~joined]].tolist()
-            pairs += zip(cand[c[joined]].tolist(), rows[r[joined]].tolist(), strict=True)
+            took = c < len(cand)
+            joined[rows[r[took]]] = True
+            pairs += zip(cand[c[took]].tolist(), rows[r[took]].tolist(), strict=True)
+        by_drone = np.argsort(det.drone, kind="stable")
+        births = by_drone[~joined[by_drone]]  # in drone order, then detection order
         k, j = np.asarray(pairs, dtype=np.int64).reshape(-1, 2).T
         ev.det_track[j] = self.ids[k]
         hits = set(zip(k.tolist(), det.drone[j].tolist(), strict=True))
@@ -539,11 +567,13 @@ class TrackBank:
     def _record_looks(self, hits: set[tuple[int, int]], n_old: int, drone: np.ndarray, xy: np.ndarray,
                       half: np.ndarray) -> None:
         """One look per (track, drone) pair: the drone's footprint holds the track, or its detection hit it."""
-        pos = self.x[None, :n_old, :2]
-        inside = self._known[drone, :n_old] & (self.state[:n_old] != LOST)
-        inside &= (np.abs(pos - xy[:, None, :]) <= half[:, None, None]).all(-1)
-        li, k = np.nonzero(inside)
-        entries = hits | set(zip(k.tolist(), drone[li].tolist(), strict=True))
+        entries = hits
+        if n_old and len(drone):
+            pos = self.x[None, :n_old, :2]
+            inside = self._known[drone, :n_old] & (self.state[:n_old] != LOST)
+            inside &= (np.abs(pos - xy[:, None, :]) <= half[:, None, None]).all(-1)
+            li, k = np.nonzero(inside)
+            entries = hits | set(zip(k.tolist(), drone[li].tolist(), strict=True))
         mask = (1 << self.cfg.confirm_n) - 1
         for k, d in sorted(entries):
             hit = (k, d) in hits
@@ -553,7 +583,7 @@ class TrackBank:
             self.n_looks[k] += 1
             self.miss_run[k] = 0 if hit else self.miss_run[k] + 1
 
-    def _birth(self, det: _Detections, births: list[int], ev: _Events) -> None:
+    def _birth(self, det: _Detections, births: np.ndarray, ev: _Events) -> None:
         """Tentative tracks from unassigned detections, known only to the drone that made each."""
         j = np.asarray(births, dtype=np.int64)
         n = len(j)
@@ -563,41 +593,47 @@ class TrackBank:
         self._next_id += n
         p = np.zeros((n, 4, 4))
         p[:, :2, :2] = det.cov[j]
-        p[:, 2:, 2:] = self.cfg.init_speed_std_mps**2 * np.eye(2)
+        p[:, 2, 2] = p[:, 3, 3] = self.cfg.init_speed_std_mps**2
         a = np.zeros((n, 4, 4))
         a[:, :2, :2] = det.info[j]
         now, nan = np.full(n, self.t_s), np.full(n, np.nan)
-        cols = dict(ids=ids, x=np.hstack([det.xy[j], np.zeros((n, 2))]), P=p, state=np.full(n, TENTATIVE),
-                    first_t_s=now, confirm_t_s=nan, last_hit_t_s=now, end_t_s=nan, hist=np.ones(n), look_t_s=now,
-                    n_looks=np.ones(n), n_hits=np.ones(n), miss_run=np.zeros(n), visual=det.visual[j],
-                    moving=np.zeros(n, dtype=bool), t_ref_s=now, z_ref=det.xy[j], info_a=a, info_b=np.zeros((n, 4)))
-        cols = {k: np.asarray(v, dtype=_COLUMNS[k][1]) for k, v in cols.items()}
+        one, zero = np.ones(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
+        cols = dict(ids=ids, x=np.hstack([det.xy[j], np.zeros((n, 2))]), P=p,
+                    state=np.full(n, TENTATIVE, dtype=np.int8), first_t_s=now, confirm_t_s=nan, last_hit_t_s=now,
+                    end_t_s=nan, hist=one, look_t_s=now, n_looks=one, n_hits=one, miss_run=zero,
+                    visual=det.visual[j], moving=np.zeros(n, dtype=bool), t_ref_s=now, z_ref=det.xy[j], info_a=a,
+                    info_b=np.zeros((n, 4)))  # each in its dtype of _COLUMNS
         known = np.zeros((self.n_drones, n), dtype=bool)
         known[det.drone[j], np.arange(n)] = True
         self._append(cols, known)
-        self._hits.update({int(i): [(self.t_s, det.xy[jj], det.info[jj])] for i, jj in zip(ids, j, strict=True)})
+        new = zip(ids.tolist(), j.tolist(), strict=True)
+        self._hits.update({i: [(self.t_s, det.xy[k], det.info[k])] for i, k in new})
         ev.det_track[j] = ids
         ev.add("created", ids)
 
-    def _advance(self, hit_now: np.ndarray, ev: _Events) -> None:
-        """Reacquire, lose and drop by hits, misses and time."""
+    def _advance(self, hit: np.ndarray, ev: _Events) -> None:
+        """Reacquire (tracks ``hit`` now, bank order), lose and drop by hits, misses and time."""
         c, t, st = self.cfg, self.t_s, self.state
-        back = (st == LOST) & hit_now
-        if back.any():
+        if len(st) == 0:
+            return
+        back = hit[st[hit] == LOST]
+        if len(back):
             st[back] = CONFIRMED
             self.end_t_s[back] = np.nan
             ev.add("reacquired", self.ids[back])
         missed = self.miss_run >= c.lost_misses
-        stale = missed | (t - self.last_hit_t_s > c.lost_after_s)
+        unseen_s = t - self.last_hit_t_s
+        stale = missed | (unseen_s > c.lost_after_s)
         lose = (st == CONFIRMED) & stale
         if lose.any():
             st[lose] = LOST
             self.end_t_s[lose] = t
             ev.add("lost", self.ids[lose])
         since = t - np.fmax(self.last_hit_t_s, self.end_t_s)  # fmax skips the NaN of tracks not ended
-        weak = (self.n_hits < c.confirm_m) & (t - self.last_hit_t_s > c.tentative_coast_s)
-        drop = ((st == TENTATIVE) & (stale | weak)) | ((st == REJECTED) & missed)
-        drop |= ((st == LOST) | (st == REJECTED)) & (since > c.retain_s)
+        weak = (self.n_hits < c.confirm_m) & (unseen_s > c.tentative_coast_s)
+        rejected = st == REJECTED
+        drop = ((st == TENTATIVE) & (stale | weak)) | (rejected & missed)
+        drop |= ((st == LOST) | rejected) & (since > c.retain_s)
         if drop.any():
             ev.add("dropped", self.ids[drop])
             self._keep(~drop)
@@ -641,7 +677,8 @@ class TrackBank:
         c, st = self.cfg, self.state
         tent = (st == TENTATIVE) & (self.last_hit_t_s > self.first_t_s)  # hits at two or more times
         fresh = [k for k in np.nonzero(tent)[0].tolist() if int(self.ids[k]) in self._dirty and not self.moving[k]]
-        self.moving[fresh] = [self.robust_motion(int(self.ids[k])) >= c.motion_gate_chi2 for k in fresh]
+        if fresh:
+            self.moving[fresh] = [self.robust_motion(int(self.ids[k])) >= c.motion_gate_chi2 for k in fresh]
         ok = (self._recent_hits() >= c.confirm_m) & self.visual & (self.moving | (not c.reject_static))
         confirm = (st == TENTATIVE) & ok
         if confirm.any():
@@ -693,32 +730,33 @@ class TrackBank:
         return ev.result()
 
     def _duplicate_pair(self) -> tuple[int, int] | None:
-        """(older, newer) bank indices of the closest fusable pair within the gate, or None."""
+        """(older, newer) bank indices of the closest fusable pair within the gate, or None. The gate comes
+        before the density test and the frame test (``_apart``): few pairs pass it. Each pair's numbers are
+        those of the full set's (batched linalg works matrix by matrix), so the order of the tests does not
+        change the pair."""
         st = self.state
         idx = np.nonzero((st != LOST) & ~self._astray())[0]
         if len(idx) < 2:
             return None
         k = self._known[:, idx]
-        i, j = np.nonzero(k.T @ k)  # a drone knows both (bool matmul), row by row
+        rejected = st[idx] == REJECTED
+        i, j = np.nonzero((k.T @ k) & (rejected[:, None] == rejected))  # a drone knows both, of one kind
         upper = i < j
         a, b = idx[i[upper]], idx[j[upper]]
-        ok = (st[a] == REJECTED) == (st[b] == REJECTED)
-        ok &= np.array([pair not in self._apart for pair in zip(self.ids[a].tolist(), self.ids[b].tolist(),
-                                                                 strict=True)], dtype=bool)
-        a, b = a[ok], b[ok]
         if len(a) == 0:
             return None
         dx, s = self.x[a] - self.x[b], self.P[a] + self.P[b]
-        d2_pos = (dx[:, :2] * np.linalg.solve(s[:, :2, :2], dx[:, :2, None])[..., 0]).sum(1)
-        likely = d2_pos + np.linalg.slogdet(2.0 * np.pi * s[:, :2, :2])[1] <= self._new_cost()
-        if not likely.any():
-            return None
-        a, b, dx, s = a[likely], b[likely], dx[likely], s[likely]
         d2 = (dx * np.linalg.solve(s, dx[..., None])[..., 0]).sum(1)
-        best = int(np.argmin(d2))
-        if d2[best] > self.cfg.fuse_gate_chi2:
+        near = np.nonzero(d2 <= self.cfg.fuse_gate_chi2)[0]  # seldom any: the density test only for these
+        if len(near) == 0:
             return None
-        return int(a[best]), int(b[best])  # a < b in bank order: a is the older id
+        a, b, dx, s, d2 = a[near], b[near], dx[near], s[near], d2[near]
+        d2_pos = (dx[:, :2] * np.linalg.solve(s[:, :2, :2], dx[:, :2, None])[..., 0]).sum(1)
+        likely = np.nonzero(d2_pos + np.linalg.slogdet(2.0 * np.pi * s[:, :2, :2])[1] <= self._new_cost())[0]
+        for n in likely[np.argsort(d2[likely], kind="stable")].tolist():  # closest first
+            if (int(self.ids[a[n]]), int(self.ids[b[n]])) not in self._apart:
+                return int(a[n]), int(b[n])  # a < b in bank order: a is the older id
+        return None
 
     def _fuse(self, a: int, b: int) -> None:
         """Track b into track a (see :meth:`fuse_duplicates`)."""
