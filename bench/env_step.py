@@ -1,6 +1,6 @@
 """Env step throughput with random actions: bordertwin vs PettingZoo MPE simple_spread.
 
-    .venv/bin/python bench/env_step.py [--steps 300] [--sizes 10,50,200,500] [--worlds 16]
+    .venv/bin/python bench/env_step.py [--steps 300] [--sizes 10,50,200,500] [--worlds 16] [--rounds 1]
 
 Prints env steps/s and agent-steps/s per swarm size on ``normal``: the PettingZoo env (one
 world) and the batched twin (``twin.vector.BatchEnv``, ``--worlds`` K worlds stepped as one,
@@ -9,7 +9,9 @@ dense actions, agent-steps counted over all K worlds); then the same for MPE
 and the cost-per-agent-step growth from 50 to the largest size.
 Actions are pre-drawn so the sampling cost is not timed. Single process. The env
 flies the analytic sensor unless ``--sensor camera`` (bench/camera.py measures the
-camera path against it).
+camera path against it). ``--rounds R`` measures every row R times, one round of all rows
+after another, and reports each row's median: on a shared machine whose speed drifts, the
+reference and the twin are then timed through the same spells.
 """
 
 from __future__ import annotations
@@ -75,6 +77,21 @@ def mpe_simple_spread():
     sys.exit("bench/env_step.py: mpe2 has neither simple_spread_v4 nor simple_spread_v3")
 
 
+def measure(args, sizes: list[int], spread, version: str) -> list[tuple[str, int, float, float]]:
+    """One round of every row: (name, N, steps/s, agent-steps/s)."""
+    rows = []
+    for n in sizes:
+        env = twin.make_env(args.scenario, n_drones=n, max_steps=10**6, **{"sensor.kind": args.sensor})
+        rows.append((f"bordertwin {args.scenario}", n, *time_env(env, args.steps)))
+        if args.worlds > 0:
+            batch_steps = max(10, args.steps // args.worlds)
+            rows.append((f"batched K={args.worlds}", n, *time_batch(env.scenario, args.worlds, batch_steps)))
+    for n in (10, 50):
+        env = spread.parallel_env(N=n, max_cycles=10**6, continuous_actions=True)
+        rows.append((f"mpe2 {version}", n, *time_env(env, max(30, args.steps // (n // 10)))))
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=300)
@@ -84,19 +101,16 @@ def main() -> None:
     ap.add_argument("--sensor", choices=("analytic", "camera"), default="analytic",
                     help="sensor.kind (default analytic: the physics, comms and bookkeeping cost; "
                          "bench/camera.py measures the camera)")
+    ap.add_argument("--rounds", type=int, default=1, help="measure every row this many times, rounds interleaved; "
+                                                          "each row's median is reported")
     args = ap.parse_args()
+    if args.rounds < 1:
+        ap.error(f"--rounds must be at least 1, not {args.rounds}")
     sizes = [int(s) for s in args.sizes.split(",")]
-    rows = []
-    for n in sizes:
-        env = twin.make_env(args.scenario, n_drones=n, max_steps=10**6, **{"sensor.kind": args.sensor})
-        rows.append((f"bordertwin {args.scenario}", n, *time_env(env, args.steps)))
-        if args.worlds > 0:
-            batch_steps = max(10, args.steps // args.worlds)
-            rows.append((f"batched K={args.worlds}", n, *time_batch(env.scenario, args.worlds, batch_steps)))
     spread, version = mpe_simple_spread()
-    for n in (10, 50):
-        env = spread.parallel_env(N=n, max_cycles=10**6, continuous_actions=True)
-        rows.append((f"mpe2 {version}", n, *time_env(env, max(30, args.steps // (n // 10)))))
+    runs = [measure(args, sizes, spread, version) for _ in range(args.rounds)]
+    rows = [(name, n, float(np.median([r[i][2] for r in runs])), float(np.median([r[i][3] for r in runs])))
+            for i, (name, n, _, _) in enumerate(runs[0])]
     print(f"{'env':<22}{'N':>5}{'steps/s':>12}{'agent-steps/s':>16}{'us/agent-step':>15}")
     for name, n, sps, asps in rows:
         print(f"{name:<22}{n:>5}{sps:>12.1f}{asps:>16.0f}{1e6 / asps:>15.1f}")
