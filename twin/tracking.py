@@ -598,11 +598,11 @@ class TrackBank:
         a[:, :2, :2] = det.info[j]
         now, nan = np.full(n, self.t_s), np.full(n, np.nan)
         one, zero = np.ones(n, dtype=np.int64), np.zeros(n, dtype=np.int64)
-        cols = dict(ids=ids, x=np.hstack([det.xy[j], np.zeros((n, 2))]), P=p,
-                    state=np.full(n, TENTATIVE, dtype=np.int8), first_t_s=now, confirm_t_s=nan, last_hit_t_s=now,
-                    end_t_s=nan, hist=one, look_t_s=now, n_looks=one, n_hits=one, miss_run=zero,
-                    visual=det.visual[j], moving=np.zeros(n, dtype=bool), t_ref_s=now, z_ref=det.xy[j], info_a=a,
-                    info_b=np.zeros((n, 4)))  # each in its dtype of _COLUMNS
+        cols = dict(ids=ids, x=np.hstack([det.xy[j], np.zeros((n, 2))]), P=p, state=np.full(n, TENTATIVE),
+                    first_t_s=now, confirm_t_s=nan, last_hit_t_s=now, end_t_s=nan, hist=one, look_t_s=now,
+                    n_looks=one, n_hits=one, miss_run=zero, visual=det.visual[j], moving=np.zeros(n, dtype=bool),
+                    t_ref_s=now, z_ref=det.xy[j], info_a=a, info_b=np.zeros((n, 4)))
+        cols = {k: np.asarray(v, dtype=_COLUMNS[k][1]) for k, v in cols.items()}  # no copy where it already is
         known = np.zeros((self.n_drones, n), dtype=bool)
         known[det.drone[j], np.arange(n)] = True
         self._append(cols, known)
