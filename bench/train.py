@@ -11,10 +11,17 @@ gives agent-steps/s over the whole call (worker start-up included; with ``--step
 large enough it is a small share) at each swarm size.
 
 Time-to-baseline (``--run``): the best baseline's coverage on a full ``normal``
-episode (seeds ``--seeds``) against the run's training episodes on that
-scenario (TensorBoard ``train/coverage_pct`` of the stage named ``normal`` or
-``wind``, both plain ``normal``), with the wall-clock time since the run
-started at which the mean of the last 4 training episodes first exceeded it.
+episode, flown with the run's own scenario settings (its ``--set`` overrides: the
+same sensor), against the run on that scenario, read two ways:
+
+* its training episodes (TensorBoard ``train/coverage_pct`` of the stage named
+  ``normal`` or ``wind``, both plain ``normal``; sampled actions): the wall-clock
+  time since the run started at which the mean of the last 4 first exceeded the
+  baseline on seeds ``--seeds``;
+* its evaluation episodes (``eval/coverage_pct``, written every ``--eval-every``
+  agent-steps: the deterministic policy on the run's evaluation seed): the time of
+  the first that exceeded the baseline flown on that same seed. Their time is
+  part of the run's wall clock.
 """
 
 from __future__ import annotations
@@ -52,7 +59,18 @@ def throughput(algo: str, n: int, steps: int, seed: int = 0, envs: int | None = 
 COVERAGE_FIRST = {"idleness": {"entry_weight": 0.0, "flight.weather_agl": False}}
 
 
-def baseline_coverage(names: list[str], seeds: list[int]) -> dict[str, float]:
+def run_settings(run_dir: Path) -> tuple[dict, int]:
+    """The scenario overrides a run trained with (its ``--set``, sensor, swarm size and episode
+    length) and its evaluation seed, from its last checkpoint."""
+    from agents import checkpoint
+    from agents.experiment import split_config
+
+    data = checkpoint.load(run_dir / "checkpoints" / "last.pt")
+    exp, _ = split_config(data["config"], importlib.import_module(f"agents.{data['algo']}").Learner.Config)
+    return exp.scenario_overrides(), exp.eval_seed
+
+
+def baseline_coverage(names: list[str], seeds: list[int], overrides: dict | None = None) -> dict[str, float]:
     import twin
     from agents import PolicyError, make_policy
     from agents.episode import run_episode
@@ -62,7 +80,7 @@ def baseline_coverage(names: list[str], seeds: list[int]) -> dict[str, float]:
     for name in names:
         vals = []
         for s in seeds:
-            env = twin.make_env("normal")
+            env = twin.make_env("normal", **(overrides or {}))
             try:
                 pol = make_policy(name, env)
             except PolicyError:
@@ -74,18 +92,23 @@ def baseline_coverage(names: list[str], seeds: list[int]) -> dict[str, float]:
     return out
 
 
-def time_to_target(run_dir: Path, target: float) -> tuple[float | None, float, float]:
-    """(seconds to exceed target or None, best 4-episode mean, run wall seconds) from TensorBoard."""
+def _scalars(run_dir: Path):
+    """A run's TensorBoard scalars (an EventAccumulator) and its first and last wall-clock stamps."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
     tb = next((run_dir / "tb").iterdir())
     ea = EventAccumulator(str(tb), size_guidance={"scalars": 0})
     ea.Reload()
+    stamps = [e.wall_time for e in ea.Scalars("charts/agent_steps_per_s")]
+    return ea, min(stamps), max(stamps)
+
+
+def time_to_target(run_dir: Path, target: float) -> tuple[float | None, float, float]:
+    """(seconds to exceed target or None, best 4-episode mean, run wall seconds) from TensorBoard."""
+    ea, start, end = _scalars(run_dir)
     has_stage = "curriculum/stage" in ea.Tags()["scalars"]
     stage = {e.step: e.value for e in ea.Scalars("curriculum/stage")} if has_stage else {}
     cov = ea.Scalars("train/coverage_pct")
-    start = min(e.wall_time for e in ea.Scalars("charts/agent_steps_per_s"))
-    end = max(e.wall_time for e in ea.Scalars("charts/agent_steps_per_s"))
     from agents import checkpoint
 
     names = checkpoint.load(run_dir / "checkpoints" / "last.pt")["extra"]["schedule"]["stage_names"]
@@ -106,6 +129,15 @@ def time_to_target(run_dir: Path, target: float) -> tuple[float | None, float, f
         if hit is None and m > target:
             hit = eps[i].wall_time - start
     return hit, best, end - start
+
+
+def eval_curve(run_dir: Path) -> list[tuple[float, int, float]]:
+    """The run's evaluation episodes as (seconds since the run started, agent-step, coverage %);
+    empty for a run without them."""
+    ea, start, _ = _scalars(run_dir)
+    if "eval/coverage_pct" not in ea.Tags()["scalars"]:
+        return []
+    return [(e.wall_time - start, e.step, e.value) for e in ea.Scalars("eval/coverage_pct")]
 
 
 def plot_run(run_dir: Path, png: Path, baselines: dict[str, float] | None = None) -> None:
@@ -171,23 +203,41 @@ def main() -> None:
                         where = "workers" if sub else "inline"
                         print(f"| {algo} | {n} | {e or 'default'} | {where} | {rate:,.0f} |", flush=True)
     if args.run is not None:
-        seeds = [int(s) for s in args.seeds.split(",")]
-        base = baseline_coverage(args.baselines.split(","), seeds)
-        for k, v in base.items():
-            print(f"baseline {k}: coverage {v:.1f} % on normal (1200 steps, seeds {seeds})")
-        if args.plot:
-            plot_run(args.run, args.plot, base)
-        best = max(base, key=base.get)
-        hit, got, wall = time_to_target(args.run, base[best])
-        if not np.isfinite(got):
-            print(f"{args.run}: fewer than 4 training episodes on a 'normal' or 'wind' stage (a curriculum "
-                  f"run spends its time in its last stage); no time-to-baseline from its curves")
-        elif hit is None:
-            print(f"{args.run}: best 4-episode mean training coverage on normal {got:.1f} %; "
-                  f"never exceeded {best}'s {base[best]:.1f} % in {wall / 60:.1f} min of training")
-        else:
-            print(f"{args.run}: exceeded {best}'s {base[best]:.1f} % after {hit / 60:.1f} min (best {got:.1f} %)")
+        report_run(args.run, args.baselines.split(","), [int(s) for s in args.seeds.split(",")], args.plot)
 
+
+def report_run(run: Path, names: list[str], seeds: list[int], plot: Path | None) -> None:
+    """Print a run's time to the best baseline's coverage, from its training and its evaluation episodes."""
+    overrides, eval_seed = run_settings(run)
+    sets = " ".join(f"{k}={v}" for k, v in overrides.items()) or "none"
+    base = baseline_coverage(names, seeds, overrides)
+    for k, v in base.items():
+        print(f"baseline {k}: coverage {v:.1f} % on normal (seeds {seeds}; the run's settings: {sets})")
+    if plot:
+        plot_run(run, plot, base)
+    best = max(base, key=base.get)
+    hit, got, wall = time_to_target(run, base[best])
+    if not np.isfinite(got):
+        print(f"{run}: fewer than 4 training episodes on a 'normal' or 'wind' stage (a curriculum "
+              f"run spends its time in its last stage); no time-to-baseline from its curves")
+    elif hit is None:
+        print(f"{run}: best 4-episode mean training coverage on normal {got:.1f} %; "
+              f"never exceeded {best}'s {base[best]:.1f} % in {wall / 60:.1f} min of training")
+    else:
+        print(f"{run}: training episodes exceeded {best}'s {base[best]:.1f} % after {hit / 60:.1f} min "
+              f"(best 4-episode mean {got:.1f} %)")
+    evals = eval_curve(run)
+    if not evals:
+        return
+    bar = baseline_coverage([best], [eval_seed], overrides)[best]
+    print(f"deterministic evaluation episodes (seed {eval_seed}; {best} on that seed: {bar:.1f} %):")
+    print("| min | agent-steps | coverage % | above |")
+    print("| ---: | ---: | ---: | --- |")
+    for t, step, cov in evals:
+        print(f"| {t / 60:.1f} | {step:,} | {cov:.1f} | {'yes' if cov > bar else 'no'} |")
+    first = next((e for e in evals if e[2] > bar), None)
+    print(f"{run}: " + (f"an evaluation episode first exceeded {best}'s {bar:.1f} % after {first[0] / 60:.1f} min"
+                        if first else f"no evaluation episode exceeded {best}'s {bar:.1f} %"))
 
 if __name__ == "__main__":
     main()
