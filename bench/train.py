@@ -32,6 +32,7 @@ import importlib
 import tempfile
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -59,14 +60,36 @@ def throughput(algo: str, n: int, steps: int, seed: int = 0, envs: int | None = 
 COVERAGE_FIRST = {"idleness": {"entry_weight": 0.0, "flight.weather_agl": False}}
 
 
-def run_settings(run_dir: Path) -> tuple[dict, int]:
-    """The scenario overrides a run trained with (its ``--set``, sensor, swarm size and episode
-    length) and its evaluation seed, from its last checkpoint."""
+class RunLog(NamedTuple):
+    """What ``--run`` reads of a run folder, read once: its TensorBoard scalars, their first and
+    last wall-clock stamps, the TensorBoard run's name and the run's last checkpoint."""
+
+    ea: object
+    start: float
+    end: float
+    name: str
+    ckpt: dict
+
+
+def read_run(run_dir: Path) -> RunLog:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
     from agents import checkpoint
+
+    tb = next((run_dir / "tb").iterdir())
+    ea = EventAccumulator(str(tb), size_guidance={"scalars": 0})
+    ea.Reload()
+    stamps = [e.wall_time for e in ea.Scalars("charts/agent_steps_per_s")]
+    return RunLog(ea, min(stamps), max(stamps), tb.name, checkpoint.load(run_dir / "checkpoints" / "last.pt"))
+
+
+def run_settings(log: RunLog) -> tuple[dict, int]:
+    """The scenario overrides a run trained with (its ``--set``, sensor, swarm size and episode
+    length) and its evaluation seed."""
     from agents.experiment import split_config
 
-    data = checkpoint.load(run_dir / "checkpoints" / "last.pt")
-    exp, _ = split_config(data["config"], importlib.import_module(f"agents.{data['algo']}").Learner.Config)
+    algo = importlib.import_module(f"agents.{log.ckpt['algo']}")
+    exp, _ = split_config(log.ckpt["config"], algo.Learner.Config)
     return exp.scenario_overrides(), exp.eval_seed
 
 
@@ -92,26 +115,13 @@ def baseline_coverage(names: list[str], seeds: list[int], overrides: dict | None
     return out
 
 
-def _scalars(run_dir: Path):
-    """A run's TensorBoard scalars (an EventAccumulator) and its first and last wall-clock stamps."""
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-
-    tb = next((run_dir / "tb").iterdir())
-    ea = EventAccumulator(str(tb), size_guidance={"scalars": 0})
-    ea.Reload()
-    stamps = [e.wall_time for e in ea.Scalars("charts/agent_steps_per_s")]
-    return ea, min(stamps), max(stamps)
-
-
-def time_to_target(run_dir: Path, target: float) -> tuple[float | None, float, float]:
+def time_to_target(log: RunLog, target: float) -> tuple[float | None, float, float]:
     """(seconds to exceed target or None, best 4-episode mean, run wall seconds) from TensorBoard."""
-    ea, start, end = _scalars(run_dir)
+    ea, start, end = log.ea, log.start, log.end
     has_stage = "curriculum/stage" in ea.Tags()["scalars"]
     stage = {e.step: e.value for e in ea.Scalars("curriculum/stage")} if has_stage else {}
     cov = ea.Scalars("train/coverage_pct")
-    from agents import checkpoint
-
-    names = checkpoint.load(run_dir / "checkpoints" / "last.pt")["extra"]["schedule"]["stage_names"]
+    names = log.ckpt["extra"]["schedule"]["stage_names"]
     keep = [i for i, s in enumerate(names) if s in ("normal", "wind")]
     steps = sorted(stage)
 
@@ -131,26 +141,22 @@ def time_to_target(run_dir: Path, target: float) -> tuple[float | None, float, f
     return hit, best, end - start
 
 
-def eval_curve(run_dir: Path) -> list[tuple[float, int, float]]:
+def eval_curve(log: RunLog) -> list[tuple[float, int, float]]:
     """The run's evaluation episodes as (seconds since the run started, agent-step, coverage %);
     empty for a run without them."""
-    ea, start, _ = _scalars(run_dir)
-    if "eval/coverage_pct" not in ea.Tags()["scalars"]:
+    if "eval/coverage_pct" not in log.ea.Tags()["scalars"]:
         return []
-    return [(e.wall_time - start, e.step, e.value) for e in ea.Scalars("eval/coverage_pct")]
+    return [(e.wall_time - log.start, e.step, e.value) for e in log.ea.Scalars("eval/coverage_pct")]
 
 
-def plot_run(run_dir: Path, png: Path, baselines: dict[str, float] | None = None) -> None:
+def plot_run(log: RunLog, png: Path, baselines: dict[str, float] | None = None) -> None:
     """Training curves of a run (coverage, reward per drone, stage) against agent-steps, to a PNG."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    tb = next((run_dir / "tb").iterdir())
-    ea = EventAccumulator(str(tb), size_guidance={"scalars": 0})
-    ea.Reload()
+    ea = log.ea
     tags = ea.Tags()["scalars"]
     fig, axes = plt.subplots(3, 1, figsize=(8, 9), sharex=True)
     for ax, tag, label in ((axes[0], "train/coverage_pct", "coverage % (training episodes)"),
@@ -169,7 +175,7 @@ def plot_run(run_dir: Path, png: Path, baselines: dict[str, float] | None = None
         axes[0].text(0, v, f" {name} on normal", va="bottom", fontsize=8, color="gray")
     axes[0].legend(loc="lower right", fontsize=8)
     axes[2].set_xlabel("agent-steps")
-    fig.suptitle(f"{tb.name}")
+    fig.suptitle(log.name)
     fig.tight_layout()
     png.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(png, dpi=110)
@@ -208,15 +214,16 @@ def main() -> None:
 
 def report_run(run: Path, names: list[str], seeds: list[int], plot: Path | None) -> None:
     """Print a run's time to the best baseline's coverage, from its training and its evaluation episodes."""
-    overrides, eval_seed = run_settings(run)
+    log = read_run(run)
+    overrides, eval_seed = run_settings(log)
     sets = " ".join(f"{k}={v}" for k, v in overrides.items()) or "none"
     base = baseline_coverage(names, seeds, overrides)
     for k, v in base.items():
         print(f"baseline {k}: coverage {v:.1f} % on normal (seeds {seeds}; the run's settings: {sets})")
     if plot:
-        plot_run(run, plot, base)
+        plot_run(log, plot, base)
     best = max(base, key=base.get)
-    hit, got, wall = time_to_target(run, base[best])
+    hit, got, wall = time_to_target(log, base[best])
     if not np.isfinite(got):
         print(f"{run}: fewer than 4 training episodes on a 'normal' or 'wind' stage (a curriculum "
               f"run spends its time in its last stage); no time-to-baseline from its curves")
@@ -226,7 +233,7 @@ def report_run(run: Path, names: list[str], seeds: list[int], plot: Path | None)
     else:
         print(f"{run}: training episodes exceeded {best}'s {base[best]:.1f} % after {hit / 60:.1f} min "
               f"(best 4-episode mean {got:.1f} %)")
-    evals = eval_curve(run)
+    evals = eval_curve(log)
     if not evals:
         return
     bar = baseline_coverage([best], [eval_seed], overrides)[best]
