@@ -10,8 +10,12 @@
 
 The copies are the worlds of a :class:`twin.vector.BatchEnv` (stepped as one batch: the
 physics, energy and autopilot run once for all E x N drones), inline, or with
-``subprocess=True`` split over one worker process per core, each stepping its slice as one
-batch. Each copy has a fixed swarm size N, so per-agent data is a dense (E, N, ...) array:
+``subprocess=True`` split into one share per core: this process steps the first share as one
+batch while a worker process steps each of the others. Both sides poll the pipe for a while
+(:data:`SPIN_S`) before they block on it: a core left to sleep between two steps steps its batch
+25-40 % slower after it wakes (docs/benchmarks.md, stop 36).
+
+Each copy has a fixed swarm size N, so per-agent data is a dense (E, N, ...) array:
 ``alive[e, i]`` says drone i is flying (its row of ``obs`` is real); ``acted[e, i]`` that
 it was flying before this step. ``terminated[e, i]``: drone i was lost this step (a true
 end, nothing to bootstrap from); ``truncated[e, i]``: the episode hit its time limit
@@ -38,6 +42,7 @@ from __future__ import annotations
 import multiprocessing as mp
 import numbers
 import os
+import time
 import traceback
 from typing import NamedTuple
 
@@ -83,6 +88,19 @@ class VecStep(NamedTuple):
         return self.acted & ~self.terminated
 
 
+SPIN_S = 0.02
+"""seconds a process waiting on an env pipe polls it before it blocks (the wait between two
+steps of a rollout is a few milliseconds; a longer one, such as a learner's update, then sleeps)"""
+
+
+def _recv(conn, spin_s: float = SPIN_S):
+    """The next message on ``conn``, polled for up to ``spin_s`` before a blocking read."""
+    end = time.perf_counter() + spin_s
+    while not conn.poll() and time.perf_counter() < end:
+        pass
+    return conn.recv()
+
+
 def _worker(conn, scenario, seeds, discrete):
     import torch
 
@@ -94,7 +112,7 @@ def _worker(conn, scenario, seeds, discrete):
         return
     conn.send(("ok", None))
     while True:
-        cmd, arg = conn.recv()
+        cmd, arg = _recv(conn)
         if cmd == "close":
             conn.close()
             return
@@ -117,7 +135,8 @@ def per_copy(scenario, n_envs: int, where: str) -> list | None:
 
 class VecEnv:
     """``n_envs`` copies of one scenario (or a list of one per copy: domain randomization, all
-    sharing :data:`twin.world.BATCH_SHARED`); ``subprocess=True`` steps them in worker processes."""
+    sharing :data:`twin.world.BATCH_SHARED`); ``subprocess=True`` steps all shares of them but the
+    first in worker processes, one per core."""
 
     def __init__(self, scenario, n_envs: int, seed: int, discrete: bool = False, subprocess: bool = False,
                  copy_offset: int = 0):
@@ -141,21 +160,28 @@ class VecEnv:
         self.state_dim = probe.state_dim
         self.scenario = probe.scenario
         self.subprocess = subprocess
-        self.conns, self.procs, self.batch = [], [], None
-        if subprocess:
+        self.conns, self.procs = [], []
+        n_shares = min(n_envs, os.cpu_count() or 1) if subprocess else 1
+        self._slices = np.array_split(np.arange(n_envs), n_shares)
+        own = self._slices[0]
+        self._own = slice(0, len(own))
+        if n_shares > 1:
             self._start_workers(seeds, discrete)
-        else:
-            self.batch = BatchEnv(self.scenarios or probe.scenario, seeds, discrete)
+        try:
+            self.batch = BatchEnv([self.scenarios[i] for i in own] if self.scenarios else probe.scenario,
+                                  [seeds[i] for i in own], discrete)
+            self._gather()  # every worker has built its batch
+        except BaseException:
+            self.close()
+            raise
 
     def _start_workers(self, seeds, discrete) -> None:
-        """One worker process per core (at most one per copy), each stepping its slice of the
-        copies as one batch."""
+        """One worker process for each share of the copies but the first (this process steps that
+        one), each stepping its share as one batch."""
         for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
             os.environ.setdefault(var, "1")  # inherited by the workers: one BLAS thread each
         ctx = mp.get_context("spawn")
-        n_workers = min(len(seeds), os.cpu_count() or 1)
-        self._slices = np.array_split(np.arange(len(seeds)), n_workers)
-        for sl in self._slices:
+        for sl in self._slices[1:]:
             parent, child = ctx.Pipe()
             scenario = [self.scenarios[i] for i in sl] if self.scenarios else self.scenario
             p = ctx.Process(target=_worker, args=(child, scenario, [seeds[i] for i in sl], discrete), daemon=True)
@@ -163,13 +189,12 @@ class VecEnv:
             child.close()
             self.conns.append(parent)
             self.procs.append(p)
-        self._gather()
 
     def _gather(self) -> list:
         out = []
         for k, c in enumerate(self.conns):
             try:
-                status, payload = c.recv()
+                status, payload = _recv(c)
             except EOFError:
                 raise WorkerError(f"env worker {k} died (exit code {self.procs[k].exitcode})") from None
             if status == "error":
@@ -177,13 +202,20 @@ class VecEnv:
             out.append(payload)
         return out
 
+    def _run(self, cmd: str, actions: np.ndarray | None = None) -> list:
+        """``cmd`` ("reset" or "step") on every share: the workers' first, then this process's;
+        the results in copy order. The workers' answers are read even if this process's share raised."""
+        for c, sl in zip(self.conns, self._slices[1:], strict=True):
+            c.send((cmd, None if actions is None else actions[sl]))
+        try:
+            own = self.batch.reset() if cmd == "reset" else self.batch.step(actions[self._own])
+        finally:
+            rest = self._gather()
+        return [own, *rest]
+
     def reset(self):
-        if self.batch is not None:
-            out = self.batch.reset()
-        else:
-            for c in self.conns:
-                c.send(("reset", None))
-            out = tuple(np.concatenate(x) for x in zip(*self._gather(), strict=True))
+        parts = self._run("reset")
+        out = parts[0] if len(parts) == 1 else tuple(np.concatenate(x) for x in zip(*parts, strict=True))
         self._alive = out[1]
         return out
 
@@ -212,13 +244,8 @@ class VecEnv:
         return a
 
     def step(self, actions: np.ndarray) -> VecStep:
-        actions = self._checked_actions(actions)
-        if self.batch is not None:
-            st = VecStep.of_batch(self.batch.step(actions))
-        else:
-            for c, sl in zip(self.conns, self._slices, strict=True):
-                c.send(("step", actions[sl]))
-            st = VecStep.concat([VecStep.of_batch(r) for r in self._gather()])
+        parts = [VecStep.of_batch(r) for r in self._run("step", self._checked_actions(actions))]
+        st = parts[0] if len(parts) == 1 else VecStep.concat(parts)
         self._alive = st.alive
         return st
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 
 import numpy as np
 import pytest
@@ -267,7 +268,9 @@ def test_subprocess_rollouts_match_inline():
 def test_a_failing_env_worker_raises_its_traceback_instead_of_hanging():
     from agents.vec import WorkerError
 
-    vec = VecEnv(tiny_scenario(), 1, seed=0, subprocess=True)
+    if (os.cpu_count() or 1) < 2:
+        pytest.skip("one core: VecEnv steps every copy in this process")
+    vec = VecEnv(tiny_scenario(), 2, seed=0, subprocess=True)  # copy 0 here, copy 1 in worker 0
     procs = list(vec.procs)
     try:
         vec.reset()
