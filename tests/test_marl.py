@@ -282,6 +282,34 @@ def test_a_failing_env_worker_raises_its_traceback_instead_of_hanging():
     assert procs and not any(p.is_alive() for p in procs)
 
 
+def test_a_share_raising_in_this_process_leaves_the_workers_in_step():
+    """This process steps the first share itself; when that raises, the workers' answers are still
+    read, so the next call gets its own answers, not the last one's."""
+    if (os.cpu_count() or 1) < 2:
+        pytest.skip("one core: VecEnv steps every copy in this process")
+    sc, zero, one = tiny_scenario(), np.zeros((2, 3, 5), np.float32), np.zeros((1, 3, 5), np.float32)
+    vec = VecEnv(sc, 2, seed=4, subprocess=True)
+    refs = [VecEnv(sc, 1, seed=4, copy_offset=k) for k in (0, 1)]  # copy 0 and copy 1 alone
+    try:
+        vec.reset()
+        vec.step(zero)
+        for ref in refs:
+            ref.reset()
+            ref.step(one)
+        real = vec.batch.step
+        vec.batch.step = lambda a: (_ for _ in ()).throw(RuntimeError("share 0 broke"))
+        with pytest.raises(RuntimeError, match="share 0 broke"):
+            vec.step(zero)  # worker 0 moved copy 1 on; copy 0 did not
+        vec.batch.step = real
+        refs[1].step(one)
+        got, want = vec.step(zero), [ref.step(one) for ref in refs]
+        for k in (0, 1):
+            for x, y in zip(got[:8], want[k][:8], strict=True):
+                np.testing.assert_array_equal(x[k], y[0])
+    finally:
+        vec.close()
+
+
 def test_vec_keeps_time_limits_apart_from_deaths_with_the_real_final_observation():
     sc = twin.apply_overrides(tiny_scenario(), max_steps=5)
     vec = VecEnv(sc, 2, seed=0)
