@@ -26,6 +26,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/env_step.py
 	$(BIN)/python bench/record.py
 	$(BIN)/python bench/camera.py --steps 100
+	$(BIN)/python bench/vec_env.py
 
 golden: $(STAMP)
 	$(BIN)/python -m tests.golden.regenerate
