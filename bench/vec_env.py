@@ -60,7 +60,7 @@ def time_vec(sc, n_envs: int, subprocess: bool, steps: int, gap_s: float) -> flo
 
 def time_pause(sc, k: int, steps: int, pause: str, gap_s: float) -> float:
     """ms a step of one K-world batch, each step after a pause: none, a sleep or a busy wait of ``gap_s``."""
-    env = BatchEnv(sc, [int(s) for s in np.random.SeedSequence(0).generate_state(k)])
+    env = BatchEnv(sc, list(range(k)))
     env.reset()
     pre = np.random.default_rng(0).uniform(-1, 1, (steps + 10, k, env.n, 5)).astype(np.float32)
     for s in range(10):
