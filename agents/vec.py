@@ -13,7 +13,7 @@ physics, energy and autopilot run once for all E x N drones), inline, or with
 ``subprocess=True`` split into one share per core: this process steps the first share as one
 batch while a worker process steps each of the others. Both sides poll the pipe for a while
 (:data:`SPIN_S`) before they block on it: a core left to sleep between two steps steps its batch
-25-40 % slower after it wakes (docs/benchmarks.md, stop 36).
+16-41 % slower after it wakes (docs/benchmarks.md, stop 36: 2-3 ms of sleep).
 
 Each copy has a fixed swarm size N, so per-agent data is a dense (E, N, ...) array:
 ``alive[e, i]`` says drone i is flying (its row of ``obs`` is real); ``acted[e, i]`` that
